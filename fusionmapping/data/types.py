@@ -1,0 +1,208 @@
+"""Typed data contracts shared by every layer (readers, preprocessing, models, viewer).
+
+Shapes and units are in the field docstrings; transforms are ``T_<to>_<from>`` (4x4, float64).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Literal
+
+import numpy as np
+
+from ..geometry import invert_T
+
+Layout = Literal["kitti_odometry", "kitti_raw", "kitti_object"]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Camera 2 (left colour) intrinsics and the LiDAR-to-camera extrinsics of one sequence."""
+
+    K: np.ndarray
+    """(3, 3) float64 intrinsics of the rectified colour camera 2 (pixels)."""
+    T_cam2_velo: np.ndarray
+    """(4, 4) float64: Velodyne frame -> rectified camera-2 frame."""
+    image_size: tuple[int, int]
+    """(width, height) of image_2 in pixels."""
+    P2: np.ndarray | None = None
+    """(3, 4) float64 rectified projection matrix of camera 2, as stored by KITTI (optional)."""
+    T_cam0_velo: np.ndarray | None = None
+    """(4, 4) Velodyne -> rectified camera 0 (KITTI's ``Tr``; odometry poses are cam0 poses)."""
+
+    @property
+    def T_velo_cam2(self) -> np.ndarray:
+        return invert_T(self.T_cam2_velo)
+
+    @property
+    def width(self) -> int:
+        return int(self.image_size[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.image_size[1])
+
+    def scaled(self, width: int, height: int) -> "Calibration":
+        """The same camera resampled to ``width`` x ``height`` (used at network resolution)."""
+        sx = width / self.width
+        sy = height / self.height
+        K = self.K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        return Calibration(K=K, T_cam2_velo=self.T_cam2_velo, image_size=(width, height),
+                           P2=None, T_cam0_velo=self.T_cam0_velo)
+
+
+@dataclass
+class LaserScan:
+    """A planar 2D laser scan L_t, in the Velodyne frame.
+
+    Bins with no return have ``ranges_m = inf`` and are excluded from ``points_velo``.
+    """
+
+    angles_rad: np.ndarray
+    """(B,) float32 bin-centre azimuths, counter-clockwise from +x (forward), in [-pi, pi)."""
+    ranges_m: np.ndarray
+    """(B,) float32 horizontal range per bin; ``inf`` where the bin has no return."""
+    points_velo: np.ndarray
+    """(M, 3) float32 hit points (only valid bins) in the Velodyne frame; z = laser plane."""
+    plane_z_velo_m: float
+    """Height of the laser plane in the Velodyne frame (metres; negative: below the sensor)."""
+    source: Literal["extracted", "native"] = "extracted"
+    """``extracted`` from the 3D scan, or ``native`` from a planar scanner (synthetic GT)."""
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(B,) bool: bins with a return."""
+        return np.isfinite(self.ranges_m)
+
+    @property
+    def num_hits(self) -> int:
+        return int(self.valid.sum())
+
+
+@dataclass
+class Frame:
+    """One time step of a sequence. Arrays are loaded when the frame is read, not before."""
+
+    sequence: str
+    """Sequence id (``05``, ``2011_09_26_drive_0001_sync``, ``object``)."""
+    index: int
+    """Position in the sequence (0-based)."""
+    name: str
+    """File stem on disk (``000042``, ``0000000042``)."""
+    image: np.ndarray
+    """(H, W, 3) uint8 RGB image of camera 2."""
+    points_velo: np.ndarray
+    """(N, 4) float32 Velodyne points x, y, z (m) and reflectance; non-finite rows removed."""
+    calib: Calibration
+    timestamp_s: float
+    """Seconds since the start of the sequence."""
+    T_world_velo: np.ndarray | None = None
+    """(4, 4) ground-truth LiDAR pose, world = first LiDAR pose of the sequence (None if unknown)."""
+    gt_depth_m: np.ndarray | None = None
+    """(H, W) float32 dense ground-truth z-depth for image_2 (synthetic only; 0 = no surface)."""
+    gt_laser: LaserScan | None = None
+    """The native planar 2D laser scan (synthetic only)."""
+    gt_surface_id: np.ndarray | None = None
+    """(H, W) int32 id of the surface each pixel sees (synthetic only; -1 = sky)."""
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def T_world_cam2(self) -> np.ndarray | None:
+        if self.T_world_velo is None:
+            return None
+        return self.T_world_velo @ self.calib.T_velo_cam2
+
+
+class Sequence(abc.ABC):
+    """A lazily loaded sequence: ``len(seq)``, ``seq[i] -> Frame``, iteration.
+
+    Readers open nothing heavier than file listings and calibration in ``__init__``; a
+    4,500-frame sequence costs a directory listing until frames are asked for.
+    """
+
+    layout: Layout
+    name: str
+    root: Path
+    calib: Calibration
+
+    @abc.abstractmethod
+    def __len__(self) -> int: ...
+
+    @abc.abstractmethod
+    def load_frame(self, index: int) -> Frame: ...
+
+    @property
+    def timestamps_s(self) -> np.ndarray:
+        """(N,) float64 seconds since the first frame."""
+        return np.arange(len(self), dtype=np.float64) * 0.1
+
+    @property
+    def poses_world_velo(self) -> np.ndarray | None:
+        """(N, 4, 4) ground-truth LiDAR poses (world = first LiDAR pose), or None."""
+        return None
+
+    @property
+    def is_synthetic(self) -> bool:
+        return False
+
+    def load_points(self, index: int) -> np.ndarray:
+        """(N, 4) float32 scan of frame ``index`` without reading the image (odometry, maps)."""
+        return self.load_frame(index).points_velo
+
+    def __getitem__(self, index: int) -> Frame:
+        n = len(self)
+        if not -n <= index < n:
+            raise IndexError(f"frame {index} out of range for sequence {self.name!r} with {n} frames")
+        return self.load_frame(index % n)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self.load_frame(i)
+
+
+@dataclass
+class Mask3D:
+    """The 3D-Mask of paper Eq. 3-5 and the boundaries it was drawn between.
+
+    Boundary points are stored per laser point (row i of ``lower_*`` and ``upper_*`` belong to
+    the same laser point); ``segment_id`` says which laser points were joined into one surface
+    (consecutive rows with the same id form one polyline).
+    """
+
+    depth_m: np.ndarray
+    """(H, W) float32: camera-frame depth ``s`` of the laser point for masked pixels, else 0."""
+    lower_velo: np.ndarray
+    """(M, 3) float32 lower boundary L_l (laser points shifted down), Velodyne frame."""
+    upper_velo: np.ndarray
+    """(M, 3) float32 upper boundary L_u (laser points shifted up), Velodyne frame."""
+    lower_uv: np.ndarray
+    """(M, 2) float32 projected lower boundary (pixels); NaN where behind the camera."""
+    upper_uv: np.ndarray
+    """(M, 2) float32 projected upper boundary (pixels); NaN where behind the camera."""
+    segment_id: np.ndarray
+    """(M,) int32 surface segment of each boundary point (-1: not in front of the camera)."""
+    diagnostics: list[str] = field(default_factory=list)
+    """Human-readable notes, e.g. ``"no laser points in front of the camera"``."""
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of image pixels that are masked."""
+        return float((self.depth_m > 0).mean())
+
+
+@dataclass
+class LocalMap:
+    """Map_t of paper Eq. 1: recent scans merged into the current LiDAR frame and cropped."""
+
+    points_velo: np.ndarray
+    """(N, 3) float32 points in the *current* Velodyne frame."""
+    frame_indices: list[int]
+    """Sequence indices of the scans it was built from, newest first."""
+    crop_radius_m: float
+    """Points farther than this from the sensor were dropped."""
+    pose_source: str = "kiss-icp"
+    """Where the relative poses came from (``kiss-icp``, ``ground-truth``)."""

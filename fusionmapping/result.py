@@ -1,0 +1,82 @@
+"""FusionResult: everything one frame's pass through the pipeline produced.
+
+This is the one object the viewer, the recorder, the figures and the evaluation consume
+(``fusionmapping.pipeline.Pipeline`` makes it). Point clouds are in the current Velodyne frame
+(x forward, y left, z up), float32; per-point arrays of a cloud share its row order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .data.types import Frame, LaserScan, LocalMap, Mask3D
+
+
+@dataclass
+class PointErrors:
+    """Per-point error of a pseudo-LiDAR cloud against Map_t (nearest-neighbour based)."""
+
+    error_m: np.ndarray
+    """(N,) float32 3D distance to the nearest Map_t point (NaN when there is no map)."""
+    bev_m: np.ndarray
+    """(N,) float32 horizontal (x, y) part of the offset to that nearest point."""
+    height_m: np.ndarray
+    """(N,) float32 signed vertical part (point z minus map z)."""
+
+
+@dataclass
+class FrameMetrics:
+    """Per-frame metrics; None where the frame has no reference to compute it against."""
+
+    abs_rel: float | None = None
+    sq_rel: float | None = None
+    rmse: float | None = None
+    rmse_log: float | None = None
+    delta1: float | None = None
+    delta2: float | None = None
+    delta3: float | None = None
+    emd_hat: float | None = None
+    """EMD between hat PL_t and Map_t (metres; protocol in fusionmapping.metrics)."""
+    emd_tilde: float | None = None
+    efs_hat: float | None = None
+    """Euclidean fitness score of hat PL_t against Map_t (m^2)."""
+    efs_tilde: float | None = None
+    num_long_tail: int = 0
+    num_misaligned: int = 0
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class FusionResult:
+    """One frame through laser extraction, 3D-Mask, F_est, back-projection, F_refine, diagnostics."""
+
+    frame: Frame
+    laser: LaserScan
+    mask: Mask3D
+    depth_m: np.ndarray
+    """(H, W) float32 predicted depth at the image's own resolution."""
+    pl_hat_velo: np.ndarray
+    """(N, 3) float32 preliminary pseudo-LiDAR hat PL_t."""
+    pl_uv: np.ndarray
+    """(N, 2) int32 pixel (u, v) each pseudo-LiDAR point came from (shared by hat and tilde)."""
+    pl_tilde_velo: np.ndarray | None
+    """(N, 3) float32 refined pseudo-LiDAR tilde PL_t, or None when refinement is off."""
+    local_map: LocalMap | None
+    """Map_t, or None where it cannot be built (first frame, no odometry)."""
+    errors_hat: PointErrors | None
+    errors_tilde: PointErrors | None
+    long_tail: np.ndarray
+    """(N,) bool long-tail label of hat PL_t points (definition: fusionmapping.diagnostics)."""
+    misaligned: np.ndarray
+    """(N,) bool misaligned label of hat PL_t points."""
+    metrics: FrameMetrics
+    variant: str
+    """Fusion variant of F_est: ``none``, ``ef1``, ``ef2``, ``ef3`` or ``laser-only``."""
+    notes: list[str] = field(default_factory=list)
+    """Fallbacks used and other diagnostics, in words (shown by the viewer)."""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    """Wall time per stage."""
