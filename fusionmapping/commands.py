@@ -1,0 +1,146 @@
+"""Light subcommands that need no torch: ``fusionmapping info``."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from .errors import ConfigError, FusionMappingError
+
+
+@dataclass
+class InfoConfig:
+    """Describe a sequence: layout, frame count, image size, calibration, poses, timestamps.
+
+    Example: fusionmapping info --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
+    """
+
+    data_root: Path | None = None
+    """Folder holding the sequence (KITTI odometry dataset folder, KITTI raw folder above or at
+    the date, or the object benchmark folder above training/). Default: the embedded synthetic
+    sequence (generated once into the cache)."""
+    sequence: str | None = None
+    """Sequence id: 05, 2011_09_26_drive_0001_sync, object. May be left out when the data root
+    holds exactly one sequence."""
+    json: bool = False
+    """Print one JSON object instead of a human summary."""
+    frame: int | None = None
+    """Also load this frame and report its image and scan (point count, ranges, ground truth)."""
+    check: bool = False
+    """Read every image and scan once and stop at the first bad file (slow on long sequences)."""
+
+
+def _resolve(cfg: InfoConfig) -> tuple[Path, str]:
+    from .data import available_sequences
+
+    if cfg.data_root is None:
+        if cfg.sequence is not None:
+            raise ConfigError("--sequence given without --data-root")
+        try:
+            from .data.synth import default_sequence
+        except ImportError as e:
+            raise ConfigError(f"no --data-root given and the synthetic default is unavailable ({e})") from None
+        root, seq = default_sequence()
+        return Path(root), seq
+    if cfg.sequence is not None:
+        return cfg.data_root, cfg.sequence
+    ids = available_sequences(cfg.data_root)
+    if len(ids) != 1:
+        listed = ", ".join(ids) if ids else "none found"
+        raise ConfigError(f"--sequence is needed for {cfg.data_root} (sequences: {listed})")
+    return cfg.data_root, ids[0]
+
+
+def _frame_summary(seq, index: int) -> dict:
+    n = len(seq)
+    if not -n <= index < n:
+        raise ConfigError(f"--frame {index} out of range: sequence {seq.name!r} has {n} frames")
+    f = seq[index]
+    pts = f.points_velo
+    rng = np.linalg.norm(pts[:, :3], axis=1) if len(pts) else np.zeros(1)
+    out = {
+        "index": f.index,
+        "name": f.name,
+        "timestamp_s": f.timestamp_s,
+        "image_shape": list(f.image.shape),
+        "num_points": int(len(pts)),
+        "range_m": [float(rng.min()), float(np.median(rng)), float(rng.max())],
+        "image_size": [f.calib.width, f.calib.height],
+        "fx": float(f.calib.K[0, 0]),
+        "has_pose": f.T_world_velo is not None,
+    }
+    if f.gt_depth_m is not None:
+        out["gt_depth_valid_fraction"] = float((f.gt_depth_m > 0).mean())
+    if f.gt_laser is not None:
+        out["gt_laser_bins"] = int(len(f.gt_laser.ranges_m))
+        out["gt_laser_hits"] = f.gt_laser.num_hits
+    return out
+
+
+def _human(info: dict) -> str:
+    w, h = info["image_size"]
+    lines = [
+        f"{info['sequence']}  ({info['layout']}{', synthetic' if info['is_synthetic'] else ''})",
+        f"  folder      {info['data_dir']}",
+        f"  frames      {info['num_frames']}  ({info['first_frame']} .. {info['last_frame']})",
+        f"  image       {w}x{h}, fx={info['fx']:.2f} fy={info['fy']:.2f} cx={info['cx']:.2f} cy={info['cy']:.2f}"
+        + ("  (frame 0; calibration differs per frame)" if info["per_frame_calibration"] else ""),
+        f"  cam2<-velo  t = [{', '.join(f'{row[3]:+.3f}' for row in info['T_cam2_velo'][:3])}] m",
+        f"  timestamps  {info['timestamps_source']}, {info['duration_s']:.2f} s"
+        + (f" at {info['hz']:.2f} Hz" if info.get("hz") else ""),
+        f"  poses       {info['poses_source'] or 'none'}"
+        + (f", path {info['path_length_m']:.1f} m" if "path_length_m" in info else ""),
+    ]
+    if info.get("ground_truth"):
+        lines.append(f"  ground truth {', '.join(info['ground_truth'])}")
+    if "frame" in info:
+        fr = info["frame"]
+        lines.append(
+            f"  frame {fr['index']} ({fr['name']}): {fr['num_points']} points, ranges "
+            f"{fr['range_m'][0]:.1f}/{fr['range_m'][1]:.1f}/{fr['range_m'][2]:.1f} m (min/median/max)"
+        )
+    if "checked_frames" in info:
+        lines.append(f"  check       all {info['checked_frames']} frames read without error")
+    return "\n".join(lines)
+
+
+def info_main(cfg: InfoConfig) -> dict:
+    """Build the ``info`` dictionary for ``cfg`` (raises FusionMappingError on bad input)."""
+    from .data import describe, open_sequence
+
+    root, sequence = _resolve(cfg)
+    seq = open_sequence(root, sequence)
+    info = describe(seq)
+    if cfg.frame is not None:
+        info["frame"] = _frame_summary(seq, cfg.frame)
+    if cfg.check:
+        for i in range(len(seq)):
+            seq.load_frame(i)
+        info["checked_frames"] = len(seq)
+    return info
+
+
+def main(argv: list[str], prog: str = "fusionmapping info") -> int:
+    cfg = tyro.cli(InfoConfig, args=argv, prog=prog)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
+    info = info_main(cfg)
+    if cfg.json:
+        print(json.dumps(info))
+    else:
+        print(_human(info))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    try:
+        sys.exit(main(sys.argv[1:]))
+    except FusionMappingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,35 @@
+"""Sequence readers: one typed interface over KITTI odometry, KITTI raw and KITTI object layouts.
+
+>>> seq = open_sequence("/data/kitti", "05")          # KITTI odometry (or a synthetic sequence)
+>>> seq = open_sequence("/data/raw", "2011_09_26_drive_0001_sync")
+>>> seq = open_sequence("/data/object", "object")    # training/ frames, per-frame calibration
+>>> frame = seq[0]; points = seq.load_points(10)     # lazy: read on demand
+
+See :mod:`fusionmapping.data.detect` for the detection rules and
+:mod:`fusionmapping.data.kitti` for the checks behind every :class:`~fusionmapping.errors.DataError`.
+"""
+
+from .detect import available_sequences, describe, open_sequence
+from .kitti import KittiSequence, read_velodyne_bin
+from .kitti_object import KittiObjectSequence
+from .kitti_odometry import KittiOdometrySequence, cam0_poses_to_velo
+from .kitti_raw import KittiRawSequence
+from .types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
+
+__all__ = [
+    "Calibration",
+    "Frame",
+    "KittiObjectSequence",
+    "KittiOdometrySequence",
+    "KittiRawSequence",
+    "KittiSequence",
+    "LaserScan",
+    "LocalMap",
+    "Mask3D",
+    "Sequence",
+    "available_sequences",
+    "cam0_poses_to_velo",
+    "describe",
+    "open_sequence",
+    "read_velodyne_bin",
+]
