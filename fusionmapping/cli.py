@@ -1,6 +1,6 @@
 """``fusionmapping`` command line: one subcommand per verb, each in the module that owns it.
 
-Subcommand modules expose ``main(argv: list[str]) -> int`` and build their options from a typed
+Subcommand modules expose ``main(argv: list[str], prog: str) -> int`` and build their options from a typed
 config with tyro. This dispatcher imports only the module that is asked for (so ``info`` does not
 pay for torch) and turns :class:`~fusionmapping.errors.FusionMappingError` into one clear line on
 stderr with a non-zero exit code.
