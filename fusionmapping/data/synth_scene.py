@@ -1,0 +1,1289 @@
+"""Meshes, materials, procedural textures and trajectories of the synthetic scenes.
+
+The renderer in :mod:`fusionmapping.data.synth` ray-casts one triangle soup built here, for the
+camera, the 3D LiDAR and the planar laser alike, so every sensor sees the same geometry. Each
+triangle carries a material (texture, LiDAR reflectivity) and a surface id (one per object:
+a building, a parked car, a wall segment), and a planar texture mapping anchored to the world,
+so a surface shows the same texture from every viewpoint (what a photometric loss needs).
+
+World frame of a scene: z up, ground plane ``z = 0``. The platform moves in the plane with no
+roll or pitch (the ground is flat), so the height of every sensor above the ground is exact.
+
+Everything here is deterministic given the ``numpy.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+# --------------------------------------------------------------------------------------------
+# Materials and textures
+# --------------------------------------------------------------------------------------------
+
+TEXTURE_SIZE = 256
+"""Texels per side of one (periodic) texture tile."""
+
+
+@dataclass(frozen=True)
+class Material:
+    name: str
+    tile_m: float
+    """World size of one texture tile (metres per TEXTURE_SIZE texels)."""
+    reflectivity: float
+    """LiDAR reflectance at normal incidence, in [0, 1]."""
+    make: Callable[[np.random.Generator, int], np.ndarray]
+    """(rng, n) -> (n, n, 3) float32 RGB in [0, 1], periodic in both axes."""
+
+
+def _fft_noise(rng: np.random.Generator, n: int, beta: float, aniso: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """Periodic (tileable) 1/f^beta noise, zero mean, unit std; ``aniso`` stretches (u, v)."""
+    white = rng.standard_normal((n, n))
+    ky = np.fft.fftfreq(n)[:, None] * n * aniso[1]
+    kx = np.fft.rfftfreq(n)[None, :] * n * aniso[0]
+    k = np.sqrt(kx * kx + ky * ky)
+    k[0, 0] = 1.0
+    spec = np.fft.rfft2(white) / k**beta
+    spec[0, 0] = 0.0
+    out = np.fft.irfft2(spec, s=(n, n))
+    return ((out - out.mean()) / (out.std() + 1e-12)).astype(np.float32)
+
+
+def _rgb(c, shape) -> np.ndarray:
+    return np.broadcast_to(np.asarray(c, np.float32), shape + (3,)).copy()
+
+
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) texel-centre coordinates in [0, 1); row index is v."""
+    v, u = np.mgrid[0:n, 0:n].astype(np.float32)
+    return (u + 0.5) / n, (v + 0.5) / n
+
+
+def _tex_asphalt(rng, n):
+    img = _rgb((0.31, 0.31, 0.32), (n, n))
+    g = 0.07 * _fft_noise(rng, n, 0.5) + 0.05 * _fft_noise(rng, n, 1.6)
+    speck = (rng.random((n, n)) > 0.985).astype(np.float32) * 0.18
+    return img + (g + speck)[..., None]
+
+
+def _tex_marking(rng, n):
+    img = _rgb((0.86, 0.86, 0.82), (n, n))
+    wear = np.clip(_fft_noise(rng, n, 1.4) - 0.8, 0, None) * 0.35
+    return img * (1 - wear[..., None]) + 0.04 * _fft_noise(rng, n, 0.6)[..., None]
+
+
+def _tex_kerb(rng, n):
+    u, _ = _grid(n)
+    img = _rgb((0.62, 0.61, 0.58), (n, n)) + 0.06 * _fft_noise(rng, n, 1.0)[..., None]
+    joints = (np.abs(((u * 2.0) % 1.0) - 0.5) > 0.49).astype(np.float32)  # a joint every metre
+    return img * (1 - 0.45 * joints[..., None])
+
+
+def _tex_paving(rng, n):
+    u, v = _grid(n)
+    cells = 8  # 0.3 m slabs on a 2.4 m tile
+    iu, iv = (u * cells).astype(int), (v * cells).astype(int)
+    tint = 0.5 + 0.12 * rng.standard_normal((cells, cells))
+    img = np.repeat(tint[iv, iu][..., None], 3, axis=2) * np.array([1.0, 0.97, 0.92], np.float32)
+    fu, fv = (u * cells) % 1.0, (v * cells) % 1.0
+    joint = ((fu < 0.05) | (fv < 0.05)).astype(np.float32)
+    img = img * (1 - 0.5 * joint[..., None]) + 0.05 * _fft_noise(rng, n, 0.8)[..., None]
+    return img.astype(np.float32)
+
+
+def _tex_grass(rng, n):
+    base = _rgb((0.24, 0.38, 0.14), (n, n))
+    dry = np.clip(0.5 + 0.5 * _fft_noise(rng, n, 2.0), 0, 1)[..., None]
+    img = base * (1 - dry * 0.5) + np.array([0.42, 0.36, 0.22], np.float32) * dry * 0.5
+    return img + 0.08 * _fft_noise(rng, n, 0.4)[..., None]
+
+
+def _tex_dirt(rng, n):
+    img = _rgb((0.42, 0.37, 0.30), (n, n))
+    return img + (0.07 * _fft_noise(rng, n, 1.2) + 0.04 * _fft_noise(rng, n, 0.4))[..., None]
+
+
+def _facade(rng, n, wall: np.ndarray, *, window_u=(0.27, 0.73), window_v=(0.3, 0.8)) -> np.ndarray:
+    """One 3 m x 3 m bay (one storey): wall texture with a framed window."""
+    u, v = _grid(n)
+    img = wall.copy()
+    frame = 0.02
+    inside = (u > window_u[0]) & (u < window_u[1]) & (v > window_v[0]) & (v < window_v[1])
+    glass = (u > window_u[0] + frame) & (u < window_u[1] - frame) & (v > window_v[0] + frame) & (v < window_v[1] - frame)
+    mullion = glass & (np.abs(u - 0.5 * (window_u[0] + window_u[1])) < 0.008)
+    refl = 0.16 + 0.10 * (1 - v) + 0.05 * _fft_noise(rng, n, 1.8)
+    img[inside] = (0.82, 0.82, 0.80)
+    img[glass] = np.stack([refl * 0.8, refl * 0.9, refl * 1.1], -1)[glass]
+    img[mullion] = (0.8, 0.8, 0.78)
+    sill = (u > window_u[0] - 0.02) & (u < window_u[1] + 0.02) & (v > window_v[0] - 0.035) & (v < window_v[0])
+    img[sill] = (0.7, 0.7, 0.68)
+    return img
+
+
+def _tex_plaster(rng, n):
+    wall = _rgb((0.84, 0.80, 0.72), (n, n)) + (0.04 * _fft_noise(rng, n, 1.1) + 0.025 * _fft_noise(rng, n, 0.3))[..., None]
+    return _facade(rng, n, wall)
+
+
+def _tex_brick(rng, n):
+    u, v = _grid(n)
+    rows = 48  # 6.25 cm courses on a 3 m storey
+    row = (v * rows).astype(int)
+    cols = 12  # 25 cm bricks
+    uu = u * cols + 0.5 * (row % 2)
+    brick_id = (np.floor(uu).astype(int) % cols) + cols * row
+    tint = 0.85 + 0.15 * rng.standard_normal(cols * rows)
+    mortar = ((v * rows) % 1.0 < 0.16) | ((uu % 1.0) < 0.04)
+    wall = np.stack([0.62 * tint[brick_id], 0.33 * tint[brick_id], 0.24 * tint[brick_id]], -1).astype(np.float32)
+    wall[mortar] = (0.72, 0.70, 0.66)
+    wall += 0.035 * _fft_noise(rng, n, 0.7)[..., None]
+    return _facade(rng, n, wall, window_u=(0.25, 0.75), window_v=(0.28, 0.82))
+
+
+def _tex_concrete_panel(rng, n):
+    u, v = _grid(n)
+    wall = _rgb((0.66, 0.66, 0.64), (n, n)) + (0.05 * _fft_noise(rng, n, 1.3) + 0.03 * _fft_noise(rng, n, 0.5))[..., None]
+    seam = (np.abs(u - 0.02) < 0.006) | (np.abs(v - 0.98) < 0.006)
+    wall[seam] *= 0.6
+    return _facade(rng, n, wall, window_u=(0.12, 0.88), window_v=(0.25, 0.85))
+
+
+def _tex_shopfront(rng, n):
+    u, v = _grid(n)
+    wall = _rgb((0.30, 0.30, 0.32), (n, n)) + 0.03 * _fft_noise(rng, n, 1.0)[..., None]
+    return _facade(rng, n, wall, window_u=(0.06, 0.94), window_v=(0.06, 0.78))
+
+
+def _tex_car_paint(rng, n):
+    u, v = _grid(n)
+    img = _rgb((0.82, 0.82, 0.82), (n, n)) + 0.03 * _fft_noise(rng, n, 1.6)[..., None]
+    stripe = np.abs(((v * 6.0) % 1.0) - 0.5) < 0.015  # trim lines every 0.5 m of height
+    img[stripe] *= 0.55
+    door = np.abs(((u * 3.0) % 1.0) - 0.5) < 0.006  # door gaps every metre
+    img[door] *= 0.5
+    return img
+
+
+def _tex_car_glass(rng, n):
+    _, v = _grid(n)
+    r = 0.12 + 0.08 * np.abs(_fft_noise(rng, n, 2.2, aniso=(0.3, 1.0)))
+    return np.stack([r * 0.85, r * 0.95, r * 1.15], -1).astype(np.float32) + (0.06 * (1 - v))[..., None]
+
+
+def _tex_rubber(rng, n):
+    return _rgb((0.07, 0.07, 0.08), (n, n)) + 0.02 * _fft_noise(rng, n, 0.8)[..., None]
+
+
+def _tex_metal(rng, n):
+    return _rgb((0.55, 0.56, 0.58), (n, n)) + 0.07 * _fft_noise(rng, n, 1.2, aniso=(1.0, 0.1))[..., None]
+
+
+def _tex_sign(rng, n):
+    u, v = _grid(n)
+    r = np.sqrt((u - 0.5) ** 2 + (v - 0.5) ** 2)
+    img = _rgb((0.93, 0.93, 0.93), (n, n))
+    img[(r > 0.32) & (r < 0.43)] = (0.82, 0.08, 0.08)
+    img[r >= 0.43] = (0.55, 0.55, 0.57)
+    bar = (np.abs(v - 0.5) < 0.05) & (np.abs(u - 0.5) < 0.22)
+    img[bar] = (0.1, 0.1, 0.1)
+    return img + 0.02 * _fft_noise(rng, n, 1.0)[..., None]
+
+
+def _tex_bark(rng, n):
+    img = _rgb((0.33, 0.24, 0.16), (n, n))
+    return img + (0.10 * _fft_noise(rng, n, 1.3, aniso=(1.0, 0.12)) + 0.04 * _fft_noise(rng, n, 0.5))[..., None]
+
+
+def _tex_foliage(rng, n):
+    leaves = _fft_noise(rng, n, 0.9)
+    light = np.clip(0.5 + 0.35 * leaves, 0.05, 1.0)
+    img = np.stack([0.18 * light, 0.36 * light, 0.10 * light], -1)
+    hue = _fft_noise(rng, n, 2.0)[..., None] * np.array([0.04, 0.03, 0.0], np.float32)
+    return (img + hue).astype(np.float32)
+
+
+def _tex_concrete(rng, n):
+    u, v = _grid(n)
+    img = _rgb((0.60, 0.59, 0.56), (n, n)) + (0.06 * _fft_noise(rng, n, 1.2) + 0.03 * _fft_noise(rng, n, 0.4))[..., None]
+    blocks = ((v * 5.0) % 1.0 < 0.03) | (((u * 2.5 + 0.5 * np.floor(v * 5.0)) % 1.0) < 0.015)
+    img[blocks] *= 0.7
+    return img
+
+
+def _tex_floor(rng, n):
+    u, v = _grid(n)
+    cells = 4  # 0.6 m tiles on a 2.4 m tile
+    iu, iv = (u * cells).astype(int), (v * cells).astype(int)
+    checker = ((iu + iv) % 2).astype(np.float32)
+    tint = 0.03 * rng.standard_normal((cells, cells))[iv, iu]
+    base = 0.55 + 0.08 * checker + tint
+    img = np.stack([base * 0.95, base * 0.9, base * 0.82], -1).astype(np.float32)
+    speck = 0.06 * _fft_noise(rng, n, 0.2) + 0.04 * _fft_noise(rng, n, 1.5)
+    joint = (((u * cells) % 1.0) < 0.01) | (((v * cells) % 1.0) < 0.01)
+    img = img + speck[..., None]
+    img[joint] *= 0.6
+    return img
+
+
+def _tex_wall_paint(rng, n):
+    _, v = _grid(n)  # one 3 m tile spans floor to above the ceiling: v = z / 3
+    img = _rgb((0.80, 0.78, 0.72), (n, n)) + (0.035 * _fft_noise(rng, n, 0.6) + 0.05 * _fft_noise(rng, n, 1.8))[..., None]
+    img[(v > 0.0) & (v < 0.033)] = (0.25, 0.22, 0.20)  # skirting board, 10 cm
+    img[np.abs(v - 0.33) < 0.006] *= 0.75  # chair rail at 1 m
+    return img
+
+
+def _tex_ceiling(rng, n):
+    u, v = _grid(n)
+    img = _rgb((0.86, 0.86, 0.84), (n, n)) + 0.04 * _fft_noise(rng, n, 0.3)[..., None]
+    grid = (((u * 4) % 1.0) < 0.02) | (((v * 4) % 1.0) < 0.02)
+    img[grid] = (0.55, 0.55, 0.55)
+    lamp = (np.abs(u - 0.375) < 0.1) & (np.abs(v - 0.375) < 0.1)
+    img[lamp] = (1.0, 1.0, 0.97)
+    return img
+
+
+def _tex_wood(rng, n):
+    grain = _fft_noise(rng, n, 1.4, aniso=(1.0, 0.08))
+    img = np.stack([0.55 + 0.08 * grain, 0.38 + 0.06 * grain, 0.22 + 0.04 * grain], -1)
+    return img.astype(np.float32) + 0.02 * _fft_noise(rng, n, 0.5)[..., None]
+
+
+def _tex_frame(rng, n):
+    return _rgb((0.72, 0.72, 0.74), (n, n)) + 0.03 * _fft_noise(rng, n, 1.0)[..., None]
+
+
+def _tex_fabric(rng, n):
+    u, v = _grid(n)
+    weave = 0.04 * np.sin(u * 2 * np.pi * 64) * np.sin(v * 2 * np.pi * 64)
+    img = _rgb((0.7, 0.7, 0.7), (n, n)) + (weave + 0.06 * _fft_noise(rng, n, 1.0))[..., None]
+    return img
+
+
+def _tex_poster(rng, n):
+    u, v = _grid(n)
+    img = _rgb((0.92, 0.91, 0.88), (n, n))
+    for _ in range(14):  # coloured blocks and "text" lines on a 1 m tile
+        x0, y0 = rng.random(2)
+        w, h = rng.uniform(0.05, 0.35, 2)
+        col = rng.uniform(0.05, 0.95, 3)
+        m = (((u - x0) % 1.0) < w) & (((v - y0) % 1.0) < h)
+        img[m] = col
+    text = ((v * 40) % 1.0 < 0.3) & (np.sin(u * 400 + 3 * np.floor(v * 40)) > 0.2) & (u % 0.5 > 0.1)
+    img[text] *= 0.35
+    return img + 0.02 * _fft_noise(rng, n, 0.8)[..., None]
+
+
+MATERIALS: tuple[Material, ...] = (
+    Material("asphalt", 4.0, 0.16, _tex_asphalt),
+    Material("lane_marking", 2.0, 0.55, _tex_marking),
+    Material("kerb", 2.0, 0.30, _tex_kerb),
+    Material("paving", 2.4, 0.26, _tex_paving),
+    Material("grass", 6.0, 0.42, _tex_grass),
+    Material("dirt", 8.0, 0.30, _tex_dirt),
+    Material("plaster", 3.0, 0.45, _tex_plaster),
+    Material("brick", 3.0, 0.35, _tex_brick),
+    Material("concrete_panel", 3.0, 0.40, _tex_concrete_panel),
+    Material("shopfront", 3.0, 0.20, _tex_shopfront),
+    Material("car_paint", 3.0, 0.50, _tex_car_paint),
+    Material("car_glass", 2.0, 0.08, _tex_car_glass),
+    Material("rubber", 1.0, 0.05, _tex_rubber),
+    Material("metal", 2.0, 0.45, _tex_metal),
+    Material("sign", 0.75, 0.95, _tex_sign),
+    Material("bark", 1.5, 0.30, _tex_bark),
+    Material("foliage", 2.0, 0.40, _tex_foliage),
+    Material("concrete", 2.0, 0.35, _tex_concrete),
+    Material("floor", 2.4, 0.30, _tex_floor),
+    Material("wall_paint", 3.0, 0.60, _tex_wall_paint),
+    Material("ceiling", 2.4, 0.65, _tex_ceiling),
+    Material("wood", 1.2, 0.40, _tex_wood),
+    Material("door_frame", 1.0, 0.50, _tex_frame),
+    Material("fabric", 1.0, 0.30, _tex_fabric),
+    Material("poster", 1.0, 0.55, _tex_poster),
+)
+MAT: dict[str, int] = {m.name: i for i, m in enumerate(MATERIALS)}
+
+MACRO_TILE_M = 11.3
+"""World size of the large-scale brightness variation laid over every material."""
+
+
+@dataclass
+class TextureAtlas:
+    """All material tiles in one image (1-texel periodic border per tile, for bilinear lookups),
+    plus a blurred copy used where a pixel covers many texels (a two-level mip map)."""
+
+    sharp: np.ndarray
+    """(rows, TEXTURE_SIZE + 2, 3) float32 RGB in [0, 1]."""
+    blurred: np.ndarray
+    """Same shape, low-pass filtered per tile."""
+    macro: np.ndarray
+    """(TEXTURE_SIZE + 2, TEXTURE_SIZE + 2) float32 multiplicative brightness, about 1."""
+    row0: np.ndarray
+    """(num_materials,) float32 first texel row of each material's tile (after the border)."""
+    inv_tile_m: np.ndarray
+    """(num_materials,) float32 1 / tile_m."""
+
+
+def _pad_wrap(tile: np.ndarray) -> np.ndarray:
+    return np.pad(tile, ((1, 1), (1, 1)) + ((0, 0),) * (tile.ndim - 2), mode="wrap")
+
+
+def _blur_periodic(tile: np.ndarray, sigma_texels: float) -> np.ndarray:
+    """Gaussian blur of a periodic tile (padded periodically: OpenCV filters have no wrap mode)."""
+    import cv2
+
+    p = int(np.ceil(4 * sigma_texels))
+    padded = np.pad(tile, ((p, p), (p, p), (0, 0)), mode="wrap")
+    return cv2.GaussianBlur(padded, (0, 0), sigma_texels)[p:-p, p:-p]
+
+
+def build_atlas(rng: np.random.Generator, n: int = TEXTURE_SIZE) -> TextureAtlas:
+    sharp, blurred, row0 = [], [], []
+    for i, m in enumerate(MATERIALS):
+        tile = np.clip(m.make(rng, n), 0.0, 1.0).astype(np.float32)
+        sharp.append(_pad_wrap(tile))
+        blurred.append(_pad_wrap(_blur_periodic(tile, 3.0)))
+        row0.append(i * (n + 2) + 1)
+    macro = 1.0 + 0.16 * np.tanh(_fft_noise(rng, n, 2.2))
+    return TextureAtlas(
+        sharp=np.concatenate(sharp, 0),
+        blurred=np.concatenate(blurred, 0),
+        macro=_pad_wrap(macro.astype(np.float32)),
+        row0=np.asarray(row0, np.float32),
+        inv_tile_m=np.asarray([1.0 / m.tile_m for m in MATERIALS], np.float32),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Mesh building
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SurfaceInfo:
+    kind: str
+    """Object class: ``road``, ``building``, ``car``, ``wall``, ``door``, ... ."""
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Colour multiplier of this object's textures."""
+
+
+@dataclass
+class SceneMesh:
+    """The triangle soup of one scene, with per-triangle material, surface and texture mapping."""
+
+    vertices: np.ndarray
+    """(V, 3) float32 world coordinates (m)."""
+    triangles: np.ndarray
+    """(T, 3) uint32 vertex indices."""
+    tri_material: np.ndarray
+    """(T,) int32 index into MATERIALS."""
+    tri_surface: np.ndarray
+    """(T,) int32 surface id (index into ``surfaces``)."""
+    tri_uv: np.ndarray
+    """(T, 8) float32 planar texture mapping: u_m = p . a_u + b_u, v_m = p . a_v + b_v,
+    stored as (a_u[3], b_u, a_v[3], b_v)."""
+    surfaces: list[SurfaceInfo]
+
+    @property
+    def num_triangles(self) -> int:
+        return int(len(self.triangles))
+
+
+class MeshBuilder:
+    """Accumulates primitives; :meth:`build` returns the :class:`SceneMesh`."""
+
+    def __init__(self) -> None:
+        self._verts: list[np.ndarray] = []
+        self._tris: list[np.ndarray] = []
+        self._mat: list[np.ndarray] = []
+        self._surf: list[np.ndarray] = []
+        self._uvoff: list[np.ndarray] = []
+        self._nv = 0
+        self.surfaces: list[SurfaceInfo] = []
+
+    def surface(self, kind: str, tint=(1.0, 1.0, 1.0)) -> int:
+        self.surfaces.append(SurfaceInfo(kind, tuple(float(c) for c in tint)))
+        return len(self.surfaces) - 1
+
+    def add(self, verts: np.ndarray, tris: np.ndarray, material: str, surface: int,
+            uv_offset: tuple[float, float] = (0.0, 0.0)) -> None:
+        verts = np.asarray(verts, np.float64).reshape(-1, 3)
+        tris = np.asarray(tris, np.int64).reshape(-1, 3)
+        self._verts.append(verts)
+        self._tris.append(tris + self._nv)
+        self._mat.append(np.full(len(tris), MAT[material], np.int32))
+        self._surf.append(np.full(len(tris), surface, np.int32))
+        self._uvoff.append(np.tile(np.asarray(uv_offset, np.float64), (len(tris), 1)))
+        self._nv += len(verts)
+
+    # ---- primitives ------------------------------------------------------------------------
+
+    def box(self, centre_xy, yaw: float, size, z0: float, material: str, surface: int,
+            uv_offset=(0.0, 0.0)) -> None:
+        """Box of ``size`` (length along yaw, width, height) standing on ``z0``."""
+        lx, ly, lz = size
+        x = np.array([-1, 1, 1, -1, -1, 1, 1, -1]) * lx / 2
+        y = np.array([-1, -1, 1, 1, -1, -1, 1, 1]) * ly / 2
+        z = np.array([0, 0, 0, 0, 1, 1, 1, 1]) * lz + z0
+        c, s = np.cos(yaw), np.sin(yaw)
+        V = np.stack([centre_xy[0] + c * x - s * y, centre_xy[1] + s * x + c * y, z], 1)
+        F = [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+             [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]]
+        self.add(V, F, material, surface, uv_offset)
+
+    def aabb(self, lo, hi, material: str, surface: int, uv_offset=(0.0, 0.0)) -> None:
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        c = (lo + hi) / 2
+        self.box(c[:2], 0.0, hi - lo, lo[2], material, surface, uv_offset)
+
+    def prism(self, profile_xz: np.ndarray, half_width: float, centre_xy, yaw: float, z0: float,
+              material: str, surface: int) -> None:
+        """Convex polygon in a vehicle's (x forward, z up) plane, extruded across y."""
+        P = np.asarray(profile_xz, float)
+        k = len(P)
+        c, s = np.cos(yaw), np.sin(yaw)
+        verts = []
+        for yy in (-half_width, half_width):
+            verts.append(np.stack([centre_xy[0] + c * P[:, 0] - s * yy, centre_xy[1] + s * P[:, 0] + c * yy,
+                                   z0 + P[:, 1]], 1))
+        V = np.concatenate(verts, 0)
+        F = [[0, i, i + 1] for i in range(1, k - 1)] + [[k, k + i + 1, k + i] for i in range(1, k - 1)]
+        for i in range(k):
+            j = (i + 1) % k
+            F += [[i, j, k + j], [i, k + j, k + i]]
+        self.add(V, F, material, surface)
+
+    def cylinder(self, centre_xy, radius: float, z0: float, height: float, material: str, surface: int,
+                 segments: int = 10) -> None:
+        a = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+        ring = np.stack([centre_xy[0] + radius * np.cos(a), centre_xy[1] + radius * np.sin(a)], 1)
+        V = np.concatenate([np.c_[ring, np.full(segments, z0)], np.c_[ring, np.full(segments, z0 + height)],
+                            [[centre_xy[0], centre_xy[1], z0], [centre_xy[0], centre_xy[1], z0 + height]]], 0)
+        F = []
+        for i in range(segments):
+            j = (i + 1) % segments
+            F += [[i, j, segments + j], [i, segments + j, segments + i],
+                  [2 * segments, j, i], [2 * segments + 1, segments + i, segments + j]]
+        self.add(V, F, material, surface)
+
+    def blob(self, rng: np.random.Generator, centre, radii, material: str, surface: int, jitter: float = 0.15) -> None:
+        """A lumpy ellipsoid (tree crowns, bushes): a subdivided icosahedron with radial noise."""
+        V, F = _icosphere(2)
+        V = V * (1.0 + jitter * rng.uniform(-1, 1, (len(V), 1)))
+        self.add(np.asarray(centre) + V * np.asarray(radii), F, material, surface)
+
+    def strip(self, left: np.ndarray, right: np.ndarray, material: str, surface: int) -> None:
+        """Quad strip between two (M, 3) polylines sampled at the same stations."""
+        m = len(left)
+        V = np.concatenate([left, right], 0)
+        i = np.arange(m - 1)
+        F = np.concatenate([np.stack([i, i + 1, m + i + 1], 1), np.stack([i, m + i + 1, m + i], 1)], 0)
+        self.add(V, F, material, surface)
+
+    # ---- result ----------------------------------------------------------------------------
+
+    def build(self) -> SceneMesh:
+        V = np.concatenate(self._verts, 0)
+        F = np.concatenate(self._tris, 0)
+        tri_uv = _planar_uv(V, F, np.concatenate(self._uvoff, 0))
+        return SceneMesh(
+            vertices=V.astype(np.float32),
+            triangles=F.astype(np.uint32),
+            tri_material=np.concatenate(self._mat),
+            tri_surface=np.concatenate(self._surf),
+            tri_uv=tri_uv,
+            surfaces=list(self.surfaces),
+        )
+
+
+def _planar_uv(V: np.ndarray, F: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Per-triangle planar texture axes: horizontal faces map (x, y); other faces map
+    (horizontal tangent, z), so facade textures keep their storeys level."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    horizontal = np.abs(n[:, 2]) > 0.7
+    t = np.stack([-n[:, 1], n[:, 0], np.zeros(len(n))], 1)
+    tn = np.linalg.norm(t, axis=1, keepdims=True)
+    t = np.where(tn > 1e-6, t / np.maximum(tn, 1e-12), np.array([1.0, 0.0, 0.0]))
+    au = np.where(horizontal[:, None], np.array([1.0, 0.0, 0.0]), t)
+    av = np.where(horizontal[:, None], np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    return np.concatenate([au, offsets[:, :1], av, offsets[:, 1:2]], 1).astype(np.float32)
+
+
+def _icosphere(subdiv: int) -> tuple[np.ndarray, np.ndarray]:
+    V, F = _icosphere_cached(subdiv)
+    return V.copy(), F.copy()
+
+
+@functools.lru_cache(maxsize=4)
+def _icosphere_cached(subdiv: int) -> tuple[np.ndarray, np.ndarray]:
+    t = (1 + 5**0.5) / 2
+    V = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
+         [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    F = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
+         [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11],
+         [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    V = [np.array(v, float) / np.linalg.norm(v) for v in V]
+    for _ in range(subdiv):
+        cache: dict[tuple[int, int], int] = {}
+
+        def mid(i: int, j: int) -> int:
+            key = (min(i, j), max(i, j))
+            if key not in cache:
+                m = V[i] + V[j]
+                V.append(m / np.linalg.norm(m))
+                cache[key] = len(V) - 1
+            return cache[key]
+
+        F2 = []
+        for a, b, c in F:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            F2 += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        F = F2
+    return np.asarray(V), np.asarray(F)
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectories
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Path2D:
+    """A planar curve sampled by arc length (heading is continuous, not wrapped)."""
+
+    s: np.ndarray
+    """(M,) arc length (m), uniform spacing."""
+    xy: np.ndarray
+    """(M, 2) positions (m)."""
+    heading: np.ndarray
+    """(M,) tangent direction (rad, CCW from +x)."""
+    curvature: np.ndarray
+    """(M,) signed curvature (1/m, positive = turning left)."""
+
+    @staticmethod
+    def from_curvature(kappa: np.ndarray, ds: float, s0: float = 0.0, xy0=(0.0, 0.0), heading0: float = 0.0) -> "Path2D":
+        kappa = np.asarray(kappa, float)
+        heading = heading0 + np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
+        c, s = np.cos(heading), np.sin(heading)
+        x = xy0[0] + np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * ds)])
+        y = xy0[1] + np.concatenate([[0.0], np.cumsum(0.5 * (s[1:] + s[:-1]) * ds)])
+        return Path2D(s=s0 + np.arange(len(kappa)) * ds, xy=np.stack([x, y], 1), heading=heading, curvature=kappa)
+
+    def at(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (..., 2) and headings (...) at arc lengths ``s`` (linear interpolation)."""
+        s = np.asarray(s, float)
+        x = np.interp(s, self.s, self.xy[:, 0])
+        y = np.interp(s, self.s, self.xy[:, 1])
+        h = np.interp(s, self.s, self.heading)
+        return np.stack([x, y], -1), h
+
+    def offset(self, s: np.ndarray, lateral_m: float) -> np.ndarray:
+        """Points ``lateral_m`` to the left of the curve (negative: right), (..., 2)."""
+        p, h = self.at(s)
+        return p + lateral_m * np.stack([-np.sin(h), np.cos(h)], -1)
+
+    def curvature_at(self, s: np.ndarray | float) -> np.ndarray:
+        return np.interp(np.asarray(s, float), self.s, self.curvature)
+
+
+def integrate_speed(speed_at: Callable[[float, float], float], s0: float, num_frames: int, dt: float) -> np.ndarray:
+    """Arc length of each frame for a speed profile v(s, t) (midpoint rule; deterministic)."""
+    out = np.empty(num_frames)
+    s = s0
+    for i in range(num_frames):
+        out[i] = s
+        t = i * dt
+        v_mid = speed_at(s + 0.5 * dt * speed_at(s, t), t + 0.5 * dt)
+        s += v_mid * dt
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Scenes
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Scene:
+    """A scene's mesh and the platform trajectory through it."""
+
+    mesh: SceneMesh
+    poses_world_base: np.ndarray
+    """(N, 4, 4) float64 platform poses (ground footprint: z = 0, level, x forward)."""
+    lighting: str
+    """``sun`` (urban) or ``indoor``."""
+    info: dict = field(default_factory=dict)
+    """Scene facts for synth.json (path length, turn count, object counts)."""
+
+
+def _pose(xy, yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[0, 3], T[1, 3] = xy[0], xy[1]
+    return T
+
+
+# ---- urban -----------------------------------------------------------------------------------
+
+ROAD_HALF_M = 5.5
+"""Half width of the carriageway (two 3.5 m lanes plus two 2 m parking strips)."""
+LANE_OFFSET_M = -1.75
+"""The ego vehicle drives the centre of the right lane."""
+KERB_M = 0.12
+"""Kerb (and sidewalk) height above the road."""
+
+
+def _urban_centreline(rng: np.random.Generator, back_m: float, ahead_m: float, ds: float = 0.1) -> tuple[Path2D, int]:
+    """Straights joined by clothoid-entered arcs; the heading stays within +-80 deg of the
+    start so the street never folds back onto itself. Returns the path and its turn count."""
+    segments: list[tuple[float, float, float]] = []  # (length, kappa_start, kappa_end)
+    total = 0.0
+    first = back_m + rng.uniform(6.0, 16.0)
+    segments.append((first, 0.0, 0.0))
+    total += first
+    heading = 0.0
+    turns = 0
+    limit = np.deg2rad(80.0)
+    while total < back_m + ahead_m:
+        if heading > np.deg2rad(15):
+            sign = -1.0
+        elif heading < -np.deg2rad(15):
+            sign = 1.0
+        else:
+            sign = float(rng.choice([-1.0, 1.0]))
+        angle = rng.uniform(np.deg2rad(40), np.deg2rad(85))
+        angle = min(angle, limit - sign * heading)
+        radius = rng.uniform(30.0, 48.0)
+        ramp = 10.0
+        kappa = sign / radius
+        arc = max(angle * radius - ramp, 2.0)
+        segments += [(ramp, 0.0, kappa), (arc, kappa, kappa), (ramp, kappa, 0.0)]
+        heading += sign * (arc + ramp) / radius
+        turns += 1
+        straight = rng.uniform(20.0, 55.0)
+        segments.append((straight, 0.0, 0.0))
+        total += 2 * ramp + arc + straight
+    kap = []
+    for length, k0, k1 in segments:
+        n = max(int(round(length / ds)), 1)
+        kap.append(np.linspace(k0, k1, n, endpoint=False))
+    kappa = np.concatenate(kap)
+    return Path2D.from_curvature(kappa, ds, s0=-back_m), turns
+
+
+def _min_dist_to_path(tree, pts: np.ndarray) -> np.ndarray:
+    d, _ = tree.query(np.asarray(pts).reshape(-1, 2))
+    return d
+
+
+def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_mps: float = 10.0) -> Scene:
+    """A street along a smooth path with turns: road, lane markings, kerbs, sidewalks, facades
+    (varied, with gaps), parked cars, street lamps, traffic signs, trees, fences."""
+    from scipy.spatial import cKDTree
+
+    # Drive distance (a little generous: the speed profile is <= 1.1 * speed_mps).
+    drive_m = num_frames * dt * speed_mps * 1.15 + 5.0
+    back_m, ahead_m = 70.0, drive_m + 140.0
+    path, turns = _urban_centreline(rng, back_m, ahead_m)
+    tree = cKDTree(path.xy[::5])
+    s_lo, s_hi = path.s[0], path.s[-1]
+    b = MeshBuilder()
+
+    # -- road surface, markings, kerbs, sidewalks, verges (ribbons along the path) --------------
+    st = np.arange(s_lo, s_hi, 1.0)
+
+    def line(d: float, z: float) -> np.ndarray:
+        return np.c_[path.offset(st, d), np.full(len(st), z)]
+
+    road = b.surface("road")
+    b.strip(line(-ROAD_HALF_M, 0.0), line(ROAD_HALF_M, 0.0), "asphalt", road)
+    sidewalk_w = {side: rng.uniform(2.5, 4.0) for side in (-1, 1)}
+    for side in (-1, 1):
+        kerb = b.surface("kerb")
+        b.strip(line(side * ROAD_HALF_M, 0.0), line(side * ROAD_HALF_M, KERB_M), "kerb", kerb)
+        walk = b.surface("sidewalk")
+        d0, d1 = side * ROAD_HALF_M, side * (ROAD_HALF_M + sidewalk_w[side])
+        b.strip(line(d0, KERB_M), line(d1, KERB_M), "paving", walk)
+        verge = b.surface("terrain")
+        b.strip(line(d1, KERB_M), line(side * (ROAD_HALF_M + sidewalk_w[side] + 12.0), KERB_M), "grass", verge)
+    ground = b.surface("terrain")
+    lo, hi = path.xy.min(0) - 200.0, path.xy.max(0) + 200.0
+    b.add([[lo[0], lo[1], -0.01], [hi[0], lo[1], -0.01], [hi[0], hi[1], -0.01], [lo[0], hi[1], -0.01]],
+          [[0, 1, 2], [0, 2, 3]], "dirt", ground)
+
+    marking = b.surface("lane_marking")
+    for d in (-3.5, 3.5):  # solid edge lines between the lanes and the parking strips
+        b.strip(line(d - 0.06, 0.004), line(d + 0.06, 0.004), "lane_marking", marking)
+    dash0 = s_lo + rng.uniform(0, 9.0)
+    for s0 in np.arange(dash0, s_hi - 3.0, 9.0):  # 3 m dashes, 6 m gaps on the centre line
+        ss = np.linspace(s0, s0 + 3.0, 4)
+        l = np.c_[path.offset(ss, -0.07), np.full(4, 0.004)]
+        r = np.c_[path.offset(ss, 0.07), np.full(4, 0.004)]
+        b.strip(l, r, "lane_marking", marking)
+
+    counts = {"buildings": 0, "cars": 0, "trees": 0, "poles": 0, "signs": 0, "fences": 0}
+
+    def clear_of_road(pts: np.ndarray, margin: float) -> bool:
+        return bool(_min_dist_to_path(tree, pts).min() >= margin)
+
+    # -- buildings ----------------------------------------------------------------------------
+    facade_mats = ["plaster", "brick", "concrete_panel", "plaster", "brick"]
+    for side in (-1, 1):
+        s = s_lo + rng.uniform(0, 5)
+        while s < s_hi - 5:
+            length = rng.uniform(8.0, 24.0)
+            kappa = float(path.curvature_at(s + length / 2))
+            if abs(kappa) > 1e-3:
+                length = min(length, rng.uniform(7.0, 12.0))
+            # Frontage runs along an offset curve: on the outside of a bend it is longer than
+            # the centre line, on the inside shorter. Step the centre-line arc accordingly.
+            along = 1.0 / max(0.3, 1.0 - kappa * side * (ROAD_HALF_M + sidewalk_w[side] + 2.0))
+            if rng.random() < 0.2:  # a gap: alley, yard or fence
+                gap = rng.uniform(3.0, 10.0)
+                if rng.random() < 0.5:
+                    sm = s + gap / 2
+                    h = path.at(np.array([sm]))[1][0]
+                    d = side * (ROAD_HALF_M + sidewalk_w[side] + rng.uniform(0.3, 1.5))
+                    c = path.offset(np.array([sm]), d)[0]
+                    fh = rng.uniform(0.9, 1.9)
+                    fence = b.surface("fence", tint=rng.uniform(0.8, 1.1, 3))
+                    b.box(c, h, (gap * 0.9, 0.2, fh), KERB_M, "concrete", fence, (rng.uniform(0, 9), 0))
+                    counts["fences"] += 1
+                s += gap * along
+                continue
+            sm = s + length / 2
+            h = path.at(np.array([sm]))[1][0]
+            setback = rng.uniform(0.0, 3.5)
+            depth = rng.uniform(8.0, 14.0)
+            height = rng.uniform(6.0, 22.0)
+            d_front = ROAD_HALF_M + sidewalk_w[side] + setback
+            centre = path.offset(np.array([sm]), side * (d_front + depth / 2))[0]
+            # Push the block outwards until its front corners clear the sidewalk everywhere.
+            nrm = side * np.array([-np.sin(h), np.cos(h)])
+            tng = np.array([np.cos(h), np.sin(h)])
+            for _ in range(20):
+                front = centre - nrm * depth / 2
+                corners = np.stack([front + tng * length / 2 * k for k in (-1.0, -0.5, 0.0, 0.5, 1.0)] +
+                                   [centre + tng * length / 2 * k + nrm * depth / 2 for k in (-1.0, 1.0)])
+                if clear_of_road(corners, ROAD_HALF_M + sidewalk_w[side] - 0.01):
+                    break
+                centre = centre + nrm * 0.5
+            else:
+                s += length * along
+                continue
+            mat = facade_mats[rng.integers(len(facade_mats))]
+            tint = rng.uniform(0.75, 1.1, 3) if mat != "brick" else rng.uniform(0.85, 1.05, 3)
+            bid = b.surface("building", tint=tint)
+            uv = (rng.uniform(0, 3.0), 0.0)
+            b.box(centre, h, (length, depth, height), 0.0, mat, bid, uv)
+            if rng.random() < 0.45:  # shop fronts on the ground floor: a plinth that sticks out
+                f = b.surface("building", tint=rng.uniform(0.7, 1.2, 3))
+                sp = centre - nrm * (depth / 2 - 0.15)
+                b.box(sp, h, (length * 0.95, 0.7, 3.0), 0.0, "shopfront", f, (rng.uniform(0, 3), 0))
+            plinth = rng.random() < 0.45
+            if plinth:  # shop fronts on the ground floor: a plinth that sticks out
+                f = b.surface("building", tint=rng.uniform(0.7, 1.2, 3))
+                sp = centre - nrm * (depth / 2 - 0.15)
+                b.box(sp, h, (length * 0.95, 0.7, 3.0), 0.0, "shopfront", f, (rng.uniform(0, 3), 0))
+            front_c = centre - nrm * depth / 2
+            if rng.random() < 0.75:
+                # Pilasters between the window bays (the facade texture repeats every 3 m along u,
+                # u = p . a_u + b_u with a_u = +-tangent on the front face): relief along the street.
+                sigma = float(np.sign(tng @ np.array([-nrm[1], nrm[0]]))) or 1.0
+                u0 = float(front_c @ (sigma * tng)) + uv[0]
+                pw, pd = rng.uniform(0.3, 0.5), rng.uniform(0.12, 0.3)
+                z0 = 3.0 if plinth else 0.0
+                for k in range(int(np.floor((u0 - length / 2) / 3.0)) - 1, int(np.ceil((u0 + length / 2) / 3.0)) + 2):
+                    x = (3.0 * k - u0) * sigma  # position along the tangent
+                    if abs(x) > length / 2 - pw / 2:
+                        continue
+                    b.box(front_c + tng * x - nrm * pd / 2, h, (pw, pd, height - z0), z0, mat, bid, uv)
+            if rng.random() < 0.5:  # string courses at every storey
+                for zc in np.arange(3.0, height - 0.5, 3.0):
+                    b.box(front_c - nrm * 0.06, h, (length, 0.12, 0.16), zc - 0.16, "concrete", bid)
+            if rng.random() < 0.4:  # protruding bays on the upper floors
+                for _ in range(int(rng.integers(1, 3))):
+                    w = rng.uniform(2.0, 4.0)
+                    off = rng.uniform(-length / 2 + w / 2, length / 2 - w / 2) if length > w + 0.5 else 0.0
+                    bay = centre - nrm * (depth / 2 + 0.4) + tng * off
+                    b.box(bay, h, (w, 0.9, height - 3.5), 3.2, mat, bid, uv)
+            if setback > 1.3 and rng.random() < 0.5:  # a hedge in the front yard
+                hedge = b.surface("hedge", tint=rng.uniform(0.8, 1.1, 3))
+                b.box(front_c - nrm * (setback * 0.5), h, (length * rng.uniform(0.6, 0.95), 0.7, rng.uniform(0.8, 1.6)),
+                      KERB_M, "foliage", hedge)
+            counts["buildings"] += 1
+            s += (length + (rng.uniform(0.0, 0.8) if rng.random() < 0.5 else 0.0)) * along
+
+    # -- a second row of blocks behind the street (skyline, far structure) -----------------------
+    for side in (-1, 1):
+        s = s_lo + rng.uniform(0, 10)
+        while s < s_hi:
+            length, depth, height = rng.uniform(15.0, 35.0), rng.uniform(10.0, 20.0), rng.uniform(8.0, 32.0)
+            d = ROAD_HALF_M + sidewalk_w[side] + rng.uniform(24.0, 34.0)
+            sm = s + length / 2
+            h = float(path.at(np.array([sm]))[1][0])
+            centre = path.offset(np.array([sm]), side * (d + depth / 2))[0]
+            nrm = side * np.array([-np.sin(h), np.cos(h)])
+            tng = np.array([np.cos(h), np.sin(h)])
+            corners = np.stack([centre + tng * length / 2 * i + nrm * depth / 2 * j for i in (-1, 0, 1) for j in (-1, 1)])
+            if clear_of_road(corners, ROAD_HALF_M + sidewalk_w[side] + 15.0):
+                mat = facade_mats[rng.integers(len(facade_mats))]
+                b.box(centre, h, (length, depth, height), 0.0, mat, b.surface("building", tint=rng.uniform(0.7, 1.1, 3)),
+                      (rng.uniform(0, 3.0), 0.0))
+                counts["buildings"] += 1
+            s += length + rng.uniform(0.0, 6.0)
+
+    # -- parked cars ---------------------------------------------------------------------------
+    car_colours = np.array([[0.9, 0.9, 0.92], [0.12, 0.12, 0.14], [0.55, 0.57, 0.6], [0.7, 0.1, 0.1],
+                            [0.1, 0.2, 0.55], [0.2, 0.35, 0.25], [0.85, 0.75, 0.5]])
+    for side in (-1, 1):
+        for s0 in np.arange(s_lo + 3.0, s_hi - 3.0, 6.2):
+            if rng.random() > 0.6:
+                continue
+            length = rng.uniform(3.9, 4.9)
+            width = rng.uniform(1.7, 1.9)
+            height = rng.uniform(1.4, 1.6)
+            sm = s0 + rng.uniform(-0.5, 0.5)
+            c = path.offset(np.array([sm]), side * (ROAD_HALF_M - 1.05))[0]
+            h = path.at(np.array([sm]))[1][0] + (np.pi if side > 0 else 0.0) + rng.normal(0, 0.03)
+            _car(b, rng, c, h, length, width, height, car_colours[rng.integers(len(car_colours))])
+            counts["cars"] += 1
+
+    # -- street lamps, signs, trees --------------------------------------------------------------
+    occupied: list[np.ndarray] = []
+
+    def free(p: np.ndarray, r: float) -> bool:
+        return all(np.linalg.norm(p - q) > r for q in occupied[-40:])
+
+    for side in (-1, 1):
+        for s0 in np.arange(s_lo + rng.uniform(0, 20), s_hi, rng.uniform(24.0, 34.0)):
+            c = path.offset(np.array([s0]), side * (ROAD_HALF_M + 0.5))[0]
+            h = path.at(np.array([s0]))[1][0]
+            pid = b.surface("pole")
+            height = rng.uniform(6.0, 8.0)
+            b.cylinder(c, rng.uniform(0.08, 0.12), KERB_M, height, "metal", pid)
+            arm = c - side * 0.9 * np.array([-np.sin(h), np.cos(h)])
+            b.box(arm, h + np.pi / 2, (1.8, 0.1, 0.1), KERB_M + height - 0.1, "metal", pid)
+            head = c - side * 1.7 * np.array([-np.sin(h), np.cos(h)])
+            b.box(head, h, (0.6, 0.3, 0.18), KERB_M + height - 0.3, "metal", pid)
+            occupied.append(c)
+            counts["poles"] += 1
+        for s0 in np.arange(s_lo + rng.uniform(0, 30), s_hi, rng.uniform(35.0, 55.0)):
+            c = path.offset(np.array([s0]), side * (ROAD_HALF_M + 0.35))[0]
+            if not free(c, 2.0):
+                continue
+            h = path.at(np.array([s0]))[1][0]
+            sid = b.surface("sign", tint=rng.uniform(0.9, 1.05, 3))
+            pole_h = rng.uniform(2.0, 2.5)
+            b.cylinder(c, 0.035, KERB_M, pole_h + 0.4, "metal", sid, segments=8)
+            # The plate's front face has normal -tangent: it faces the traffic of the right lane.
+            face_yaw = h + np.pi / 2
+            plate_c = np.asarray(c) - np.array([np.cos(h), np.sin(h)]) * 0.06
+            zc = KERB_M + pole_h
+            b.box(plate_c, face_yaw, (0.7, 0.03, 0.7), zc - 0.35, "sign", sid,
+                  (_plate_u_offset(plate_c, face_yaw, 0.75), 0.375 - zc))
+            occupied.append(c)
+            counts["signs"] += 1
+        s0 = s_lo + rng.uniform(0, 10)
+        while s0 < s_hi:
+            if rng.random() < 0.7:
+                c = path.offset(np.array([s0]), side * (ROAD_HALF_M + sidewalk_w[side] - 0.9))[0]
+                if free(c, 2.5):
+                    _tree(b, rng, c)
+                    occupied.append(c)
+                    counts["trees"] += 1
+            s0 += rng.uniform(6.0, 13.0)
+        # street furniture on the sidewalk: bollard rows, utility cabinets, bins, benches
+        s0 = s_lo + rng.uniform(0, 8)
+        while s0 < s_hi:
+            kind = rng.choice(["bollards", "cabinet", "bin", "bench"], p=[0.3, 0.25, 0.25, 0.2])
+            h = float(path.at(np.array([s0]))[1][0])
+            if kind == "bollards":
+                fid = b.surface("bollard")
+                for sb in np.arange(s0, s0 + rng.uniform(5.0, 14.0), rng.uniform(1.4, 2.4)):
+                    c = path.offset(np.array([sb]), side * (ROAD_HALF_M + 0.3))[0]
+                    if free(c, 0.8):
+                        b.cylinder(c, 0.08, KERB_M, 0.9, "metal", fid, segments=8)
+                counts["furniture"] = counts.get("furniture", 0) + 1
+            else:
+                c = path.offset(np.array([s0]), side * (ROAD_HALF_M + rng.uniform(0.5, sidewalk_w[side] - 0.5)))[0]
+                if free(c, 1.5):
+                    fid = b.surface(str(kind), tint=rng.uniform(0.6, 1.2, 3))
+                    if kind == "cabinet":
+                        b.box(c, h, (rng.uniform(0.5, 0.9), 0.4, rng.uniform(1.0, 1.5)), KERB_M, "metal", fid)
+                    elif kind == "bin":
+                        b.cylinder(c, 0.3, KERB_M, 1.0, "metal", fid, segments=10)
+                    else:
+                        b.box(c, h, (1.8, 0.5, 0.45), KERB_M, "wood", fid)
+                        b.box(c + side * 0.22 * np.array([-np.sin(h), np.cos(h)]), h, (1.8, 0.06, 0.5), KERB_M + 0.45, "wood", fid)
+                    occupied.append(c)
+                    counts["furniture"] = counts.get("furniture", 0) + 1
+            s0 += rng.uniform(6.0, 18.0)
+
+    mesh = b.build()
+
+    # -- trajectory --------------------------------------------------------------------------------
+    phase = rng.uniform(0, 2 * np.pi)
+    wavelength = rng.uniform(90.0, 160.0)
+
+    def speed(s: float, t: float) -> float:
+        k = abs(float(path.curvature_at(s + 4.0)))  # look ahead: slow into the bends
+        return speed_mps * (1.0 + 0.06 * np.sin(2 * np.pi * s / wavelength + phase)) / (1.0 + 6.0 * k)
+
+    s_frames = integrate_speed(speed, 0.0, num_frames, dt)
+    xy = path.offset(s_frames, LANE_OFFSET_M)
+    yaw = path.at(s_frames)[1]
+    poses = np.stack([_pose(p, y) for p, y in zip(xy, yaw)])
+    info = {"path_length_m": float(s_frames[-1] - s_frames[0]), "turns_in_scene": turns, **counts,
+            "num_triangles": mesh.num_triangles, "num_surfaces": len(mesh.surfaces)}
+    return Scene(mesh=mesh, poses_world_base=poses, lighting="sun", info=info)
+
+
+def _plate_u_offset(centre_xy, yaw: float, tile_m: float) -> float:
+    """u offset that puts the middle of a sign plate at the middle of its texture tile.
+    The plate's large faces have normal (-sin yaw, cos yaw), so their u axis is -(cos, sin)."""
+    au = -np.array([np.cos(yaw), np.sin(yaw)])
+    return float(tile_m / 2 - np.asarray(centre_xy) @ au)
+
+
+def _car(b: MeshBuilder, rng: np.random.Generator, c, yaw: float, length: float, width: float,
+         height: float, colour) -> None:
+    cid = b.surface("car", tint=np.clip(np.asarray(colour) * rng.uniform(0.9, 1.1), 0.02, 1.2))
+    L, H = length, height
+    body_top = rng.uniform(0.85, 0.95)
+    r = 0.33  # wheel radius
+    body = np.array([[-L / 2, 0.25], [L / 2, 0.25], [L / 2, body_top - 0.15], [L / 2 - 0.25, body_top],
+                     [-L / 2 + 0.1, body_top], [-L / 2, body_top - 0.1]])
+    b.prism(body, width / 2, c, yaw, 0.0, "car_paint", cid)
+    cab_rear = -L / 2 + rng.uniform(0.35, 0.8)
+    cab_front = L / 2 - rng.uniform(1.0, 1.3)
+    cab = np.array([[cab_rear, body_top], [cab_front, body_top], [cab_front - 0.65, H],
+                    [cab_rear + 0.4, H]])
+    b.prism(cab, width / 2 - 0.08, c, yaw, 0.0, "car_glass", cid)
+    roof = np.array([[cab_rear + 0.45, H - 0.06], [cab_front - 0.7, H - 0.06], [cab_front - 0.72, H + 0.02],
+                     [cab_rear + 0.47, H + 0.02]])
+    b.prism(roof, width / 2 - 0.1, c, yaw, 0.0, "car_paint", cid)
+    cs, sn = np.cos(yaw), np.sin(yaw)
+    for fx in (-L / 2 + 0.8, L / 2 - 0.85):
+        for fy in (-width / 2 + 0.12, width / 2 - 0.12):
+            wc = np.array([c[0] + cs * fx - sn * fy, c[1] + sn * fx + cs * fy])
+            _wheel(b, wc, yaw, r, 0.22, cid)
+
+
+def _wheel(b: MeshBuilder, centre_xy, yaw: float, radius: float, width: float, surface: int, segments: int = 10) -> None:
+    a = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    px, pz = radius * np.cos(a), radius + radius * np.sin(a)
+    profile = np.stack([px, pz], 1)
+    b.prism(profile, width / 2, centre_xy, yaw, 0.0, "rubber", surface)
+
+
+def _tree(b: MeshBuilder, rng: np.random.Generator, c) -> None:
+    tid = b.surface("tree", tint=rng.uniform(0.85, 1.15, 3))
+    trunk_h = rng.uniform(1.8, 3.0)
+    b.cylinder(c, rng.uniform(0.12, 0.25), KERB_M, trunk_h + 0.6, "bark", tid, segments=8)
+    rx = rng.uniform(1.4, 2.8)
+    rz = rx * rng.uniform(0.8, 1.4)
+    b.blob(rng, (c[0], c[1], KERB_M + trunk_h + rz * 0.85), (rx, rx * rng.uniform(0.85, 1.15), rz), "foliage", tid)
+
+
+# ---- indoor ----------------------------------------------------------------------------------
+
+WALL_T = 0.12
+DOOR_W, DOOR_H = 0.9, 2.1
+
+
+def _wall(b: MeshBuilder, rng, a0: float, a1: float, c: float, ceiling: float, doors: list[float],
+          sid: int, side_into: float, axis: int) -> list[tuple[float, float]]:
+    """Wall along ``axis`` (0: x, 1: y) at fixed other coordinate ``c``, with door openings
+    (a frame, a lintel, and a door leaf either closed or swung open)."""
+
+    def put(lo_a, hi_a, z0, z1, material, surf, inset=0.0):
+        t = WALL_T / 2 + inset
+        if axis == 0:
+            b.aabb((lo_a, c - t, z0), (hi_a, c + t, z1), material, surf)
+        else:
+            b.aabb((c - t, lo_a, z0), (c + t, hi_a, z1), material, surf)
+
+    cuts = sorted(doors)
+    pos = a0
+    for dc in cuts:
+        lo, hi = dc - DOOR_W / 2, dc + DOOR_W / 2
+        if lo - pos > 0.01:
+            put(pos, lo, 0.0, ceiling, "wall_paint", sid)
+        put(lo, hi, DOOR_H, ceiling, "wall_paint", sid)  # lintel
+        fid = b.surface("door_frame")
+        put(lo - 0.06, lo, 0.0, DOOR_H + 0.06, "door_frame", fid, inset=0.02)
+        put(hi, hi + 0.06, 0.0, DOOR_H + 0.06, "door_frame", fid, inset=0.02)
+        put(lo, hi, DOOR_H, DOOR_H + 0.06, "door_frame", fid, inset=0.02)
+        did = b.surface("door", tint=rng.uniform(0.7, 1.15, 3))
+        if rng.random() < 0.4:  # closed, slightly recessed
+            t = 0.02
+            if axis == 0:
+                b.aabb((lo, c - t, 0.01), (hi, c + t, DOOR_H - 0.01), "wood", did)
+            else:
+                b.aabb((c - t, lo, 0.01), (c + t, hi, DOOR_H - 0.01), "wood", did)
+        else:  # swung open about the hinge at ``lo``
+            ang = rng.uniform(np.deg2rad(60), np.deg2rad(105))
+            hinge_a = lo + 0.02
+            w = DOOR_W - 0.04
+            if axis == 0:
+                dx, dy = np.cos(ang), side_into * np.sin(ang)
+                cx, cy = hinge_a + dx * w / 2, c + dy * w / 2
+                yaw = np.arctan2(dy, dx)
+            else:
+                dx, dy = side_into * np.sin(ang), np.cos(ang)
+                cx, cy = c + dx * w / 2, hinge_a + dy * w / 2
+                yaw = np.arctan2(dy, dx)
+            b.box((cx, cy), yaw, (w, 0.04, DOOR_H - 0.02), 0.01, "wood", did)
+        pos = hi
+    if a1 - pos > 0.01:
+        put(pos, a1, 0.0, ceiling, "wall_paint", sid)
+    return [(d - DOOR_W / 2 - 0.1, d + DOOR_W / 2 + 0.1) for d in cuts]
+
+
+def _door_positions(rng, a0: float, a1: float, spacing=(3.0, 6.0), margin: float = 1.0) -> list[float]:
+    out = []
+    a = a0 + margin + rng.uniform(0.3, 2.0)
+    while a < a1 - margin:
+        out.append(float(a))
+        a += rng.uniform(*spacing)
+    return out
+
+
+def _furniture(b: MeshBuilder, rng, lo_xy, hi_xy, count: int) -> int:
+    """Random furniture (tables, shelves, cabinets, sofas, chairs, plants) in a room rectangle."""
+    placed = 0
+    for _ in range(count):
+        kind = rng.choice(["table", "shelf", "cabinet", "sofa", "chair", "plant", "boxes"])
+        x = rng.uniform(lo_xy[0] + 0.6, hi_xy[0] - 0.6)
+        y = rng.uniform(lo_xy[1] + 0.6, hi_xy[1] - 0.6)
+        yaw = float(rng.choice([0.0, np.pi / 2])) + rng.normal(0, 0.05)
+        _furniture_item(b, rng, kind, (x, y), yaw)
+        placed += 1
+    return placed
+
+
+def _furniture_item(b: MeshBuilder, rng, kind: str, c, yaw: float) -> None:
+    cs, sn = np.cos(yaw), np.sin(yaw)
+
+    def local(dx, dy):
+        return (c[0] + cs * dx - sn * dy, c[1] + sn * dx + cs * dy)
+
+    sid = b.surface(kind, tint=rng.uniform(0.6, 1.2, 3))
+    if kind == "table":
+        L, W, H = rng.uniform(1.0, 1.8), rng.uniform(0.6, 0.9), 0.74
+        b.box(c, yaw, (L, W, 0.04), H - 0.04, "wood", sid)
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                b.box(local(sx * (L / 2 - 0.05), sy * (W / 2 - 0.05)), yaw, (0.05, 0.05, H - 0.04), 0.0, "metal", sid)
+    elif kind == "shelf":
+        L, W, H = rng.uniform(0.8, 1.6), 0.35, rng.uniform(1.6, 2.1)
+        for sy in (-1, 1):
+            b.box(local(0, sy * (L / 2 - 0.01)), yaw + np.pi / 2, (0.02, W, H), 0.0, "wood", sid)
+        for z in np.linspace(0.05, H - 0.02, 5):
+            b.box(c, yaw + np.pi / 2, (L, W, 0.02), z, "wood", sid)
+        for z in np.linspace(0.07, H - 0.4, 4):  # books
+            b.box(local(0, rng.uniform(-0.2, 0.2) * L), yaw + np.pi / 2, (L * 0.5, W * 0.8, 0.25), z, "poster", sid)
+    elif kind == "cabinet":
+        b.box(c, yaw, (rng.uniform(0.5, 1.2), 0.5, rng.uniform(0.8, 1.9)), 0.0, "metal", sid)
+    elif kind == "sofa":
+        L = rng.uniform(1.6, 2.2)
+        b.box(c, yaw, (L, 0.85, 0.42), 0.0, "fabric", sid)
+        b.box(local(0, -0.35), yaw, (L, 0.18, 0.85), 0.0, "fabric", sid)
+    elif kind == "chair":
+        b.box(c, yaw, (0.45, 0.45, 0.04), 0.44, "wood", sid)
+        b.box(local(0, -0.2), yaw, (0.45, 0.04, 0.5), 0.48, "wood", sid)
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                b.box(local(sx * 0.19, sy * 0.19), yaw, (0.03, 0.03, 0.44), 0.0, "metal", sid)
+    elif kind == "plant":
+        b.cylinder(c, 0.22, 0.0, 0.45, "concrete", sid)
+        b.blob(rng, (c[0], c[1], 0.45 + 0.45), (0.4, 0.4, 0.55), "foliage", sid, jitter=0.25)
+    else:  # a stack of boxes
+        z = 0.0
+        for _ in range(int(rng.integers(1, 4))):
+            h = rng.uniform(0.3, 0.6)
+            b.box(local(rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1)), yaw + rng.normal(0, 0.2),
+                  (rng.uniform(0.4, 0.8), rng.uniform(0.4, 0.8), h), z, "wood", sid)
+            z += h
+
+
+def build_indoor(rng: np.random.Generator, num_frames: int, dt: float, *, speed_mps: float = 1.0) -> Scene:
+    """One floor of a building: a corridor loop around a block of rooms, rooms outside it, a
+    pillared hall on one side; doors (open and closed) with frames, pilasters, furniture,
+    notice boards. The robot drives around the loop (repeating it for long sequences)."""
+    c = rng.uniform(2.4, 3.0)  # corridor width
+    Lx = rng.uniform(26.0, 36.0)  # outer corridor boundary [0, Lx] x [0, Ly]
+    Ly = rng.uniform(16.0, 22.0)
+    hall = rng.uniform(5.0, 8.0)  # extra width of the top corridor (the hall)
+    room_d = rng.uniform(4.0, 6.0)  # depth of the outer rooms
+    ceiling = rng.uniform(2.7, 3.1)
+    b = MeshBuilder()
+    X0, X1, Y0, Y1 = -room_d, Lx + room_d, -room_d, Ly + hall + room_d
+    floor = b.surface("floor")
+    b.add([[X0, Y0, 0], [X1, Y0, 0], [X1, Y1, 0], [X0, Y1, 0]], [[0, 1, 2], [0, 2, 3]], "floor", floor)
+    ceil = b.surface("ceiling")
+    b.add([[X0, Y0, ceiling], [X1, Y0, ceiling], [X1, Y1, ceiling], [X0, Y1, ceiling]], [[0, 2, 1], [0, 3, 2]], "ceiling", ceil)
+    counts = {"doors": 0, "pillars": 0, "furniture": 0, "rooms": 0}
+
+    # exterior walls
+    for (lo, hi) in [((X0 - WALL_T, Y0 - WALL_T, 0), (X1 + WALL_T, Y0, ceiling)),
+                     ((X0 - WALL_T, Y1, 0), (X1 + WALL_T, Y1 + WALL_T, ceiling)),
+                     ((X0 - WALL_T, Y0, 0), (X0, Y1, ceiling)), ((X1, Y0, 0), (X1 + WALL_T, Y1, ceiling))]:
+        b.aabb(lo, hi, "wall_paint", b.surface("wall"))
+
+    # Inner block [c, Lx - c] x [c, Ly - c], its walls have doors into inner rooms.
+    ix0, ix1, iy0, iy1 = c, Lx - c, c, Ly - c
+    Ytop = Ly + hall  # outer boundary of the hall
+    door_sets = []
+    # bottom inner wall (y = iy0), doors open into +y (inner rooms)
+    for (a0, a1, cc, axis, into, outer) in [
+        (ix0, ix1, iy0, 0, +1, False), (ix0, ix1, iy1, 0, -1, False),
+        (iy0, iy1, ix0, 1, +1, False), (iy0, iy1, ix1, 1, -1, False),
+        (0.0, Lx, 0.0, 0, -1, True), (0.0, Lx, Ytop, 0, +1, True),
+        (0.0, Ytop, 0.0, 1, -1, True), (0.0, Ytop, Lx, 1, +1, True),
+    ]:
+        doors = _door_positions(rng, a0, a1)
+        sid = b.surface("wall")
+        _wall(b, rng, a0, a1, cc, ceiling, doors, sid, into, axis)
+        counts["doors"] += len(doors)
+        door_sets.append((a0, a1, cc, axis, into, outer, doors))
+        # partition walls between the doors (rooms), perpendicular to this wall
+        depth = (iy1 - iy0) / 2 if (not outer and axis == 0) else ((ix1 - ix0) / 2 if not outer else room_d)
+        if not outer and axis == 1:
+            depth = min(depth, (iy1 - iy0) / 2)
+        for k in range(len(doors) - 1):
+            m = 0.5 * (doors[k] + doors[k + 1])
+            if axis == 0:
+                b.aabb((m - WALL_T / 2, min(cc, cc + into * depth), 0), (m + WALL_T / 2, max(cc, cc + into * depth), ceiling),
+                       "wall_paint", b.surface("wall"))
+            else:
+                b.aabb((min(cc, cc + into * depth), m - WALL_T / 2, 0), (max(cc, cc + into * depth), m + WALL_T / 2, ceiling),
+                       "wall_paint", b.surface("wall"))
+            counts["rooms"] += 1
+        # furniture in the rooms behind this wall
+        for k, dpos in enumerate(doors):
+            lo_a = doors[k - 1] if k > 0 else a0
+            hi_a = doors[k + 1] if k + 1 < len(doors) else a1
+            lo_a, hi_a = 0.5 * (lo_a + dpos) if k > 0 else a0, 0.5 * (hi_a + dpos) if k + 1 < len(doors) else a1
+            d0, d1 = sorted((cc + into * 0.3, cc + into * (depth - 0.3)))
+            if hi_a - lo_a < 1.5 or d1 - d0 < 1.5:
+                continue
+            lo_xy, hi_xy = ((lo_a, d0), (hi_a, d1)) if axis == 0 else ((d0, lo_a), (d1, hi_a))
+            counts["furniture"] += _furniture(b, rng, lo_xy, hi_xy, int(rng.integers(1, 4)))
+    # inner spine wall splitting the inner block along x
+    b.aabb((ix0, (iy0 + iy1) / 2 - WALL_T / 2, 0), (ix1, (iy0 + iy1) / 2 + WALL_T / 2, ceiling), "wall_paint", b.surface("wall"))
+
+    # pilasters, notice boards and corridor furniture along the corridor walls (not at doors)
+    for (a0, a1, cc, axis, into, outer, doors) in door_sets:
+        toward_corridor = -into
+        a = a0 + rng.uniform(1.5, 3.0)
+        while a < a1 - 1.5:
+            if all(abs(a - d) > DOOR_W / 2 + 0.5 for d in doors):
+                r = rng.random()
+                if r < 0.5:
+                    w, p = rng.uniform(0.3, 0.5), rng.uniform(0.12, 0.3)
+                    face = cc + toward_corridor * (WALL_T / 2)
+                    e0, e1 = sorted((face, face + toward_corridor * p))
+                    pid = b.surface("pillar")
+                    if axis == 0:
+                        b.aabb((a - w / 2, e0, 0), (a + w / 2, e1, ceiling), "concrete", pid)
+                    else:
+                        b.aabb((e0, a - w / 2, 0), (e1, a + w / 2, ceiling), "concrete", pid)
+                    counts["pillars"] += 1
+                elif r < 0.65:  # a radiator under a window sill height (seen by the lower beams)
+                    w, p = rng.uniform(0.8, 1.8), rng.uniform(0.08, 0.14)
+                    face = cc + toward_corridor * (WALL_T / 2)
+                    e0, e1 = sorted((face, face + toward_corridor * p))
+                    rid = b.surface("radiator")
+                    if axis == 0:
+                        b.aabb((a - w / 2, e0, 0.15), (a + w / 2, e1, 0.75), "metal", rid)
+                    else:
+                        b.aabb((e0, a - w / 2, 0.15), (e1, a + w / 2, 0.75), "metal", rid)
+                    counts["furniture"] += 1
+                elif r < 0.85:
+                    w, hgt, z0 = rng.uniform(0.6, 1.4), rng.uniform(0.5, 1.0), rng.uniform(1.0, 1.5)
+                    face = cc + toward_corridor * (WALL_T / 2)
+                    e0, e1 = sorted((face, face + toward_corridor * 0.02))
+                    pid = b.surface("poster", tint=rng.uniform(0.8, 1.1, 3))
+                    off = (rng.uniform(0, 1), -z0)
+                    if axis == 0:
+                        b.aabb((a - w / 2, e0, z0), (a + w / 2, e1, z0 + hgt), "poster", pid, off)
+                    else:
+                        b.aabb((e0, a - w / 2, z0), (e1, a + w / 2, z0 + hgt), "poster", pid, off)
+                else:
+                    kind = rng.choice(["cabinet", "plant", "boxes", "chair"])
+                    face = cc + toward_corridor * (WALL_T / 2 + 0.3)
+                    xy = (a, face) if axis == 0 else (face, a)
+                    _furniture_item(b, rng, kind, xy, 0.0 if axis == 0 else np.pi / 2)
+                    counts["furniture"] += 1
+            a += rng.uniform(1.2, 3.0)
+
+    # ceiling beams across the corridors and lamps along them (structure for the upper beams)
+    corridors = [((0.0, 0.0), (Lx, c), 0), ((0.0, Ly - c), (Lx, Ytop), 0), ((0.0, c), (c, Ly - c), 1), ((Lx - c, c), (Lx, Ly - c), 1)]
+    for lo, hi, axis in corridors:
+        a0, a1 = (lo[axis], hi[axis])
+        for a in np.arange(a0 + rng.uniform(1.0, 3.0), a1 - 0.5, rng.uniform(3.0, 5.0)):
+            depth = rng.uniform(0.25, 0.4)
+            bid = b.surface("beam")
+            if axis == 0:
+                b.aabb((a - 0.15, lo[1], ceiling - depth), (a + 0.15, hi[1], ceiling), "concrete", bid)
+            else:
+                b.aabb((lo[0], a - 0.15, ceiling - depth), (hi[0], a + 0.15, ceiling), "concrete", bid)
+        mid = 0.5 * (lo[1 - axis] + hi[1 - axis])  # lamps along the corridor centre
+        for a in np.arange(a0 + rng.uniform(0.5, 2.0), a1 - 0.5, rng.uniform(2.0, 3.0)):
+            lid = b.surface("lamp")
+            if axis == 0:
+                b.aabb((a - 0.6, mid - 0.15, ceiling - 0.08), (a + 0.6, mid + 0.15, ceiling - 0.02), "door_frame", lid)
+            else:
+                b.aabb((mid - 0.15, a - 0.6, ceiling - 0.08), (mid + 0.15, a + 0.6, ceiling - 0.02), "door_frame", lid)
+
+    # the hall: free-standing pillars and benches in the widened top corridor
+    yp = Ly + hall * rng.uniform(0.45, 0.65)
+    for x in np.arange(rng.uniform(2.0, 4.0), Lx - 1.5, rng.uniform(3.5, 5.0)):
+        pid = b.surface("pillar")
+        if rng.random() < 0.5:
+            b.cylinder((x, yp), 0.3, 0.0, ceiling, "concrete", pid, segments=12)
+        else:
+            b.box((x, yp), 0.0, (0.5, 0.5, ceiling), 0.0, "concrete", pid)
+        counts["pillars"] += 1
+        if rng.random() < 0.4:
+            _furniture_item(b, rng, rng.choice(["sofa", "plant", "table"]), (x + 1.6, yp + rng.uniform(-0.8, 0.8)), 0.0)
+            counts["furniture"] += 1
+    mesh = b.build()
+
+    # -- trajectory: the corridor loop's centre line, corners rounded, counter-clockwise --------
+    r = min(c / 2 - 0.05, 1.0)
+    side_x, side_y = Lx - c - 2 * r, Ly - c - 2 * r
+    ds = 0.01
+    n_arc = int(round(np.pi / 2 * r / ds))
+    corner = np.full(n_arc, (np.pi / 2) / (n_arc * ds))  # exactly a quarter turn
+    kap = np.concatenate([np.zeros(int(round(side_x / 2 / ds)))] +
+                         [np.r_[corner, np.zeros(int(round(L / ds)))] for L in (side_y, side_x, side_y)] +
+                         [corner, np.zeros(int(round(side_x / 2 / ds)) + 1)])
+    win = int(round(1.0 / ds))  # smooth curvature over 1 m: continuous heading rate
+    kap = np.convolve(kap, np.ones(win) / win, mode="same")
+    # Start in the middle of the hall side (pillars, benches: the most structure), heading -x.
+    path = Path2D.from_curvature(kap, ds, xy0=(Lx / 2, Ly - c / 2), heading0=np.pi)
+    # Close the loop exactly (the discretised side lengths leave a few millimetres).
+    path.xy -= np.outer(path.s / path.s[-1], path.xy[-1] - path.xy[0])
+    perimeter = float(path.s[-1])
+
+    def speed(s: float, t: float) -> float:
+        k = abs(float(path.curvature_at((s + 0.3) % perimeter)))
+        return speed_mps / (1.0 + 0.8 * k)
+
+    s_frames = integrate_speed(speed, 0.0, num_frames, dt)
+    laps = np.floor(s_frames / perimeter)
+    xy, yaw = path.at(s_frames % perimeter)
+    yaw = yaw + 2 * np.pi * laps
+    poses = np.stack([_pose(p, y) for p, y in zip(xy, yaw)])
+    info = {"path_length_m": float(s_frames[-1]), "corridor_width_m": float(c), "ceiling_m": float(ceiling),
+            **counts, "num_triangles": mesh.num_triangles, "num_surfaces": len(mesh.surfaces)}
+    return Scene(mesh=mesh, poses_world_base=poses, lighting="indoor", info=info)
