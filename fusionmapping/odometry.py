@@ -1,0 +1,609 @@
+"""LiDAR odometry O_t with kiss-icp: LiDAR poses, camera-2 poses, cached per sequence and config.
+
+The paper replaces Monodepth2's pose network with LiDAR odometry (Section III-A). kiss-icp
+registers each scan against its local voxel map and returns ``T_odom_velo_t``; we re-anchor the
+trajectory so that world = the first LiDAR pose (DESIGN.md "Conventions") and derive camera
+poses with the calibration::
+
+    T_world_cam2_t = T_world_velo_t @ inv(T_cam2_velo)
+
+Running kiss-icp over a long sequence takes a while, so results are cached in
+``cache_dir()/odometry/`` (never inside the data root), keyed by the resolved sequence path, its
+scan files' sizes and mtimes, the calibration and the config. A cache file that fails any check
+(unreadable, wrong key, wrong shape, non-finite or non-rigid poses) is logged and rebuilt.
+
+``fusionmapping odometry`` prints the frame count, the registration rate, whether the cache was
+used and, where ground-truth poses exist, KITTI-style drift (translational %, rotational deg/m
+over fixed path lengths, as in the KITTI odometry devkit) and ATE.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import re
+import sys
+import time
+import zipfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import tyro
+
+from .errors import ConfigError, DataError
+from .geometry import invert_T
+from .io import atomic_write, cache_dir
+from .data.types import Sequence
+
+logger = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+SHORT_LENGTHS_M = (5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
+
+
+DEFAULT_MAX_RANGE_M = 100.0
+"""kiss-icp's default range (``data.max_range``)."""
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """kiss-icp settings (the fields of ``kiss_icp.config.KISSConfig`` we set).
+
+    Fields left at ``None`` come from the sequence's platform preset when ``preset`` is on (see
+    :func:`odometry_config_for`); :meth:`resolved` fills them in. ``OdometryConfig()`` is thus
+    the right choice for real KITTI and for the synthetic sequences alike.
+    """
+
+    max_range_m: float | None = None
+    """Points farther than this from the sensor are ignored (kiss-icp ``data.max_range``).
+    ``None``: 100 m (kiss-icp's default); 30 m for indoor synthetic sequences."""
+    min_range_m: float = 0.0
+    """Points closer than this are ignored (kiss-icp ``data.min_range``)."""
+    deskew: bool = False
+    """Motion-compensate scans. Off: KITTI and the synthetic scans are already compensated and
+    carry no per-point timestamps."""
+    voxel_size_m: float | None = None
+    """Voxel size of the local map. ``None``: ``max_range_m / 100`` (kiss-icp's rule); 0.2 m for
+    indoor synthetic sequences."""
+    max_points_per_voxel: int = 20
+    """kiss-icp ``mapping.max_points_per_voxel``."""
+    initial_threshold_m: float = 2.0
+    """kiss-icp ``adaptive_threshold.initial_threshold``."""
+    min_motion_m: float = 0.1
+    """kiss-icp ``adaptive_threshold.min_motion_th``."""
+    kitti_correction: Literal["auto", "on", "off"] = "auto"
+    """KITTI HDL-64 vertical-angle correction (``_correct_kitti_scan``, as kiss-icp's KITTI
+    loaders do); ``auto`` = on for real KITTI layouts, off for synthetic sequences."""
+    z_min_m: float | None = None
+    """Drop points below this height (LiDAR frame) before registration. ``None``: the preset's
+    (synthetic: 0.25 m above the ground plane), else keep everything (``-inf`` keeps all)."""
+    z_max_m: float | None = None
+    """Drop points above this height (LiDAR frame). ``None``: the preset's (indoor synthetic:
+    0.25 m below the ceiling), else keep everything."""
+    preset: bool = True
+    """Fill the ``None`` fields from the sequence's platform preset; off: kiss-icp's defaults."""
+
+    def __post_init__(self) -> None:
+        if self.z_min_m is not None and self.z_max_m is not None and self.z_min_m >= self.z_max_m:
+            raise ConfigError(f"odometry needs z_min_m < z_max_m, got {self.z_min_m}, {self.z_max_m}")
+        if self.max_range_m is not None and not 0.0 <= self.min_range_m < self.max_range_m:
+            raise ConfigError(f"odometry needs 0 <= min_range_m < max_range_m, got "
+                              f"{self.min_range_m}, {self.max_range_m}")
+        if self.min_range_m < 0:
+            raise ConfigError(f"odometry min_range_m must be >= 0, got {self.min_range_m}")
+        if self.voxel_size_m is not None and self.voxel_size_m <= 0:
+            raise ConfigError(f"odometry voxel_size_m must be positive, got {self.voxel_size_m}")
+
+    def resolved(self, sequence: Sequence | None = None) -> "OdometryConfig":
+        """A copy with every ``None`` field set: from the platform preset of ``sequence`` (when
+        ``preset`` is on), then kiss-icp's defaults. What is run, cached and reported."""
+        from dataclasses import replace
+
+        fields: dict = {}
+        if self.preset and sequence is not None:
+            for k, v in _preset_fields(sequence).items():
+                if getattr(self, k) is None:
+                    fields[k] = v
+        cfg = replace(self, **fields)
+        max_range = cfg.max_range_m if cfg.max_range_m is not None else DEFAULT_MAX_RANGE_M
+        voxel = cfg.voxel_size_m if cfg.voxel_size_m is not None else max_range / 100.0
+        return replace(cfg, max_range_m=float(max_range), voxel_size_m=float(voxel))
+
+    def kiss_config(self):
+        """The ``KISSConfig`` built through ``load_config(None)`` (a bare KISSConfig leaves the
+        voxel size unset and crashes kiss-icp's constructor)."""
+        from kiss_icp.config import load_config
+
+        r = self.resolved()
+        cfg = load_config(None)
+        cfg.data.max_range = float(r.max_range_m)
+        cfg.data.min_range = float(r.min_range_m)
+        cfg.data.deskew = bool(r.deskew)
+        cfg.mapping.voxel_size = float(r.voxel_size_m)
+        cfg.mapping.max_points_per_voxel = int(r.max_points_per_voxel)
+        cfg.adaptive_threshold.initial_threshold = float(r.initial_threshold_m)
+        cfg.adaptive_threshold.min_motion_th = float(r.min_motion_m)
+        return cfg
+
+
+@dataclass
+class OdometryResult:
+    """LiDAR odometry of one sequence."""
+
+    poses_world_velo: np.ndarray
+    """(N, 4, 4) float64 LiDAR poses; world = the first LiDAR pose (so ``[0]`` is the identity)."""
+    poses_world_cam2: np.ndarray
+    """(N, 4, 4) float64 camera-2 poses ``T_world_velo @ inv(T_cam2_velo)`` (camera-to-world)."""
+    frame_time_s: np.ndarray
+    """(N,) float64 seconds kiss-icp spent registering each scan (loading excluded)."""
+    cached: bool
+    """True when the poses were read from the cache instead of computed."""
+    key: str
+    """Cache key (hex sha256) of the sequence files and config; empty if not cacheable."""
+    config: OdometryConfig
+    cache_path: Path | None = None
+    """Where the poses are cached (None when the sequence cannot be cached)."""
+
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.poses_world_velo))
+
+    @property
+    def hz(self) -> float:
+        """Registration rate: scans per second of kiss-icp time (the first scan excluded: it
+        only initialises the map)."""
+        t = self.frame_time_s[1:] if len(self.frame_time_s) > 1 else self.frame_time_s
+        total = float(np.sum(t))
+        return float(len(t) / total) if total > 0 else math.inf
+
+    @property
+    def hz_median(self) -> float:
+        t = self.frame_time_s[1:] if len(self.frame_time_s) > 1 else self.frame_time_s
+        med = float(np.median(t)) if len(t) else 0.0
+        return 1.0 / med if med > 0 else math.inf
+
+    def relative_pose(self, target: int, source: int) -> np.ndarray:
+        """``T_target_source``: LiDAR frame ``source`` expressed in LiDAR frame ``target``."""
+        return invert_T(self.poses_world_velo[target]) @ self.poses_world_velo[source]
+
+
+# ---- running kiss-icp ---------------------------------------------------------------------------
+
+def _check_runnable(sequence: Sequence) -> None:
+    n = len(sequence)
+    where = getattr(sequence, "data_dir", None) or sequence.root
+    if n < 2:
+        raise DataError(where, f"sequence {sequence.name!r} has {n} frame(s): LiDAR odometry needs "
+                               "at least 2 consecutive scans")
+    if not getattr(sequence, "is_continuous", True):
+        raise DataError(where, f"sequence {sequence.name!r} ({sequence.layout}) holds independent "
+                               "snapshots, not a drive: LiDAR odometry cannot chain them")
+
+
+def _use_kitti_correction(sequence: Sequence, config: OdometryConfig) -> bool:
+    if config.kitti_correction == "auto":
+        return sequence.layout in ("kitti_odometry", "kitti_raw") and not sequence.is_synthetic
+    return config.kitti_correction == "on"
+
+
+def prepare_scan(sequence: Sequence, index: int, config: OdometryConfig) -> np.ndarray:
+    """Scan ``index`` as kiss-icp gets it: (N, 3) float64, finite, KITTI-corrected and cut to
+    ``[z_min_m, z_max_m]`` as ``config`` (resolved for the sequence) says."""
+    config = config.resolved(sequence)
+    pts = np.asarray(sequence.load_points(index)[:, :3], dtype=np.float64)
+    pts = np.ascontiguousarray(pts[np.isfinite(pts).all(axis=1)])
+    if len(pts) and _use_kitti_correction(sequence, config):
+        from kiss_icp.pybind import kiss_icp_pybind
+
+        pts = np.asarray(kiss_icp_pybind._correct_kitti_scan(kiss_icp_pybind._Vector3dVector(pts)))
+    if config.z_min_m is not None:
+        pts = pts[pts[:, 2] >= config.z_min_m]
+    if config.z_max_m is not None:
+        pts = pts[pts[:, 2] <= config.z_max_m]
+    return np.ascontiguousarray(pts)
+
+
+HORIZONTAL_PLANE_MARGIN_M = 0.25
+"""How far above the floor (below the ceiling) :func:`odometry_config_for` cuts synthetic scans."""
+
+
+def _preset_fields(sequence: Sequence) -> dict:
+    """Platform-specific kiss-icp settings (see :func:`odometry_config_for`)."""
+    meta = getattr(sequence, "synth_meta", None) or {}
+    fields: dict = {}
+    if meta and "lidar_height_m" in meta:
+        ground_z = -float(meta["lidar_height_m"])
+        fields["z_min_m"] = round(ground_z + HORIZONTAL_PLANE_MARGIN_M, 6)
+        ceiling = (meta.get("scene_info") or {}).get("ceiling_m")
+        if ceiling is not None:
+            fields["z_max_m"] = round(ground_z + float(ceiling) - HORIZONTAL_PLANE_MARGIN_M, 6)
+            fields["max_range_m"] = 30.0
+            fields["voxel_size_m"] = 0.2
+    return fields
+
+
+def odometry_config_for(sequence: Sequence, **overrides) -> OdometryConfig:
+    """The resolved kiss-icp settings for a sequence's platform (kiss-icp, too, ships one config
+    per dataset); ``overrides`` replace single fields first.
+
+    - Real KITTI (and anything unknown): kiss-icp's defaults, the configuration it is validated
+      with on KITTI (100 m range, 1 m voxels, ground kept).
+    - Synthetic sequences: the ground (and an indoor ceiling) is dropped before registration,
+      ``HORIZONTAL_PLANE_MARGIN_M`` inside the planes that ``synth.json`` states. A level sensor
+      over an exactly flat, featureless plane sees the same ring pattern on it in every scan, and
+      point-to-point ICP locks onto that sensor-fixed pattern: on the synthetic street, where the
+      ground is about 63% of kiss-icp's voxelised points (38% on the real KITTI drive), kiss-icp
+      with the ground kept drifted 13-20% (0.3% without it, 40-frame runs). Indoor sequences also
+      get a room-scale range (30 m) and 0.2 m voxels (1 m voxels leave about 100 points of a
+      corridor scan).
+    """
+    return OdometryConfig(**overrides).resolved(sequence)
+
+
+def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
+                 progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Run kiss-icp over every scan of ``sequence`` (``config`` is resolved for it first).
+
+    Returns ``(poses_world_velo (N, 4, 4), frame_time_s (N,))``; world = the first LiDAR pose.
+    A scan with fewer than 10 usable points is not registered: its pose is predicted with
+    kiss-icp's constant-velocity model and a warning is logged.
+    """
+    from kiss_icp.kiss_icp import KissICP
+
+    _check_runnable(sequence)
+    config = (config or OdometryConfig()).resolved(sequence)
+    odo = KissICP(config.kiss_config())
+    n = len(sequence)
+    poses = np.zeros((n, 4, 4))
+    times = np.zeros(n)
+    empty_ts = np.array([])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=f"kiss-icp {sequence.name}", unit="scan", file=sys.stderr, leave=False)
+    try:
+        for i in range(n):
+            pts = prepare_scan(sequence, i, config)
+            r = np.linalg.norm(pts, axis=1)
+            usable = int(((r >= config.min_range_m) & (r <= config.max_range_m)).sum())
+            t0 = time.perf_counter()
+            if usable < 10:
+                logger.warning("odometry: scan %d of %s has %d usable points; pose predicted "
+                               "with constant velocity", i, sequence.name, usable)
+                odo.last_pose = odo.last_pose @ odo.last_delta
+            else:
+                odo.register_frame(pts, empty_ts)
+            times[i] = time.perf_counter() - t0
+            poses[i] = odo.last_pose
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    poses = invert_T(poses[0])[None] @ poses
+    return poses, times
+
+
+# ---- cache --------------------------------------------------------------------------------------
+
+def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
+    """sha256 of what the poses depend on, or None for a sequence without scan files on disk.
+
+    Inputs: the resolved scan folder, frame count, every scan file's name, size and mtime, the
+    calibration, the config and the kiss-icp version.
+    """
+    files = getattr(sequence, "scan_files", None)
+    if not files:
+        return None
+    try:
+        import kiss_icp
+
+        kiss_version = getattr(kiss_icp, "__version__", "?")
+    except ImportError:  # pragma: no cover - kiss-icp is a dependency
+        kiss_version = "?"
+    h = hashlib.sha256()
+    head = {
+        "cache_version": CACHE_VERSION,
+        "kiss_icp": kiss_version,
+        "layout": sequence.layout,
+        "name": sequence.name,
+        "scan_dir": str(Path(files[0]).resolve().parent),
+        "num_frames": len(sequence),
+        "synthetic": bool(sequence.is_synthetic),
+        "config": {k: v for k, v in asdict(config.resolved(sequence)).items() if k != "preset"},
+        "T_cam2_velo": np.round(sequence.calib.T_cam2_velo, 12).tolist(),
+    }
+    h.update(json.dumps(head, sort_keys=True).encode())
+    for f in files:
+        st = Path(f).stat()
+        h.update(f"{Path(f).name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def cache_path_for(sequence: Sequence, key: str) -> Path:
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{sequence.layout}-{sequence.name}")[:80]
+    return cache_dir() / "odometry" / f"{safe}-{key[:16]}.npz"
+
+
+def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> bool:
+    R = T[:, :3, :3]
+    ortho = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max() <= tol
+    bottom = np.allclose(T[:, 3], [0.0, 0.0, 0.0, 1.0])
+    return bool(ortho and bottom and np.all(np.linalg.det(R) > 0))
+
+
+def _read_cache(path: Path, key: str, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(poses_world_velo, frame_time_s) from a cache file, or None (logged) if it is not valid."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            stored_key = str(z["key"])
+            poses = np.array(z["poses_world_velo"], dtype=np.float64)
+            times = np.array(z["frame_time_s"], dtype=np.float64)
+            version = int(z["cache_version"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        logger.warning("odometry cache %s is unreadable (%s); recomputing", path, e)
+        return None
+    problem = None
+    if version != CACHE_VERSION:
+        problem = f"cache version {version}, expected {CACHE_VERSION}"
+    elif stored_key != key:
+        problem = "stored key does not match the sequence and config"
+    elif poses.shape != (n, 4, 4) or times.shape != (n,):
+        problem = f"holds {poses.shape} poses / {times.shape} times for a {n}-frame sequence"
+    elif not (np.isfinite(poses).all() and np.isfinite(times).all()):
+        problem = "non-finite values"
+    elif not _rigid_ok(poses):
+        problem = "poses are not rigid transforms"
+    elif not np.allclose(poses[0], np.eye(4), atol=1e-9):
+        problem = "first pose is not the identity"
+    if problem:
+        logger.warning("odometry cache %s is invalid (%s); recomputing", path, problem)
+        return None
+    return poses, times
+
+
+def _write_cache(path: Path, key: str, poses: np.ndarray, times: np.ndarray,
+                 config: OdometryConfig) -> None:
+    with atomic_write(path, "wb") as f:
+        np.savez(f, key=np.array(key), poses_world_velo=poses, frame_time_s=times,
+                 cache_version=np.array(CACHE_VERSION), config=np.array(json.dumps(asdict(config))))
+
+
+def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
+                         use_cache: bool = True, progress: bool = False) -> OdometryResult:
+    """kiss-icp poses for ``sequence``: from the cache when a valid entry exists, else computed
+    (and cached). ``config`` (default ``OdometryConfig()``) is resolved for the sequence's
+    platform first (:meth:`OdometryConfig.resolved`); the result carries the resolved one.
+    Raises :class:`~fusionmapping.errors.DataError` for a sequence that cannot be run (fewer
+    than 2 frames, independent snapshots)."""
+    _check_runnable(sequence)
+    config = (config or OdometryConfig()).resolved(sequence)
+    n = len(sequence)
+    key = cache_key(sequence, config)
+    path = cache_path_for(sequence, key) if key else None
+    T_velo_cam2 = invert_T(sequence.calib.T_cam2_velo)
+    if key is None:
+        logger.info("odometry: sequence %s has no scan files on disk; not cached", sequence.name)
+    if path is not None and use_cache:
+        hit = _read_cache(path, key, n)
+        if hit is not None:
+            poses, times = hit
+            return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=True, key=key,
+                                  config=config, cache_path=path)
+    poses, times = run_odometry(sequence, config, progress=progress)
+    if path is not None:
+        try:
+            _write_cache(path, key, poses, times, config)
+        except OSError as e:
+            logger.warning("odometry: could not write the cache %s (%s)", path, e)
+    return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=False, key=key or "",
+                          config=config, cache_path=path)
+
+
+# ---- evaluation ---------------------------------------------------------------------------------
+
+def _angle_rad(R: np.ndarray) -> float:
+    """Rotation angle of R, accurate near 0 (``arccos`` of the trace loses half the digits there)."""
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(math.atan2(0.5 * np.linalg.norm(v), 0.5 * (np.trace(R) - 1.0)))
+
+
+def path_distances_m(poses: np.ndarray) -> np.ndarray:
+    """(N,) cumulative distance travelled along the trajectory (KITTI devkit ``trajectoryDistances``)."""
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    return np.r_[0.0, np.cumsum(steps)]
+
+
+def default_segment_lengths(poses_gt: np.ndarray) -> tuple[float, ...]:
+    """KITTI's 100..800 m when the trajectory is long enough, else the 5..50 m lengths that fit."""
+    total = path_distances_m(poses_gt)[-1]
+    if total > KITTI_LENGTHS_M[-1]:
+        return KITTI_LENGTHS_M
+    fit = tuple(L for L in SHORT_LENGTHS_M if L < total)
+    if fit:
+        return fit
+    return (round(total / 2.0, 3),) if total > 0.5 else ()
+
+
+@dataclass
+class DriftErrors:
+    """KITTI devkit drift over fixed path lengths (``evaluate_odometry.cpp``)."""
+
+    trans_err_pct: float | None
+    """Mean translational error over all segments, percent of the segment length."""
+    rot_err_deg_per_m: float | None
+    """Mean rotational error over all segments, degrees per metre."""
+    lengths_m: tuple[float, ...] = ()
+    """Segment lengths used."""
+    num_segments: int = 0
+    step_frames: int = 1
+    """First frames were taken every ``step_frames`` frames (the devkit uses 10)."""
+    per_length: dict = field(default_factory=dict)
+    """length -> (trans %, rot deg/m, segments)."""
+
+
+def kitti_drift(poses_gt: np.ndarray, poses_est: np.ndarray, lengths_m: tuple[float, ...] | None = None,
+                *, step_frames: int = 1) -> DriftErrors:
+    """Translational (%) and rotational (deg/m) drift, the KITTI devkit way.
+
+    For every first frame (every ``step_frames``) and every length L: the last frame is the first
+    whose path distance exceeds the first's by L; the error is
+    ``inv(inv(E_f) E_l) @ (inv(G_f) G_l)``, its translation norm and rotation angle divided by L.
+    """
+    if poses_gt.shape != poses_est.shape:
+        raise ValueError(f"gt {poses_gt.shape} and estimate {poses_est.shape} differ")
+    lengths = default_segment_lengths(poses_gt) if lengths_m is None else tuple(lengths_m)
+    dist = path_distances_m(poses_gt)
+    t_all, r_all = [], []
+    per: dict = {}
+    for L in lengths:
+        t_l, r_l = [], []
+        for first in range(0, len(poses_gt), step_frames):
+            ahead = np.flatnonzero(dist > dist[first] + L)
+            if len(ahead) == 0:
+                break
+            last = int(ahead[0])
+            d_gt = invert_T(poses_gt[first]) @ poses_gt[last]
+            d_est = invert_T(poses_est[first]) @ poses_est[last]
+            err = invert_T(d_est) @ d_gt
+            t_l.append(np.linalg.norm(err[:3, 3]) / L)
+            r_l.append(_angle_rad(err[:3, :3]) / L)
+        if t_l:
+            per[L] = (100.0 * float(np.mean(t_l)), math.degrees(float(np.mean(r_l))), len(t_l))
+            t_all += t_l
+            r_all += r_l
+    if not t_all:
+        return DriftErrors(None, None, lengths, 0, step_frames, per)
+    return DriftErrors(100.0 * float(np.mean(t_all)), math.degrees(float(np.mean(r_all))),
+                       lengths, len(t_all), step_frames, per)
+
+
+def ate_m(poses_gt: np.ndarray, poses_est: np.ndarray) -> float:
+    """Absolute trajectory error (RMSE of positions, metres) after aligning the first poses."""
+    align = poses_gt[0] @ invert_T(poses_est[0])
+    est = align[None] @ poses_est
+    d = est[:, :3, 3] - poses_gt[:, :3, 3]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+# ---- CLI ----------------------------------------------------------------------------------------
+
+@dataclass
+class OdometryCommand:
+    """Run kiss-icp LiDAR odometry over a sequence's 3D scans (cached in the user cache).
+
+    Settings left unset come from the sequence's platform preset (real KITTI: kiss-icp's
+    defaults; synthetic: ground/ceiling dropped; see fusionmapping.odometry.odometry_config_for).
+
+    Example: fusionmapping odometry --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
+    """
+
+    data_root: Path | None = None
+    """Folder holding the sequence (as for ``fusionmapping info``). Default: the embedded
+    synthetic sequence."""
+    sequence: str | None = None
+    """Sequence id (05, 2011_09_26_drive_0001_sync, ...); may be left out when the data root
+    holds exactly one sequence."""
+    json: bool = False
+    """Print one JSON object instead of a human summary."""
+    cache: bool = True
+    """Reuse (and write) the pose cache; ``--no-cache`` recomputes and overwrites it."""
+    poses_out: Path | None = None
+    """Also write the camera-2 poses (KITTI format: 12 numbers per line, camera-to-world)."""
+    odometry: Annotated[OdometryConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=OdometryConfig)
+    """kiss-icp settings."""
+
+
+def _resolve(data_root: Path | None, sequence: str | None) -> tuple[Path, str]:
+    from .data import available_sequences
+
+    if data_root is None:
+        if sequence is not None:
+            raise ConfigError("--sequence given without --data-root")
+        try:
+            from .data.synth import default_sequence
+        except ImportError as e:
+            raise ConfigError(f"no --data-root given and the synthetic default is unavailable ({e})") from None
+        root, seq = default_sequence()
+        return Path(root), seq
+    if sequence is not None:
+        return data_root, sequence
+    ids = available_sequences(data_root)
+    if len(ids) != 1:
+        raise ConfigError(f"--sequence is needed for {data_root} (sequences: {', '.join(ids) or 'none found'})")
+    return data_root, ids[0]
+
+
+def summarise(sequence: Sequence, result: OdometryResult) -> dict:
+    """The JSON-ready report of ``fusionmapping odometry``."""
+    poses = result.poses_world_velo
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    out: dict = {
+        "sequence": sequence.name,
+        "layout": sequence.layout,
+        "num_frames": result.num_frames,
+        "hz": round(result.hz, 2),
+        "hz_median": round(result.hz_median, 2),
+        "cached": result.cached,
+        "cache_path": None if result.cache_path is None else str(result.cache_path),
+        "path_length_m": round(float(steps.sum()), 4),
+        "final_position_m": np.round(poses[-1, :3, 3], 4).tolist(),
+        "mean_step_m": round(float(steps.mean()), 5),
+        "config": asdict(result.config),
+        "gt_poses": False,
+    }
+    gt = sequence.poses_world_velo
+    if gt is not None:
+        drift = kitti_drift(gt, poses)
+        out.update({
+            "gt_poses": True,
+            "gt_path_length_m": round(float(path_distances_m(gt)[-1]), 4),
+            "trans_err_pct": None if drift.trans_err_pct is None else round(drift.trans_err_pct, 4),
+            "rot_err_deg_per_m": None if drift.rot_err_deg_per_m is None else round(drift.rot_err_deg_per_m, 6),
+            "segment_lengths_m": list(drift.lengths_m),
+            "num_segments": drift.num_segments,
+            "ate_m": round(ate_m(gt, poses), 5),
+        })
+    return out
+
+
+def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
+    with atomic_write(path, "w") as f:
+        for T in poses:
+            f.write(" ".join(f"{v:.9e}" for v in T[:3].reshape(-1)) + "\n")
+
+
+def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
+    from .data import open_sequence
+
+    cmd = tyro.cli(OdometryCommand, args=argv, prog=prog)
+    root, seq_id = _resolve(cmd.data_root, cmd.sequence)
+    seq = open_sequence(root, seq_id)
+    result = load_or_run_odometry(seq, cmd.odometry, use_cache=cmd.cache, progress=len(seq) > 20)
+    report = summarise(seq, result)
+    if cmd.poses_out is not None:
+        write_kitti_poses(cmd.poses_out, result.poses_world_cam2)
+        report["poses_out"] = str(cmd.poses_out)
+    if cmd.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"{report['sequence']} ({report['layout']}): {report['num_frames']} frames, "
+              f"{report['hz']:.1f} Hz registration{' (cached run)' if report['cached'] else ''}, "
+              f"path {report['path_length_m']:.2f} m")
+        if report["gt_poses"]:
+            te, re_ = report["trans_err_pct"], report["rot_err_deg_per_m"]
+            print(f"  vs ground truth: translational {te if te is None else f'{te:.3f}'} %, "
+                  f"rotational {re_ if re_ is None else f'{re_:.5f}'} deg/m over "
+                  f"{report['segment_lengths_m']} m segments ({report['num_segments']}), "
+                  f"ATE {report['ate_m']:.4f} m")
+        if report["cache_path"]:
+            print(f"  cache: {report['cache_path']}")
+    return 0
