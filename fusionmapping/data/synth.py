@@ -390,6 +390,9 @@ class Renderer:
         self.laser_plane_z_velo = config.laser_height_m - config.preset.lidar_height_m
         self.laser_max = config.laser_max_range_m or config.preset.laser_max_range_m
 
+        self.last_cast_fraction = 1.0
+        """Camera rays cast for the last frame, as a fraction of its pixels (diagnostics)."""
+
         # Sensor noise: one seeded field; each frame reads a randomly shifted window of it.
         self.noise_pad = 64
         self.noise = None
