@@ -1,0 +1,87 @@
+"""FusionMapping: depth prediction from a monocular image and a 2D laser scan.
+
+The public API. Everything the viewer, the recorder and user scripts need is exported here;
+names resolve lazily on first use, so ``import fusionmapping`` stays cheap (no torch, no Open3D
+until a name that needs them is touched).
+
+    >>> import fusionmapping as fm
+    >>> seq = fm.open_sequence(*fm.default_sequence())
+    >>> result = fm.Pipeline.from_checkpoints(config=fm.PipelineConfig()).process(seq, 10)
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS: dict[str, str] = {
+    # contracts
+    "FusionMappingError": "fusionmapping.errors",
+    "DataError": "fusionmapping.errors",
+    "ConfigError": "fusionmapping.errors",
+    "CheckpointError": "fusionmapping.errors",
+    "FusionResult": "fusionmapping.result",
+    "FrameMetrics": "fusionmapping.result",
+    "PointErrors": "fusionmapping.result",
+    "Sequence": "fusionmapping.data.types",
+    "Frame": "fusionmapping.data.types",
+    "Calibration": "fusionmapping.data.types",
+    "LaserScan": "fusionmapping.data.types",
+    "Mask3D": "fusionmapping.data.types",
+    "LocalMap": "fusionmapping.data.types",
+    # geometry and io
+    "project": "fusionmapping.geometry",
+    "backproject": "fusionmapping.geometry",
+    "transform_points": "fusionmapping.geometry",
+    "invert_T": "fusionmapping.geometry",
+    "make_T": "fusionmapping.geometry",
+    "cache_dir": "fusionmapping.io",
+    "atomic_write": "fusionmapping.io",
+    "atomic_write_json": "fusionmapping.io",
+    # data
+    "open_sequence": "fusionmapping.data",
+    "available_sequences": "fusionmapping.data",
+    "describe": "fusionmapping.data",
+    "SynthConfig": "fusionmapping.data.synth",
+    "generate": "fusionmapping.data.synth",
+    "default_sequence": "fusionmapping.data.synth",
+    # sensors (paper III-A/B inputs)
+    "LaserConfig": "fusionmapping.data.laser",
+    "extract_laser_scan": "fusionmapping.data.laser",
+    "laser_config_for": "fusionmapping.data.laser",
+    "MaskConfig": "fusionmapping.data.mask",
+    "build_mask": "fusionmapping.data.mask",
+    "OdometryConfig": "fusionmapping.odometry",
+    "OdometryResult": "fusionmapping.odometry",
+    "load_or_run_odometry": "fusionmapping.odometry",
+    "LocalMapConfig": "fusionmapping.data.localmap",
+    "build_local_map": "fusionmapping.data.localmap",
+    # model, pipeline, diagnostics, metrics
+    "Pipeline": "fusionmapping.pipeline",
+    "PipelineConfig": "fusionmapping.pipeline",
+    "WEIGHTS_DIR": "fusionmapping.pipeline",
+    "default_depth_checkpoint": "fusionmapping.pipeline",
+    "default_refine_checkpoint": "fusionmapping.pipeline",
+    "save_bin": "fusionmapping.pipeline",
+    "save_ply": "fusionmapping.pipeline",
+    "DiagnosticsConfig": "fusionmapping.diagnostics",
+    "project_lidar_depth": "fusionmapping.metrics",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'fusionmapping' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # cache: the next access is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -47,3 +47,11 @@ def test_fm_viewer_uses_only_the_public_api():
             elif isinstance(node, ast.Import):
                 bad += [f"{p.relative_to(ROOT)}: import {a.name}" for a in node.names if a.name.startswith("fusionmapping.")]
     assert not bad, "fm_viewer must use only fusionmapping's public exports:\n" + "\n".join(bad)
+
+
+def test_every_public_export_resolves():
+    """Each name in fusionmapping.__all__ imports (a typo in the export table fails here)."""
+    import fusionmapping
+
+    missing = [n for n in fusionmapping.__all__ if getattr(fusionmapping, n, None) is None]
+    assert not missing, missing

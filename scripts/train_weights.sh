@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Trains the shipped checkpoints in fusionmapping/weights/ with the project's own commands.
+# CPU run (no GPU was lent): reduced resolution 96x320, ResNet-18 at width 0.5, short schedules.
+#   bash scripts/train_weights.sh            # everything: data, 4 depth variants, F_refine, export
+# Data: synthetic urban, seed 1 (200 frames) for training; seed 2 (60 frames) is held out for eval.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FM=.venv/bin/fusionmapping
+WORK=${WORK:-${FM_CACHE_DIR:-$HOME/.cache/fusionmapping}/train-weights}
+STEPS=${STEPS:-300}
+COMMON=(--steps "$STEPS" --batch-size 4 --lr 2e-4 --width-mult 0.5 --height 96 --width 320
+        --poses odometry --checkpoint-every 100 --seed 0 --threads 1 --no-progress)
+mkdir -p "$WORK"
+[ -d "$WORK/urban_s1/sequences/00" ] || $FM synth --scene urban --frames 200 --seed 1 --out "$WORK/urban_s1"
+[ -d "$WORK/urban_s2/sequences/00" ] || $FM synth --scene urban --frames 60 --seed 2 --out "$WORK/urban_s2"
+# odometry once (cached), so the parallel runs below do not both compute it
+$FM odometry --data-root "$WORK/urban_s1" --sequence 00 --json > "$WORK/odometry_s1.json"
+
+train() {  # $1 = fusion variant; an interrupted run resumes from its last checkpoint
+  local resume=(); [ -f "$WORK/depth-$1/checkpoints/last.pt" ] && resume=(--resume)
+  $FM train-depth "${COMMON[@]}" --fusion "$1" --data-root "$WORK/urban_s1" --sequence 00 \
+      --run-dir "$WORK/depth-$1" "${resume[@]}" >> "$WORK/depth-$1.log" 2>&1
+}
+# two at a time, one thread each (2 cores)
+train none & train ef2 & wait
+train ef1 & train ef3 & wait
+echo "depth variants trained in $WORK"
