@@ -3,6 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export RERUN_TELEMETRY_ENABLED := false
 export PYTHONUNBUFFERED := 1
+export OMP_WAIT_POLICY := PASSIVE
 
 .PHONY: setup demo test bench clean
 setup:

@@ -1,0 +1,243 @@
+"""Training samples for F_est: a target frame, its neighbours, the 3D-Mask and relative poses.
+
+A :class:`DepthDataset` wraps any :class:`~fusionmapping.data.types.Sequence` plus camera-2
+poses (from LiDAR odometry or ground truth). Sample ``i`` is target frame ``t = i + 1`` with
+sources ``t - 1`` and ``t + 1``:
+
+* images resized to the network resolution (area interpolation), RGB float in [0, 1];
+* ``K`` of the resized image (:meth:`Calibration.scaled`);
+* ``T_source_target = inv(P_source) @ P_target`` for camera-to-world poses P, i.e. the
+  transform taking target-camera points into each source camera (what the warp needs);
+* the 3D-Mask drawn directly at network resolution (laser scan -> :func:`build_mask` with the
+  scaled calibration), metres, 0 = unmasked;
+* optionally a sparse LiDAR depth image at network resolution (for the optional LiDAR term).
+
+No augmentation: a horizontal flip would need the poses mirrored too (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, fields
+from typing import Callable, Literal
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from .data.types import Calibration, Frame, Sequence
+from .errors import DataError
+from .geometry import invert_T, project, transform_points
+
+LaserSource = Literal["extracted", "native"]
+MaskFn = Callable[[Frame, Calibration], np.ndarray]
+"""(frame, calibration at network resolution) -> (H, W) float32 3D-Mask depth in metres."""
+
+
+@dataclass
+class DepthBatch:
+    """A batch of training samples (or one sample when the leading B is absent)."""
+
+    image: Tensor
+    """(B, 3, H, W) float32 target image, RGB in [0, 1]."""
+    sources: Tensor
+    """(B, S, 3, H, W) float32 source images (frames t-1, t+1)."""
+    K: Tensor
+    """(B, 3, 3) float32 intrinsics at H x W."""
+    T_source_target: Tensor
+    """(B, S, 4, 4) float32 target camera -> source camera."""
+    index: Tensor
+    """(B,) int64 target frame index in the sequence."""
+    mask_depth_m: Tensor | None = None
+    """(B, 1, H, W) float32 3D-Mask depth (metres, 0 = unmasked); None when not requested."""
+    lidar_depth_m: Tensor | None = None
+    """(B, 1, H, W) float32 sparse LiDAR depth (0 = no point), when requested."""
+
+    def to(self, device: torch.device | str) -> "DepthBatch":
+        return DepthBatch(**{f.name: (None if getattr(self, f.name) is None
+                                      else getattr(self, f.name).to(device, non_blocking=True))
+                             for f in fields(self)})
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.image.shape[0])
+
+
+def collate_depth(samples: list[DepthBatch]) -> DepthBatch:
+    """Stack single samples (no leading B) into a :class:`DepthBatch`."""
+    out = {}
+    for f in fields(DepthBatch):
+        values = [getattr(s, f.name) for s in samples]
+        out[f.name] = None if any(v is None for v in values) else torch.stack(values)
+    return DepthBatch(**out)
+
+
+def resize_image(image: np.ndarray, height: int, width: int) -> Tensor:
+    """(H0, W0, 3) uint8 RGB -> (3, height, width) uint8 tensor, area-resized.
+
+    The one resize used by training and inference, so both see the same pixels.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, got {image.shape}")
+    if image.shape[:2] != (height, width):
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
+
+
+def image_to_tensor(image: np.ndarray, height: int, width: int) -> Tensor:
+    """(H0, W0, 3) uint8 RGB -> (3, height, width) float32 in [0, 1] (see :func:`resize_image`)."""
+    return _to_float(resize_image(image, height, width))
+
+
+def _to_float(image_u8: Tensor) -> Tensor:
+    return image_u8.float().div_(255.0)
+
+
+def sparse_lidar_depth(points_velo: np.ndarray, calib: Calibration) -> np.ndarray:
+    """(H, W) float32 camera-2 z-depth of the LiDAR points at ``calib``'s resolution (nearest
+    point per pixel, 0 = none)."""
+    W, H = calib.width, calib.height
+    cam = transform_points(calib.T_cam2_velo, np.asarray(points_velo)[:, :3].astype(np.float64))
+    uv, z, valid = project(calib.K, cam, min_depth_m=0.1)
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    ok = valid & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    depth = np.full(H * W, np.inf, dtype=np.float32)
+    np.minimum.at(depth, v[ok] * W + u[ok], z[ok].astype(np.float32))
+    depth[np.isinf(depth)] = 0.0
+    return depth.reshape(H, W)
+
+
+def laser_config_for(sequence: Sequence):
+    """The laser extraction config for a sequence: the defaults (KITTI: Velodyne 1.73 m above the
+    ground, laser plane 1.2 m up), with the heights of ``synth.json`` for synthetic sequences."""
+    from .data.laser import LaserConfig
+
+    meta = getattr(sequence, "synth_meta", None) or {}
+    kwargs = {}
+    if "lidar_height_m" in meta:
+        kwargs["ground_z_velo_m"] = -float(meta["lidar_height_m"])
+    if "laser_height_m" in meta:
+        kwargs["laser_height_m"] = float(meta["laser_height_m"])
+    return LaserConfig(**kwargs)
+
+
+class LaserMask:
+    """The default mask function: 2D laser scan of the frame -> 3D-Mask at network resolution.
+
+    ``source="extracted"`` slices the Velodyne scan at the laser plane (works for KITTI and
+    synthetic data alike); ``"native"`` uses the frame's own planar scan (synthetic only).
+    """
+
+    def __init__(self, *, source: LaserSource = "extracted", laser_config=None, mask_config=None):
+        from .data.mask import MaskConfig
+
+        self.source = source
+        self.laser_config = laser_config
+        self.mask_config = mask_config if mask_config is not None else MaskConfig()
+
+    def __call__(self, frame: Frame, calib: Calibration) -> np.ndarray:
+        from .data.laser import LaserConfig, extract_laser_scan
+        from .data.mask import build_mask
+
+        if self.source == "native":
+            if frame.gt_laser is None:
+                raise DataError(None, f"frame {frame.index} of sequence {frame.sequence!r} has no native "
+                                      "planar laser scan (only synthetic sequences do); use --laser extracted")
+            scan = frame.gt_laser
+        else:
+            scan = extract_laser_scan(frame.points_velo, self.laser_config or LaserConfig())
+        return build_mask(scan, calib, self.mask_config).depth_m.astype(np.float32)
+
+
+class DepthDataset(torch.utils.data.Dataset):
+    """Self-supervision samples over one sequence (see the module docstring).
+
+    Args:
+        sequence: frames to read.
+        poses_world_cam2: (N, 4, 4) camera-2-to-world poses, one per frame.
+        height, width: network resolution.
+        mask_fn: builds the 3D-Mask at network resolution; default :class:`LaserMask`.
+        source_offsets: neighbours used as sources (Monodepth2: -1, +1).
+        with_mask: build the 3D-Mask (not needed by the ``none`` variant).
+        with_lidar: also return the sparse LiDAR depth image.
+        limit: use only the first ``limit`` frames of the sequence (None: all).
+        cache_frames: keep the resized images and masks of this many recently used frames in
+            memory (each frame serves as target and as source; 0 disables the cache). A 192 x 640
+            frame costs about 0.9 MB.
+    """
+
+    def __init__(self, sequence: Sequence, poses_world_cam2: np.ndarray, *, height: int, width: int,
+                 mask_fn: MaskFn | None = None, source_offsets: tuple[int, ...] = (-1, 1),
+                 with_mask: bool = True, with_lidar: bool = False, limit: int | None = None,
+                 cache_frames: int = 512):
+        poses = np.asarray(poses_world_cam2, dtype=np.float64)
+        n = len(sequence)
+        if poses.shape != (len(sequence), 4, 4):
+            raise DataError(getattr(sequence, "root", None),
+                            f"need one camera pose per frame: {len(sequence)} frames but poses of shape "
+                            f"{poses.shape}")
+        if limit is not None:
+            n = min(n, int(limit))
+        lo, hi = -min(min(source_offsets), 0), max(max(source_offsets), 0)
+        if n - lo - hi < 1:
+            raise DataError(getattr(sequence, "root", None),
+                            f"sequence {sequence.name!r} has {n} frames; self-supervision needs at least "
+                            f"{lo + hi + 1} (a target and its neighbours {list(source_offsets)})")
+        self.sequence = sequence
+        self.poses_world_cam2 = poses
+        self.height, self.width = int(height), int(width)
+        self.mask_fn = mask_fn if mask_fn is not None else LaserMask(laser_config=laser_config_for(sequence))
+        self.source_offsets = tuple(source_offsets)
+        self.with_mask = with_mask
+        self.with_lidar = with_lidar
+        self.targets = np.arange(lo, n - hi)
+        self._cache: OrderedDict[int, _FrameTensors] = OrderedDict()
+        self.cache_frames = int(cache_frames)
+
+    def __len__(self) -> int:
+        return len(self.targets)
+
+    def _frame_tensors(self, index: int, *, is_target: bool) -> "_FrameTensors":
+        cached = self._cache.get(index)
+        if cached is not None and (cached.is_target or not is_target):
+            self._cache.move_to_end(index)
+            return cached
+        frame = self.sequence[index]
+        calib = frame.calib.scaled(self.width, self.height)
+        out = _FrameTensors(image=resize_image(frame.image, self.height, self.width),
+                            K=torch.from_numpy(calib.K.astype(np.float32)))
+        if is_target:
+            out.is_target = True
+            if self.with_mask:
+                out.mask = torch.from_numpy(self.mask_fn(frame, calib)).reshape(1, self.height, self.width)
+            if self.with_lidar:
+                out.lidar = torch.from_numpy(sparse_lidar_depth(frame.points_velo, calib))[None]
+        if self.cache_frames > 0:
+            self._cache[index] = out
+            self._cache.move_to_end(index)
+            while len(self._cache) > self.cache_frames:
+                self._cache.popitem(last=False)
+        return out
+
+    def __getitem__(self, i: int) -> DepthBatch:
+        t = int(self.targets[i])
+        target = self._frame_tensors(t, is_target=True)
+        sources = torch.stack([_to_float(self._frame_tensors(t + o, is_target=False).image)
+                               for o in self.source_offsets])
+        P_t = self.poses_world_cam2[t]
+        T = np.stack([invert_T(self.poses_world_cam2[t + o]) @ P_t for o in self.source_offsets])  # T_f_t
+        return DepthBatch(image=_to_float(target.image), sources=sources, K=target.K,
+                          T_source_target=torch.from_numpy(T.astype(np.float32)),
+                          mask_depth_m=target.mask, index=torch.tensor(t, dtype=torch.int64),
+                          lidar_depth_m=target.lidar)
+
+
+@dataclass
+class _FrameTensors:
+    image: Tensor
+    K: Tensor
+    mask: Tensor | None = None
+    lidar: Tensor | None = None
+    is_target: bool = False

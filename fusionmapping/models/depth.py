@@ -1,0 +1,328 @@
+"""F_est: the depth estimation network of paper Sec. III-B (Monodepth2 + 3D-Mask early fusion).
+
+The image goes through a ResNet; the 3D-Mask goes through a second ResNet of the same
+structure with one input channel; after each of the first ``k`` stages the mask branch's
+output is summed into the image branch ("early fusion k", paper Sec. IV-A.1). A U-Net style
+decoder with skip connections turns the fused features into a sigmoid disparity at 4 scales,
+converted to depth over [0.1, 100] m.
+
+Stage boundaries (1-based, the ResNet split of :mod:`.resnet`)::
+
+    stage  layers             output size   channels (width_mult = 1)
+    1      conv1+bn1+relu     H/2  x W/2     64
+    2      maxpool+layer1     H/4  x W/4     64
+    3      layer2             H/8  x W/8    128
+    4      layer3             H/16 x W/16   256
+    5      layer4             H/32 x W/32   512
+
+    none   no mask branch (the Monodepth2 baseline)
+    ef1    image_1 + mask_1                            (mask branch: stage 1 only)
+    ef2    image_1 + mask_1, image_2 + mask_2          (mask branch: stages 1-2)
+    ef3    image_1 + mask_1, ..., image_3 + mask_3     (mask branch: stages 1-3)
+
+where ``image_i`` / ``mask_i`` are the outputs of stage i of each branch; the summed feature
+feeds the image branch's next stage and the decoder's skip connection. The mask branch runs on
+its own (unsummed) features, and only its first ``k`` stages exist, so its cost is small
+(``ef2`` adds conv1 and layer1 on one channel).
+
+Mask input encoding: the 3D-Mask holds the camera depth ``s`` (metres) of masked pixels and 0
+elsewhere; the branch sees the inverse depth ``mask_near_m / s`` clipped to [0, 1] (1 at
+``mask_near_m`` or closer, towards 0 far away, exactly 0 where the mask is empty), the same
+"near is large" parametrisation as the disparity the decoder predicts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..errors import CheckpointError, ConfigError
+from .resnet import ResNet, ResNetName, stage_channels
+
+FusionVariant = Literal["none", "ef1", "ef2", "ef3"]
+FUSION_VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3")
+FUSION_STAGES: dict[str, int] = {"none": 0, "ef1": 1, "ef2": 2, "ef3": 3}
+"""How many encoder stages each variant fuses (stage boundaries in the module docstring)."""
+
+MIN_INPUT_SIZE = 64
+"""Smallest input side: the 1/32 features must be >= 2 pixels for reflection padding."""
+
+DEPTH_CHECKPOINT_KIND = "fusionmapping.depth"
+"""The ``kind`` of checkpoints holding a :class:`FusionDepthNet`."""
+
+
+@dataclass(frozen=True)
+class DepthNetConfig:
+    """Architecture of F_est. Stored in every checkpoint, so a checkpoint rebuilds its own model."""
+
+    fusion: FusionVariant = "ef2"
+    """Early-fusion variant: ``none`` (Monodepth2 baseline), ``ef1``, ``ef2`` (the paper's pick), ``ef3``."""
+    encoder: ResNetName = "resnet18"
+    """ResNet depth of both branches."""
+    width_mult: float = 1.0
+    """Channel multiplier for encoder and decoder (1.0 = torchvision/Monodepth2 widths; 0.25 for tiny models)."""
+    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+    """Decoder widths at 1/1, 1/2, 1/4, 1/8, 1/16 resolution before ``width_mult`` (Monodepth2's)."""
+    num_scales: int = 4
+    """Disparity outputs at 1, 1/2, 1/4, ... resolution (the loss uses all of them)."""
+    min_depth_m: float = 0.1
+    """Depth at disparity 1 (Monodepth2's ``min_depth``)."""
+    max_depth_m: float = 100.0
+    """Depth at disparity 0 (Monodepth2's ``max_depth``)."""
+    init_depth_m: float | None = 10.0
+    """Depth the untrained network predicts (disparity-head bias init); None: PyTorch's default
+    bias, i.e. sigmoid 0.5 = 0.2 m as in Monodepth2, which starts every warp far off and trains
+    slowly from scratch."""
+    mask_near_m: float = 1.0
+    """3D-Mask encoding: the branch sees ``clip(mask_near_m / depth, 0, 1)``, 0 where unmasked."""
+    height: int = 192
+    """Input height the network is trained and run at (pixels; images are resized to it)."""
+    width: int = 640
+    """Input width the network is trained and run at (pixels)."""
+
+    def __post_init__(self) -> None:
+        if self.fusion not in FUSION_STAGES:
+            raise ConfigError(f"unknown fusion variant {self.fusion!r}; choose one of {list(FUSION_VARIANTS)}")
+        if not 1 <= self.num_scales <= 5:
+            raise ConfigError(f"num_scales must be in 1..5, got {self.num_scales}")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ConfigError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}")
+        if self.width_mult <= 0:
+            raise ConfigError(f"width_mult must be positive, got {self.width_mult}")
+        if self.height < MIN_INPUT_SIZE or self.width < MIN_INPUT_SIZE:
+            raise ConfigError(f"input resolution must be at least {MIN_INPUT_SIZE}x{MIN_INPUT_SIZE}, "
+                              f"got {self.height}x{self.width}")
+        if self.init_depth_m is not None and not self.min_depth_m < self.init_depth_m < self.max_depth_m:
+            raise ConfigError(f"init_depth_m must lie in ({self.min_depth_m}, {self.max_depth_m}), "
+                              f"got {self.init_depth_m}")
+        if self.mask_near_m <= 0:
+            raise ConfigError(f"mask_near_m must be positive, got {self.mask_near_m}")
+
+    @property
+    def fusion_stages(self) -> int:
+        return FUSION_STAGES[self.fusion]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "DepthNetConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise CheckpointError(f"depth model config has unknown fields {sorted(unknown)}")
+        d = dict(d)
+        if "decoder_channels" in d:
+            d["decoder_channels"] = tuple(int(c) for c in d["decoder_channels"])
+        return cls(**d)
+
+
+@dataclass
+class DepthOutput:
+    """What F_est predicts. Index ``s`` is scale s, at 1/2**s of the input resolution."""
+
+    disp: list[Tensor]
+    """Sigmoid disparity per scale, (B, 1, H/2**s, W/2**s), in [0, 1]."""
+    depth_m: list[Tensor]
+    """Depth per scale, (B, 1, H/2**s, W/2**s), metres in [min_depth_m, max_depth_m]."""
+
+    @property
+    def depth_full_m(self) -> Tensor:
+        """(B, 1, H, W) depth at the input resolution (scale 0)."""
+        return self.depth_m[0]
+
+
+def disp_to_depth(disp: Tensor, min_depth_m: float, max_depth_m: float) -> Tensor:
+    """Map a sigmoid output to depth, linearly in *inverse* depth (Monodepth2, "additional
+    considerations"): disp 0 -> max_depth_m, disp 1 -> min_depth_m. Working in inverse depth
+    spends the network's resolution where metric precision matters: close by."""
+    min_disp, max_disp = 1.0 / max_depth_m, 1.0 / min_depth_m
+    return 1.0 / (min_disp + (max_disp - min_disp) * disp)
+
+
+def depth_to_disp(depth_m: float, min_depth_m: float, max_depth_m: float) -> float:
+    """Inverse of :func:`disp_to_depth` for one value."""
+    min_disp, max_disp = 1.0 / max_depth_m, 1.0 / min_depth_m
+    return (1.0 / depth_m - min_disp) / (max_disp - min_disp)
+
+
+def encode_mask(mask_depth_m: Tensor, near_m: float) -> Tensor:
+    """3D-Mask depth (metres, 0 = unmasked) -> the mask branch input: ``clip(near_m / s, 0, 1)``."""
+    valid = mask_depth_m > 0
+    inv = near_m / torch.where(valid, mask_depth_m, torch.ones_like(mask_depth_m))
+    return torch.where(valid, inv.clamp(max=1.0), torch.zeros_like(mask_depth_m))
+
+
+class FusionEncoder(nn.Module):
+    """Image ResNet with a 3D-Mask ResNet summed in after each of the first ``fusion_stages`` stages."""
+
+    def __init__(self, encoder: ResNetName, *, width_mult: float, fusion_stages: int):
+        super().__init__()
+        self.fusion_stages = fusion_stages
+        self.channels = stage_channels(width_mult)
+        self.image = ResNet(encoder, in_channels=3, width_mult=width_mult)
+        self.mask = (ResNet(encoder, in_channels=1, width_mult=width_mult, num_stages=fusion_stages)
+                     if fusion_stages > 0 else None)
+
+    def forward(self, image: Tensor, mask: Tensor | None) -> list[Tensor]:
+        """``image`` (B, 3, H, W) normalised, ``mask`` (B, 1, H, W) encoded -> 5 stage features."""
+        feats = []
+        x, m = image, mask
+        for i in range(1, 6):
+            x = self.image.stage(i, x)  # (B, c_i, H/2**i, W/2**i)
+            if i <= self.fusion_stages:
+                m = self.mask.stage(i, m)  # same shape as x
+                x = x + m  # early fusion i
+            feats.append(x)
+        return feats
+
+
+class ConvELU(nn.Module):
+    """3x3 conv (reflection padding) + ELU: the decoder's building block."""
+
+    def __init__(self, in_ch: int, out_ch: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_ch, out_ch, 3, padding=1, padding_mode="reflect")
+        self.act = nn.ELU(inplace=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.act(self.conv(x))
+
+
+class DepthDecoder(nn.Module):
+    """Upsampling decoder with skip connections; a sigmoid disparity head at each output scale.
+
+    Level i (4 .. 0) works at 1/2**i of the input: it convolves the coarser features, upsamples
+    them to the size of encoder stage i (the input size for i = 0), concatenates that stage's
+    features as the skip and convolves again. Levels 0 .. num_scales-1 emit a disparity.
+    """
+
+    def __init__(self, enc_channels: tuple[int, ...], dec_channels: tuple[int, ...], num_scales: int):
+        super().__init__()
+        self.num_scales = num_scales
+        self.upconv_a = nn.ModuleList()
+        self.upconv_b = nn.ModuleList()
+        for i in range(5):
+            in_a = enc_channels[4] if i == 4 else dec_channels[i + 1]
+            in_b = dec_channels[i] + (enc_channels[i - 1] if i > 0 else 0)
+            self.upconv_a.append(ConvELU(in_a, dec_channels[i]))
+            self.upconv_b.append(ConvELU(in_b, dec_channels[i]))
+        self.disp_heads = nn.ModuleList(
+            nn.Conv2d(dec_channels[s], 1, 3, padding=1, padding_mode="reflect") for s in range(num_scales)
+        )
+
+    def forward(self, feats: list[Tensor], image_size: tuple[int, int]) -> list[Tensor]:
+        disps: list[Tensor] = [None] * self.num_scales  # type: ignore[list-item]
+        x = feats[4]  # (B, c5, H/32, W/32)
+        for i in range(4, -1, -1):
+            x = self.upconv_a[i](x)
+            size = feats[i - 1].shape[-2:] if i > 0 else image_size
+            x = F.interpolate(x, size=size, mode="nearest")  # (B, d_i, H/2**i, W/2**i)
+            if i > 0:
+                x = torch.cat([x, feats[i - 1]], dim=1)
+            x = self.upconv_b[i](x)
+            if i < self.num_scales:
+                disps[i] = torch.sigmoid(self.disp_heads[i](x))  # (B, 1, H/2**i, W/2**i)
+        return disps
+
+
+class FusionDepthNet(nn.Module):
+    """F_est(M_t, 3D-Mask_t) -> depth at 4 scales. Fully convolutional: any batch size, any
+    resolution of at least 64x64, multiple of 32 or not (the one in ``config`` is what it was
+    trained at)."""
+
+    # ImageNet-ish statistics Monodepth2 normalises with (kept so torchvision weights fit).
+    IMAGE_MEAN = 0.45
+    IMAGE_STD = 0.225
+
+    def __init__(self, config: DepthNetConfig):
+        super().__init__()
+        self.config = config
+        dec = tuple(max(8, int(round(c * config.width_mult))) for c in config.decoder_channels)
+        self.encoder = FusionEncoder(config.encoder, width_mult=config.width_mult,
+                                     fusion_stages=config.fusion_stages)
+        self.decoder = DepthDecoder(self.encoder.channels, dec, config.num_scales)
+        if config.init_depth_m is not None:
+            disp = depth_to_disp(config.init_depth_m, config.min_depth_m, config.max_depth_m)
+            for head in self.decoder.disp_heads:
+                nn.init.constant_(head.bias, math.log(disp / (1.0 - disp)))  # sigmoid^-1
+
+    @property
+    def uses_mask(self) -> bool:
+        return self.config.fusion_stages > 0
+
+    def forward(self, image: Tensor, mask_depth_m: Tensor | None = None) -> DepthOutput:
+        """Predict depth.
+
+        Args:
+            image: (B, 3, H, W) RGB in [0, 1].
+            mask_depth_m: (B, 1, H, W) 3D-Mask depth in metres, 0 where unmasked. Required by
+                the fused variants, ignored by ``none``.
+        """
+        if image.ndim != 4 or image.shape[1] != 3 or min(image.shape[-2:]) < MIN_INPUT_SIZE:
+            raise ValueError(f"image must be (B, 3, H, W) with H, W >= {MIN_INPUT_SIZE}, got {tuple(image.shape)}")
+        mask = None
+        if self.uses_mask:
+            if mask_depth_m is None:
+                raise ValueError(f"fusion variant {self.config.fusion!r} needs mask_depth_m")
+            if mask_depth_m.shape != (image.shape[0], 1, *image.shape[2:]):
+                raise ValueError(f"mask_depth_m must be {(image.shape[0], 1, *image.shape[2:])}, "
+                                 f"got {tuple(mask_depth_m.shape)}")
+            mask = encode_mask(mask_depth_m, self.config.mask_near_m)  # (B, 1, H, W)
+        x = (image - self.IMAGE_MEAN) / self.IMAGE_STD
+        if self.encoder.image.conv1.weight.is_contiguous(memory_format=torch.channels_last) \
+                and not self.encoder.image.conv1.weight.is_contiguous():
+            # model.to(memory_format=torch.channels_last): feed NHWC too (much faster oneDNN
+            # convolutions and max-pooling on CPUs)
+            x = x.contiguous(memory_format=torch.channels_last)
+            mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
+        feats = self.encoder(x, mask)
+        disps = self.decoder(feats, image.shape[-2:])
+        c = self.config
+        return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps])
+
+    # -- checkpoints -------------------------------------------------------------------------
+
+    def save_checkpoint(self, path: str | Path, *, step: int = 0,
+                        optimizer_state: dict | None = None, extra: dict | None = None) -> None:
+        """Write this model (config + weights) atomically to ``path``."""
+        from ..checkpoint import save_checkpoint
+
+        save_checkpoint(path, kind=DEPTH_CHECKPOINT_KIND, model_config=self.config.to_dict(),
+                        model_state=self.state_dict(), step=step,
+                        optimizer_state=optimizer_state, extra=extra)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, *, map_location: str | torch.device = "cpu",
+                        channels_last: bool = True) -> "FusionDepthNet":
+        """Rebuild the model a depth checkpoint describes, with its weights, in eval mode."""
+        return load_depth_checkpoint(path, map_location=map_location, channels_last=channels_last)[0]
+
+
+def load_depth_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu",
+                          channels_last: bool = True):
+    """``(model, checkpoint)`` from a depth checkpoint; the model is in eval mode.
+
+    ``channels_last`` keeps the weights in NHWC memory format (inputs are converted in
+    ``forward``): same predictions up to float rounding, about 10% faster on CPUs, where NCHW
+    max-pooling is particularly slow.
+    """
+    from ..checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path, kind=DEPTH_CHECKPOINT_KIND, map_location=map_location)
+    model = FusionDepthNet(DepthNetConfig.from_dict(ckpt.model_config))
+    try:
+        model.load_state_dict(ckpt.model_state)
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the model config it carries ({e})") from None
+    model = model.to(map_location).eval()
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    return model, ckpt

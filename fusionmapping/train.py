@@ -1,0 +1,482 @@
+"""``fusionmapping train-depth``: self-supervised training of F_est on LiDAR-odometry poses.
+
+Single process (CPU or one GPU)::
+
+    fusionmapping train-depth --fusion ef2 --steps 20000 --run-dir sessions/train-depth-ef2
+    fusionmapping train-depth --run-dir sessions/train-depth-ef2 --resume     # after a crash / kill -9
+
+Several GPUs or machines: the same command under torchrun (DistributedDataParallel; nccl on
+GPUs, gloo on CPU); ``--batch-size`` is per process::
+
+    torchrun --standalone --nproc-per-node 4 -m fusionmapping.cli train-depth --fusion ef2 ...
+
+Data: ``--data-root/--sequence`` (default: the bundled synthetic sequence); camera poses from
+LiDAR odometry (``--poses odometry``, KISS-ICP, cached) or the sequence's ground truth
+(``--poses gt``). The run folder holds ``config.json`` (the resolved config), ``run.json``
+(world size, devices, measured cost, final loss) and ``checkpoints/last.pt`` (written
+atomically every ``--checkpoint-every`` steps and at the end; it carries the model config, the
+optimizer state and the step).
+
+Determinism: the model is initialised from ``--seed`` and the sample order is a pure function of
+(seed, step, rank), so a resumed run sees exactly the batches the uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+import platform
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Literal
+
+import numpy as np
+import torch
+
+from .datasets import DepthBatch, DepthDataset, LaserMask, LaserSource, MaskFn, collate_depth, laser_config_for
+from .errors import ConfigError, DataError, FusionMappingError
+from .io import atomic_write_json
+from .losses import DepthLossConfig, LossTerms, self_supervised_loss
+from .models.depth import DEPTH_CHECKPOINT_KIND, DepthNetConfig, FusionDepthNet
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where training frames and poses come from."""
+
+    data_root: Path | None = None
+    """Data root (KITTI odometry layout or a synthetic one); None: the bundled synthetic sequence."""
+    sequence: str | None = None
+    """Sequence id under the data root (``05``); required with ``--data-root``."""
+    poses: Literal["odometry", "gt"] = "odometry"
+    """Camera poses for the warp: LiDAR odometry (KISS-ICP, the paper's O_t) or ground truth."""
+    laser: LaserSource = "extracted"
+    """2D laser for the 3D-Mask: sliced from the Velodyne scan, or the native scan (synthetic only)."""
+    max_frames: int | None = None
+    """Use only the first N frames of the sequence (None: all)."""
+
+
+@dataclass(frozen=True)
+class TrainDepthConfig:
+    """Self-supervised training of the depth network F_est."""
+
+    model: DepthNetConfig = field(default_factory=DepthNetConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: DepthLossConfig = field(default_factory=DepthLossConfig)
+    run_dir: Path | None = None
+    """Run folder (config, run info, checkpoints); None: ``sessions/train-depth-<fusion>``."""
+    resume: bool = False
+    """Continue from ``<run-dir>/checkpoints/last.pt`` (weights, optimizer, step)."""
+    steps: int = 20000
+    """Total optimiser steps (a resumed run continues up to this number)."""
+    batch_size: int = 4
+    """Samples per step and process."""
+    lr: float = 1e-4
+    """Adam learning rate (Monodepth2's)."""
+    lr_decay_at: float = 0.75
+    """Fraction of ``steps`` after which the learning rate is multiplied by ``lr_decay_factor``."""
+    lr_decay_factor: float = 0.1
+    """Step decay of the learning rate."""
+    weight_decay: float = 0.0
+    """Adam weight decay."""
+    checkpoint_every: int = 250
+    """Write ``checkpoints/last.pt`` every N steps (and always at the end)."""
+    seed: int = 0
+    """Seed for initialisation and sample order."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """``auto``: the process's GPU if there is one, else the CPU."""
+    threads: int | None = None
+    """torch CPU threads per process (None: torch's default)."""
+    num_workers: int = 0
+    """DataLoader worker processes (0: load in the training process)."""
+    channels_last: bool = True
+    """Train in NHWC memory format (faster convolutions and pooling on CPUs; same results up to
+    float rounding)."""
+    encoder_weights: Path | None = None
+    """A torchvision ResNet state dict (.pth) to start the image branch from (width_mult 1 only)."""
+    cost_probe: bool = True
+    """Measure and print ms/step and GFLOPs/step before training."""
+    progress: bool = True
+    """Show a progress bar (rank 0 only)."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
+            raise ConfigError("steps, batch_size and checkpoint_every must be positive")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be positive, got {self.lr}")
+
+
+# fields a resumed run must share with the run it continues (steps may grow)
+_RESUME_MUST_MATCH = ("model", "data", "loss", "batch_size", "seed", "lr", "lr_decay_at",
+                      "lr_decay_factor", "weight_decay")
+
+
+@dataclass
+class TrainResult:
+    """What a training run did."""
+
+    run_dir: Path
+    checkpoint: Path
+    start_step: int
+    final_step: int
+    losses: list[float]
+    """Total loss of each step this process ran (rank-local)."""
+    ms_per_step: float | None = None
+    gflops_per_step: float | None = None
+
+
+# -- distributed set-up ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Dist:
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+
+def _init_distributed(device: str) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda asked for, but torch sees no GPU")
+    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    dev = torch.device(f"cuda:{local_rank}" if use_cuda else "cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if use_cuda else "gloo")
+    return _Dist(rank=rank, world_size=world, local_rank=local_rank, device=dev)
+
+
+def _barrier(dist: _Dist) -> None:
+    if dist.enabled:
+        torch.distributed.barrier()
+
+
+# -- data ------------------------------------------------------------------------------------
+
+
+def open_training_data(config: DataConfig):
+    """``(sequence, poses_world_cam2)`` for a data config (opens the sequence, gets the poses)."""
+    from .data import open_sequence
+
+    if config.data_root is None:
+        if config.sequence is not None:
+            raise ConfigError("--sequence needs --data-root (without it the bundled synthetic sequence is used)")
+        from .data.synth import default_sequence
+
+        root, seq_id = default_sequence()
+    else:
+        if config.sequence is None:
+            raise ConfigError("--data-root needs --sequence (the sequence id, e.g. 05)")
+        root, seq_id = Path(config.data_root), config.sequence
+    sequence = open_sequence(root, seq_id)
+    return sequence, camera_poses(sequence, config.poses)
+
+
+def camera_poses(sequence, source: Literal["odometry", "gt"]) -> np.ndarray:
+    """(N, 4, 4) camera-2-to-world poses of ``sequence`` from odometry or ground truth."""
+    if source == "gt":
+        poses_velo = sequence.poses_world_velo
+        if poses_velo is None:
+            raise DataError(sequence.root, f"sequence {sequence.name!r} has no ground-truth poses; "
+                                           "use --poses odometry")
+        return np.asarray(poses_velo, dtype=np.float64) @ sequence.calib.T_velo_cam2
+    from .odometry import OdometryConfig, load_or_run_odometry
+
+    return np.asarray(load_or_run_odometry(sequence, OdometryConfig()).poses_world_cam2, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng([seed, epoch]).permutation(n)
+
+
+def batch_indices(step: int, rank: int, *, num_samples: int, batch_size: int, world_size: int,
+                  seed: int) -> list[int]:
+    """Sample indices of ``rank``'s batch at ``step``: a stateless walk through per-epoch
+    permutations, so any step can be reproduced (resume) and ranks never overlap in a step."""
+    start = (step * world_size + rank) * batch_size
+    out = []
+    for p in range(start, start + batch_size):
+        epoch, k = divmod(p, num_samples)
+        out.append(int(_permutation(seed, epoch, num_samples)[k]))
+    return out
+
+
+class _StepBatches(torch.utils.data.Sampler):
+    def __init__(self, first_step: int, last_step: int, rank: int, **schedule: int):
+        self.first, self.last, self.rank, self.schedule = first_step, last_step, rank, schedule
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.first, self.last):
+            yield batch_indices(step, self.rank, **self.schedule)
+
+    def __len__(self) -> int:
+        return max(0, self.last - self.first)
+
+
+# -- training --------------------------------------------------------------------------------
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _lr_at(step: int, config: TrainDepthConfig) -> float:
+    return config.lr * (config.lr_decay_factor if step >= config.lr_decay_at * config.steps else 1.0)
+
+
+def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig) -> LossTerms:
+    out = model(batch.image, batch.mask_depth_m)
+    return self_supervised_loss(out, target=batch.image, sources=batch.sources, K=batch.K,
+                                T_source_target=batch.T_source_target, config=config,
+                                lidar_depth_m=batch.lidar_depth_m)
+
+
+def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: DepthLossConfig,
+                      *, repeats: int = 2) -> tuple[float, float]:
+    """``(ms_per_step, gflops_per_step)`` of forward + loss + backward on ``batch``, measured on a
+    copy of the model (so BatchNorm statistics of the real one are untouched)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    probe = copy.deepcopy(model).train()
+    with FlopCounterMode(display=False) as counter:
+        _loss(probe, batch, loss_config).total.backward()
+    times = []
+    for _ in range(repeats):
+        probe.zero_grad(set_to_none=True)
+        if batch.image.is_cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        _loss(probe, batch, loss_config).total.backward()
+        if batch.image.is_cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return min(times) * 1000.0, counter.get_total_flops() / 1e9
+
+
+def _check_resumable(saved: dict[str, Any] | None, config: TrainDepthConfig, path: Path) -> None:
+    if not saved:
+        return
+    now = _jsonable(dataclasses.asdict(config))
+    diffs = [f"{k}: checkpoint {saved.get(k)!r} != now {now[k]!r}" for k in _RESUME_MUST_MATCH
+             if k in saved and saved.get(k) != now[k]]
+    if diffs:
+        raise ConfigError(f"{path}: cannot resume with a different configuration ("
+                          + "; ".join(diffs) + "); pass the same options, or use another --run-dir")
+
+
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarray | None = None,
+          mask_fn: MaskFn | None = None, report: Callable[[str], None] = logger.info) -> TrainResult:
+    """Run (or resume) a training run. ``sequence``/``poses_world_cam2``/``mask_fn`` override the
+    data config (tests, notebooks); ``report`` receives the human-readable status lines."""
+    threads = torch.get_num_threads()
+    dist = _init_distributed(config.device)
+    try:
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
+        return _train(config, dist, sequence, poses_world_cam2, mask_fn, report)
+    finally:
+        torch.set_num_threads(threads)
+        if dist.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, report) -> TrainResult:
+    say = report if dist.is_main else (lambda _msg: None)
+    _seed_everything(config.seed)
+    run_dir, ckpt_path, ckpt = _open_run(config)
+    dataset = _build_dataset(config, dist, sequence, poses, mask_fn)
+    model, optimizer, start = _build_model(config, dist, ckpt)
+    if ckpt is not None:
+        say(f"resuming {ckpt_path} at step {start}")
+    if dist.is_main:
+        atomic_write_json(run_dir / "config.json", _jsonable(dataclasses.asdict(config) | {
+            "run_dir": str(run_dir), "world_size": dist.world_size,
+            "data_resolved": {"root": str(getattr(dataset.sequence, "root", "")), "sequence": dataset.sequence.name,
+                              "frames": len(dataset.sequence), "samples": len(dataset)},
+        }))
+    say(f"run {run_dir}: {config.model.fusion} {config.model.encoder} x{config.model.width_mult}, "
+        f"{config.model.height}x{config.model.width}, {len(dataset)} samples from {dataset.sequence.name!r}, "
+        f"batch {config.batch_size} x {dist.world_size} process(es) on {dist.device}")
+    schedule = dict(num_samples=len(dataset), batch_size=config.batch_size,
+                    world_size=dist.world_size, seed=config.seed)
+    ms = gflops = None
+    if config.cost_probe and start < config.steps:
+        probe_batch = collate_depth([dataset[i] for i in batch_indices(start, dist.rank, **schedule)])
+        ms, gflops = measure_step_cost(model, probe_batch.to(dist.device), config.loss)
+        say(f"training cost: {ms:.0f} ms/step, {gflops:.2f} GFLOPs/step (forward + loss + backward, "
+            f"batch {config.batch_size}, {config.model.height}x{config.model.width}, {dist.device}); "
+            f"{config.steps - start} steps ~ {ms / 1000.0 * (config.steps - start) / 60:.1f} min")
+
+    def save(step: int, loss: float | None) -> None:
+        if dist.is_main:
+            model.save_checkpoint(ckpt_path, step=step, optimizer_state=optimizer.state_dict(),
+                                  extra={"train_config": _jsonable(dataclasses.asdict(config)),
+                                         "loss": loss, "world_size": dist.world_size})
+
+    t0 = time.perf_counter()
+    losses = _run_steps(config, dist, model, optimizer, dataset, schedule, start, save)
+    elapsed = time.perf_counter() - t0
+    step = start + len(losses)
+    last_loss = losses[-1] if losses else None
+    save(step, last_loss)
+    in_sync = _replicas_in_sync(model, dist)
+    if dist.is_main:
+        atomic_write_json(run_dir / "run.json", _jsonable({
+            "kind": "train-depth", "start_step": start, "final_step": step, "final_loss": last_loss,
+            "world_size": dist.world_size, "device": str(dist.device), "ddp_replicas_in_sync": in_sync,
+            "ms_per_step_probe": ms, "gflops_per_step": gflops,
+            "steps_per_s": len(losses) / elapsed if losses and elapsed > 0 else None,
+            "torch": torch.__version__, "python": platform.python_version(),
+        }))
+    say(f"done: step {step}, loss {last_loss if last_loss is not None else float('nan'):.4f}, "
+        f"checkpoint {ckpt_path}")
+    _barrier(dist)
+    return TrainResult(run_dir=run_dir, checkpoint=ckpt_path, start_step=start, final_step=step,
+                       losses=losses, ms_per_step=ms, gflops_per_step=gflops)
+
+
+def _open_run(config: TrainDepthConfig):
+    """``(run_dir, checkpoint path, checkpoint to resume or None)``, refusing to clobber a run."""
+    from .checkpoint import load_checkpoint
+
+    run_dir = Path(config.run_dir) if config.run_dir is not None else Path("sessions") / f"train-depth-{config.model.fusion}"
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    if not config.resume:
+        if ckpt_path.exists():
+            raise ConfigError(f"{ckpt_path}: the run folder already has a checkpoint; pass --resume to "
+                              "continue it or choose another --run-dir")
+        return run_dir, ckpt_path, None
+    if not ckpt_path.is_file():
+        raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
+    ckpt = load_checkpoint(ckpt_path, kind=DEPTH_CHECKPOINT_KIND)
+    _check_resumable(ckpt.extra.get("train_config"), config, ckpt_path)
+    return run_dir, ckpt_path, ckpt
+
+
+def _build_dataset(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn) -> DepthDataset:
+    if sequence is None:
+        # rank 0 first, so odometry and the synthetic sequence are computed and cached once
+        if not dist.is_main:
+            _barrier(dist)
+        sequence, poses = open_training_data(config.data)
+        if dist.is_main:
+            _barrier(dist)
+    elif poses is None:
+        poses = camera_poses(sequence, config.data.poses)
+    fused = config.model.fusion_stages > 0
+    if mask_fn is None and fused:
+        mask_fn = LaserMask(source=config.data.laser, laser_config=laser_config_for(sequence))
+    return DepthDataset(sequence, poses, height=config.model.height, width=config.model.width,
+                        mask_fn=mask_fn, with_mask=fused, with_lidar=config.loss.lidar_weight > 0,
+                        limit=config.data.max_frames)
+
+
+def _build_model(config: TrainDepthConfig, dist: _Dist, ckpt):
+    """``(model, optimizer, start step)``: fresh (optionally from torchvision weights) or resumed."""
+    from .models.resnet import load_torchvision_state_dict
+
+    model = FusionDepthNet(config.model)
+    if config.encoder_weights is not None and ckpt is None:
+        load_torchvision_state_dict(model.encoder.image, config.encoder_weights)
+    model.to(dist.device)
+    if config.channels_last:
+        model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if ckpt is None:
+        return model, optimizer, 0
+    model.load_state_dict(ckpt.model_state)
+    if ckpt.optimizer_state is not None:
+        optimizer.load_state_dict(ckpt.optimizer_state)
+    return model, optimizer, ckpt.step
+
+
+def _run_steps(config: TrainDepthConfig, dist: _Dist, model: FusionDepthNet, optimizer, dataset: DepthDataset,
+               schedule: dict[str, int], start: int, save: Callable[[int, float], None]) -> list[float]:
+    """The optimisation loop from ``start`` to ``config.steps``; returns each step's loss."""
+    from tqdm import tqdm
+
+    net: torch.nn.Module = model
+    if dist.enabled:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=_StepBatches(start, config.steps, dist.rank, **schedule),
+        collate_fn=collate_depth, num_workers=config.num_workers, pin_memory=dist.device.type == "cuda")
+    bar = tqdm(total=config.steps, initial=start, unit="step", dynamic_ncols=True,
+               desc=f"train-depth {config.model.fusion}", disable=not (config.progress and dist.is_main))
+    losses: list[float] = []
+    step = start
+    net.train()
+    for batch in loader:
+        batch = batch.to(dist.device)
+        for group in optimizer.param_groups:
+            group["lr"] = _lr_at(step, config)
+        terms = _loss(net, batch, config.loss)
+        optimizer.zero_grad(set_to_none=True)
+        terms.total.backward()
+        optimizer.step()
+        step += 1
+        loss = float(terms.total.detach())
+        if not math.isfinite(loss):
+            raise FusionMappingError(f"training diverged at step {step}: loss is {loss} (try a lower "
+                                     f"--lr); the last good checkpoint is in {config.run_dir or 'the run folder'}")
+        losses.append(loss)
+        bar.set_postfix(loss=f"{loss:.4f}", photo=f"{float(terms.photometric.detach()):.4f}", refresh=False)
+        bar.update(1)
+        if step % config.checkpoint_every == 0 and step < config.steps:
+            save(step, loss)
+    bar.close()
+    return losses
+
+
+def _replicas_in_sync(model: torch.nn.Module, dist: _Dist) -> bool | None:
+    """Under DDP, whether every process ended with the same weights (None: single process)."""
+    if not dist.enabled:
+        return None
+    with torch.no_grad():
+        digest = torch.stack([p.detach().double().sum() for p in model.parameters()]).cpu()
+    gathered = [torch.zeros_like(digest) for _ in range(dist.world_size)]
+    torch.distributed.all_gather(gathered, digest)
+    return all(torch.equal(g, gathered[0]) for g in gathered)
+
+
+def main(argv: list[str], prog: str = "fusionmapping train-depth") -> int:
+    import tyro
+
+    config = tyro.cli(TrainDepthConfig, args=argv, prog=prog, config=(tyro.conf.OmitArgPrefixes,))
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = train(config, report=print)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({"run_dir": str(result.run_dir), "checkpoint": str(result.checkpoint),
+                          "final_step": result.final_step,
+                          "final_loss": result.losses[-1] if result.losses else None}))
+    return 0

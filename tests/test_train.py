@@ -1,0 +1,257 @@
+"""``fusionmapping train-depth``: smoke runs, learning, resume after kill -9, DDP with gloo."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from _fest_scene import CorridorSequence, band_mask
+from fusionmapping.checkpoint import load_checkpoint
+from fusionmapping.data import open_sequence
+from fusionmapping.data.synth import SynthConfig, generate
+from fusionmapping.datasets import DepthDataset, collate_depth
+from fusionmapping.errors import ConfigError
+from fusionmapping.losses import DepthLossConfig, self_supervised_loss
+from fusionmapping.models.depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet, load_depth_checkpoint
+from fusionmapping.train import DataConfig, TrainDepthConfig, batch_indices, main, train
+
+TINY = ["--height", "64", "--width", "192", "--width-mult", "0.25", "--batch-size", "2", "--threads", "1",
+        "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    """A small synthetic sequence from the project's generator (6 frames, 384 x 116)."""
+    return generate(SynthConfig(num_frames=6, image_width=384, image_height=116, lidar_columns=720, seed=3),
+                    tmp_path_factory.mktemp("synth"))
+
+
+def _data_args(root: Path) -> list[str]:
+    return ["--data-root", str(root), "--sequence", "00"]
+
+
+def test_warp_with_synthetic_ground_truth(synth_root):
+    """The warp test again, on the generator's own images, depth and poses."""
+    from fusionmapping.geometry import invert_T
+    from fusionmapping.losses import photometric_error, warp
+    from fusionmapping.train import camera_poses
+
+    seq = open_sequence(synth_root, "00")
+    P = camera_poses(seq, "gt")
+    target, source = seq[2], seq[3]
+    img = lambda a: torch.from_numpy(a / 255.0).float().permute(2, 0, 1)[None]  # noqa: E731
+    depth = torch.from_numpy(target.gt_depth_m)[None, None]
+    K = torch.tensor(seq.calib.K, dtype=torch.float32)[None]
+
+    def median_error(T: np.ndarray) -> float:
+        warped, valid = warp(img(source.image), depth.clamp(min=0.1), K, torch.tensor(T, dtype=torch.float32)[None])
+        return float(photometric_error(warped, img(target.image))[valid & (depth > 0)].median())
+
+    right = median_error(invert_T(P[3]) @ P[2])
+    reversed_, identity = median_error(invert_T(P[2]) @ P[3]), median_error(np.eye(4))
+    assert right < 0.05 and reversed_ > 4 * right and identity > 4 * right, (right, reversed_, identity)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fusion", FUSION_VARIANTS)
+def test_two_step_smoke_train_per_variant(fusion, synth_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("FM_CACHE_DIR", str(tmp_path / "cache"))
+    run = tmp_path / "run"
+    poses = ["--poses", "odometry"] if fusion == "ef2" else ["--poses", "gt"]  # the default path once
+    probe = [] if fusion == "none" else ["--no-cost-probe"]
+    argv = [*_data_args(synth_root), *poses, *TINY, *probe, "--fusion", fusion, "--steps", "2",
+            "--run-dir", str(run)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    if fusion == "none":
+        assert "ms/step" in out and "GFLOPs/step" in out
+    ckpt = load_checkpoint(run / "checkpoints" / "last.pt", kind="fusionmapping.depth")
+    assert ckpt.step == 2 and ckpt.optimizer_state is not None
+    assert ckpt.model_config["fusion"] == fusion
+    config = json.loads((run / "config.json").read_text())
+    assert config["model"]["fusion"] == fusion and config["steps"] == 2
+    assert config["data_resolved"]["frames"] == 6 and config["data"]["poses"] == poses[1]
+    info = json.loads((run / "run.json").read_text())
+    assert info["final_step"] == 2 and np.isfinite(info["final_loss"])
+    model = FusionDepthNet.from_checkpoint(run / "checkpoints" / "last.pt")
+    assert model.config.height == 64 and model.config.width_mult == 0.25
+
+
+def test_loss_falls_on_a_small_sequence(tmp_path):
+    seq = CorridorSequence(num_frames=10, height=128, width=384)
+    mask_fn = band_mask(seq)
+    cfg = TrainDepthConfig(model=DepthNetConfig(fusion="ef2", width_mult=0.25, height=64, width=192),
+                           data=DataConfig(poses="gt"), run_dir=tmp_path / "run", steps=20, batch_size=2,
+                           lr=3e-3, lr_decay_at=1.0, threads=1, progress=False, cost_probe=False)
+    ds = DepthDataset(seq, seq.poses_world_cam2, height=64, width=192, mask_fn=mask_fn)
+    everything = collate_depth([ds[i] for i in range(len(ds))])
+
+    def loss_of(model: FusionDepthNet) -> float:
+        model.train()  # batch statistics, as in training
+        with torch.no_grad():
+            out = model(everything.image, everything.mask_depth_m)
+            return float(self_supervised_loss(out, target=everything.image, sources=everything.sources,
+                                              K=everything.K, T_source_target=everything.T_source_target,
+                                              config=DepthLossConfig()).photometric)
+
+    torch.manual_seed(cfg.seed)
+    before = loss_of(FusionDepthNet(cfg.model))
+    result = train(cfg, sequence=seq, mask_fn=mask_fn)
+    after = loss_of(load_depth_checkpoint(result.checkpoint)[0])
+    assert result.final_step == 20 and len(result.losses) == 20
+    assert after < 0.6 * before, (before, after)
+
+
+def test_sample_order_is_a_pure_function_of_seed_step_and_rank():
+    kw = dict(num_samples=5, batch_size=2, seed=7)
+    one = [batch_indices(s, 0, world_size=1, **kw) for s in range(5)]
+    assert one == [batch_indices(s, 0, world_size=1, **kw) for s in range(5)]
+    flat = [i for b in one for i in b]
+    assert sorted(flat[:5]) == list(range(5)) and sorted(flat[5:10]) == list(range(5))  # epochs
+    two = [batch_indices(0, r, world_size=2, **kw) for r in range(2)]
+    assert len(set(two[0]) | set(two[1])) == 4  # ranks never share a sample within a step
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fusionmapping.cli", "train-depth", *args]
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_path):
+    steps = 6
+    common = [*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--steps", str(steps),
+              "--no-cost-probe"]
+    run = tmp_path / "killed"
+    ckpt_path = run / "checkpoints" / "last.pt"
+    proc = subprocess.Popen(_cli(*common, "--run-dir", str(run), "--checkpoint-every", "1"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        killed_at = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            if ckpt_path.is_file():
+                killed_at = load_checkpoint(ckpt_path).step
+                if killed_at >= 1:
+                    os.kill(proc.pid, signal.SIGKILL)
+                    break
+            time.sleep(0.05)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    assert killed_at is not None and killed_at < steps
+    # the atomic writes left a loadable checkpoint, whatever the moment of the kill
+    assert load_checkpoint(ckpt_path).step >= killed_at
+
+    # without --resume the run folder is protected
+    with pytest.raises(ConfigError, match="--resume"):
+        main([*common, "--run-dir", str(run)])
+    # a resumed run must not silently change the recipe
+    with pytest.raises(ConfigError, match="cannot resume"):
+        main([*common, "--run-dir", str(run), "--resume", "--lr", "0.01"])
+
+    assert main([*common, "--run-dir", str(run), "--resume"]) == 0
+    resumed = load_checkpoint(ckpt_path)
+    assert resumed.step == steps
+
+    # the same run without interruption ends with the same weights (deterministic, same batches)
+    straight = tmp_path / "straight"
+    assert main([*common, "--run-dir", str(straight)]) == 0
+    reference = load_checkpoint(straight / "checkpoints" / "last.pt")
+    assert reference.step == steps
+    for k, v in reference.model_state.items():
+        assert torch.allclose(v.float(), resumed.model_state[k].float(), atol=1e-5), k
+
+
+@pytest.mark.slow
+def test_two_process_ddp_with_gloo(synth_root, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "fusionmapping.cli", "train-depth", *_data_args(synth_root), "--poses", "gt", *TINY,
+           "--batch-size", "1", "--fusion", "ef2", "--steps", "3", "--run-dir", str(run), "--device", "cpu",
+           "--no-cost-probe"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads((run / "run.json").read_text())
+    assert info["world_size"] == 2 and info["final_step"] == 3
+    assert info["ddp_replicas_in_sync"] is True
+    assert load_checkpoint(run / "checkpoints" / "last.pt").step == 3
+    assert proc.stdout.count('"final_step": 3') == 1  # only rank 0 reports
+
+
+def test_dataset_samples_match_the_scene(synth_root):
+    from fusionmapping.geometry import invert_T
+    from fusionmapping.train import camera_poses
+
+    seq = open_sequence(synth_root, "00")
+    P = camera_poses(seq, "gt")
+    ds = DepthDataset(seq, P, height=64, width=192, with_lidar=True, cache_frames=2)
+    assert len(ds) == len(seq) - 2  # every frame with both neighbours
+    s = ds[0]  # target frame 1, sources 0 and 2
+    assert int(s.index) == 1
+    assert s.image.shape == (3, 64, 192) and s.sources.shape == (2, 3, 64, 192)
+    assert 0.0 <= float(s.image.min()) and float(s.image.max()) <= 1.0
+    for j, f in enumerate((0, 2)):
+        assert np.allclose(s.T_source_target[j].numpy(), invert_T(P[f]) @ P[1], atol=1e-5)
+    K = seq.calib.K
+    assert np.allclose(s.K.numpy(), [[K[0, 0] * 192 / seq.calib.width, 0, K[0, 2] * 192 / seq.calib.width],
+                                     [0, K[1, 1] * 64 / seq.calib.height, K[1, 2] * 64 / seq.calib.height],
+                                     [0, 0, 1]], rtol=1e-5)
+    # the 3D-Mask (real laser extraction + mask builder) at network resolution, depth from GT scene
+    gt = seq[1].gt_depth_m
+    import cv2
+
+    gt_small = cv2.resize(gt, (192, 64), interpolation=cv2.INTER_NEAREST)
+    mask = s.mask_depth_m[0].numpy()
+    assert mask.shape == (64, 192) and (mask > 0).mean() > 0.05
+    inside = (mask > 0) & (gt_small > 0)
+    assert np.median(np.abs(mask[inside] - gt_small[inside]) / gt_small[inside]) < 0.1
+    # the sparse LiDAR depth agrees with the GT depth where both exist
+    lidar = s.lidar_depth_m[0].numpy()
+    both = (lidar > 0) & (gt_small > 0)
+    assert both.sum() > 100
+    assert np.median(np.abs(lidar[both] - gt_small[both]) / gt_small[both]) < 0.05
+    # the cache is bounded
+    for i in range(len(ds)):
+        ds[i]
+    assert len(ds._cache) <= 2
+    batch = collate_depth([ds[0], ds[1]])
+    assert batch.image.shape == (2, 3, 64, 192) and batch.T_source_target.shape == (2, 2, 4, 4)
+    assert batch.lidar_depth_m.shape == (2, 1, 64, 192) and batch.index.tolist() == [1, 2]
+
+
+def test_encoder_weights_option_starts_the_image_branch_from_the_file(tmp_path):
+    from fusionmapping.models.resnet import ResNet
+    from fusionmapping.train import _build_model, _Dist
+
+    torch.manual_seed(5)
+    donor = ResNet("resnet18")
+    path = tmp_path / "resnet18-imagenet.pth"
+    torch.save(donor.state_dict() | {"fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}, path)
+    cfg = TrainDepthConfig(model=DepthNetConfig(fusion="ef1", height=64, width=192), encoder_weights=path)
+    model, _, start = _build_model(cfg, _Dist(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")), None)
+    assert start == 0
+    for k, v in donor.state_dict().items():
+        assert torch.equal(model.encoder.image.state_dict()[k], v), k
+
+
+def test_user_errors_are_one_line_messages(tmp_path, capsys):
+    from fusionmapping import cli
+
+    assert cli.main(["train-depth", "--sequence", "05"]) == 2
+    assert "--sequence needs --data-root" in capsys.readouterr().err
+    assert cli.main(["train-depth", "--run-dir", str(tmp_path / "r"), "--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+    assert cli.main(["train-depth", "--steps", "0"]) == 2
+    assert "must be positive" in capsys.readouterr().err
