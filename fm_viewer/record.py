@@ -1,0 +1,514 @@
+"""Session recording: run the pipeline over frames and write a replayable session folder.
+
+``fm-viewer record --sequence ID [--data-root ROOT] [--frames A:B] [--every N] [--variant V]``
+writes ``<sessions-dir>/<YYYYmmdd-HHMMSS>_<name>/`` with
+
+* ``session.rrd``  the rerun recording (layout: :mod:`fm_viewer.rr_log`), flushed after every
+  frame, so a recording killed mid-way still opens up to the last flushed frame;
+* ``run.json``     what produced it: resolved config, sequence, checkpoints, git commit,
+  versions of fusionmapping, torch, rerun-sdk, viser; status ``recording`` / ``complete`` /
+  ``interrupted`` / ``failed``; size in MB and MB per frame;
+* ``metrics.json`` per-frame metrics, notes and timings plus a summary (mean / median / min /
+  max per metric), rewritten atomically after every frame;
+* ``bookmarks.json`` the bookmarks (frame, note) when there are any (the viewer's Record control);
+
+and points ``<sessions-dir>/latest`` at it (a relative symlink replaced atomically).
+
+The viewer's Record control calls :func:`record_session` with the results it already has.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import importlib.metadata
+import logging
+import math
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Literal
+
+import numpy as np
+
+from . import _api
+from . import rr_log
+
+logger = logging.getLogger(__name__)
+
+RRD_NAME = "session.rrd"
+RUN_NAME = "run.json"
+METRICS_NAME = "metrics.json"
+BOOKMARKS_NAME = "bookmarks.json"
+LATEST_NAME = "latest"
+
+_METRIC_KEYS = (
+    "abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3",
+    "emd_hat", "emd_tilde", "efs_hat", "efs_tilde", "num_long_tail", "num_misaligned",
+)
+
+
+# -- session folders ---------------------------------------------------------------------
+def _safe_name(name: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9._+-]+", "-", name).strip("-.")
+    return s or "session"
+
+
+def new_session_dir(sessions_dir: str | Path, name: str, *, now: _dt.datetime | None = None) -> Path:
+    """Create and return ``sessions_dir/<YYYYmmdd-HHMMSS>_<name>`` (``-2``, ``-3``... if taken)."""
+    sessions_dir = Path(sessions_dir)
+    sessions_dir.mkdir(parents=True, exist_ok=True)
+    stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
+    base = f"{stamp}_{_safe_name(name)}"
+    for k in range(1, 1000):
+        path = sessions_dir / (base if k == 1 else f"{base}-{k}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise _api.DataError(sessions_dir, f"cannot create a new session folder named {base!r}")
+
+
+def update_latest(session_dir: str | Path) -> Path:
+    """Point ``<parent>/latest`` at ``session_dir`` (relative symlink, atomic replace)."""
+    session_dir = Path(session_dir)
+    link = session_dir.parent / LATEST_NAME
+    if link.exists() and not link.is_symlink():
+        raise _api.DataError(link, "exists and is not a symlink; not replacing it with the 'latest' link")
+    tmp = session_dir.parent / f".{LATEST_NAME}.{os.getpid()}.tmp"
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    os.symlink(session_dir.name, tmp)
+    os.replace(tmp, link)
+    return link
+
+
+# -- provenance ----------------------------------------------------------------------------
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def versions() -> dict[str, str | None]:
+    """Installed versions of the packages a recording depends on (without importing them)."""
+    out = {
+        "fusionmapping": _version("fusionmapping-studio"),
+        "torch": _version("torch"),
+        "rerun-sdk": _version("rerun-sdk"),
+        "viser": _version("viser"),
+        "numpy": _version("numpy"),
+    }
+    out["python"] = platform.python_version()
+    return out
+
+
+def git_info(path: str | Path | None = None) -> dict[str, Any]:
+    """``{"commit": sha | None, "dirty": bool | None}`` of the checkout holding ``path``."""
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    info: dict[str, Any] = {"commit": None, "dirty": None}
+    try:
+        sha = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        if sha.returncode == 0:
+            info["commit"] = sha.stdout.strip()
+            st = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True, timeout=5)
+            info["dirty"] = bool(st.stdout.strip()) if st.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
+
+
+# -- metrics -------------------------------------------------------------------------------
+def frame_record(result: Any) -> dict[str, Any]:
+    """The metrics.json row of one FusionResult."""
+    f = result.frame
+    row: dict[str, Any] = {"index": int(f.index), "name": f.name, "timestamp_s": float(f.timestamp_s),
+                           "variant": result.variant}
+    row.update({k: (None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
+                for k, v in result.metrics.as_dict().items()})
+    row["num_points_hat"] = int(len(result.pl_hat_velo))
+    row["mask_coverage"] = float(result.mask.coverage)
+    row["laser_hits"] = int(result.laser.num_hits)
+    row["has_local_map"] = result.local_map is not None
+    row["notes"] = [str(n) for n in result.notes]
+    row["timings_ms"] = {str(k): float(v) for k, v in result.timings_ms.items()}
+    return row
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, dict[str, float | int]]:
+    """Mean / median / min / max / count per metric over the frames that have it."""
+    out: dict[str, dict[str, float | int]] = {}
+    keys = list(_METRIC_KEYS) + sorted({f"timing_ms/{k}" for r in rows for k in r.get("timings_ms", {})})
+    for key in keys:
+        if key.startswith("timing_ms/"):
+            vals = [r["timings_ms"][key[10:]] for r in rows if key[10:] in r.get("timings_ms", {})]
+        else:
+            vals = [r.get(key) for r in rows]
+        vals = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+        if not vals:
+            continue
+        a = np.asarray(vals)
+        out[key] = {"mean": float(a.mean()), "median": float(np.median(a)), "min": float(a.min()),
+                    "max": float(a.max()), "count": int(len(a))}
+    return out
+
+
+# -- the recorder --------------------------------------------------------------------------
+@dataclass
+class SessionSummary:
+    """What :func:`record_session` wrote."""
+
+    session_dir: Path
+    rrd_path: Path
+    num_frames: int
+    rrd_bytes: int
+    status: Literal["complete", "interrupted", "failed", "empty"]
+    seconds: float
+    frame_indices: list[int] = field(default_factory=list)
+
+    @property
+    def mb_per_frame(self) -> float:
+        return self.rrd_bytes / 1e6 / max(self.num_frames, 1)
+
+
+def record_session(
+    results: Iterable[Any],
+    out_dir: str | Path,
+    *,
+    run_info: dict[str, Any] | None = None,
+    bookmarks: Iterable[tuple[int, str]] | dict[int, str] = (),
+    poses_world_velo: np.ndarray | None = None,
+    options: rr_log.LogOptions = rr_log.LogOptions(),
+    total: int | None = None,
+    progress: bool = False,
+    link_latest: bool = True,
+    recording_name: str | None = None,
+) -> SessionSummary:
+    """Write the FusionResults of ``results`` (any iterable, consumed lazily) into ``out_dir``.
+
+    Args:
+        results: FusionResults in the order to record them (e.g. a generator over the pipeline).
+        out_dir: the session folder (made if missing; see :func:`new_session_dir`). Existing
+            files of a previous recording there are replaced.
+        run_info: provenance stored in ``run.json`` (config, sequence, checkpoints, command);
+            versions and the git commit are added here.
+        bookmarks: ``{frame: note}`` or ``(frame, note)`` pairs; stored in run.json and logged
+            as TextLog on the ``bookmarks`` entity.
+        poses_world_velo: (N, 4, 4) poses indexed by frame index, used instead of each frame's
+            own ``T_world_velo`` (e.g. odometry poses on sequences without ground truth).
+        options: what to log and how densely.
+        total: number of frames expected (for the progress bar).
+        progress: show a tqdm progress bar on stderr.
+        link_latest: point ``<parent>/latest`` at this session once a frame is recorded.
+        recording_name: human-readable name shown by the rerun viewer.
+
+    The rerun file is flushed after every frame and ``metrics.json`` rewritten atomically, so
+    a process killed mid-way leaves a session that opens up to the last finished frame. An
+    exception from ``results`` stops the recording (status ``failed``) and is re-raised after
+    the files are closed; KeyboardInterrupt ends it as ``interrupted``.
+    """
+    import rerun as rr
+    from tqdm.auto import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rrd_path = out_dir / RRD_NAME
+    marks = sorted(dict(bookmarks).items())
+    run: dict[str, Any] = dict(run_info or {})
+    run.setdefault("created", _dt.datetime.now().astimezone().isoformat(timespec="seconds"))
+    run["versions"] = versions()
+    run["git"] = git_info()
+    run["bookmarks"] = [{"frame": int(i), "note": str(n)} for i, n in marks]
+    run["log_options"] = asdict(options)
+    run["rerun"] = {"file": RRD_NAME, "application_id": rr_log.APPLICATION_ID,
+                    "recording_id": out_dir.name, "timelines": [rr_log.FRAME_TIMELINE, rr_log.TIME_TIMELINE]}
+    run["status"] = "recording"
+    _api.atomic_write_json(out_dir / RUN_NAME, run)
+    if marks:
+        _api.atomic_write_json(out_dir / BOOKMARKS_NAME, {"bookmarks": run["bookmarks"]})
+
+    rec = rr.RecordingStream(rr_log.APPLICATION_ID, recording_id=out_dir.name)
+    rec.set_sinks(rr.FileSink(str(rrd_path)), default_blueprint=rr_log.default_blueprint())
+    rec.send_recording_name(recording_name or out_dir.name)
+    logger_ = rr_log.FrameLogger(rec, options)
+    rows: list[dict[str, Any]] = []
+    layer_points: dict[str, int] = {}
+    status: str = "empty"
+    error: BaseException | None = None
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, desc=f"recording {out_dir.name}", unit="frame", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True)
+    try:
+        for result in results:
+            idx = int(result.frame.index)
+            pose = None
+            if poses_world_velo is not None and 0 <= idx < len(poses_world_velo):
+                pose = poses_world_velo[idx]
+            counts = logger_.log(result, T_world_velo=pose)
+            for k, v in counts.items():
+                layer_points[k] = layer_points.get(k, 0) + v
+            rec.flush()
+            rows.append(frame_record(result))
+            _write_metrics(out_dir, rows)
+            if link_latest and len(rows) == 1:
+                update_latest(out_dir)
+            bar.update(1)
+            bar.set_postfix_str(f"{rrd_path.stat().st_size / 1e6 / len(rows):.2f} MB/frame")
+        status = "complete" if rows else "empty"
+    except KeyboardInterrupt as e:
+        status, error = "interrupted", e
+    except BaseException as e:  # noqa: BLE001 - recorded in run.json, then re-raised
+        status, error = "failed", e
+    finally:
+        bar.close()
+        with contextlib.suppress(Exception):
+            rr_log.log_bookmarks(rec, marks)
+        rec.flush()
+        rec.disconnect()  # closes the file sink and writes rerun's footer
+
+    seconds = time.perf_counter() - t0
+    size = rrd_path.stat().st_size if rrd_path.exists() else 0
+    n = len(rows)
+    _write_metrics(out_dir, rows)
+    run.update({
+        "status": status,
+        "num_frames": n,
+        "frame_indices": [r["index"] for r in rows],
+        "seconds": round(seconds, 3),
+        "rrd_bytes": size,
+        "rrd_mb": round(size / 1e6, 3),
+        "mb_per_frame": round(size / 1e6 / n, 3) if n else None,
+        "mean_points_per_frame": {k: round(v / n, 1) for k, v in layer_points.items()} if n else {},
+    })
+    if error is not None:
+        run["error"] = f"{type(error).__name__}: {error}"
+    _api.atomic_write_json(out_dir / RUN_NAME, run)
+    summary = SessionSummary(session_dir=out_dir, rrd_path=rrd_path, num_frames=n, rrd_bytes=size,
+                             status=status, seconds=seconds, frame_indices=[r["index"] for r in rows])
+    if error is not None:
+        raise error
+    return summary
+
+
+def _write_metrics(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    _api.atomic_write_json(out_dir / METRICS_NAME, {"frames": rows, "num_frames": len(rows),
+                                                    "summary": summarize(rows)})
+
+
+# -- command line --------------------------------------------------------------------------
+VARIANTS = ("none", "ef1", "ef2", "ef3", "laser-only")
+
+
+@dataclass
+class RecordConfig:
+    """Run the pipeline over frames of a sequence and record a rerun session.
+
+    Example: fm-viewer record --sequence 05 --data-root ~/kitti --frames 0:200 --every 5
+    """
+
+    sequence: str | None = None
+    """Sequence id (05, 2011_09_26_drive_0001_sync, ...). Default: the bundled synthetic sequence."""
+    data_root: Path | None = None
+    """Folder holding the sequence; default $KITTI_ROOT when --sequence is given."""
+    frames: str = ":"
+    """Frame range A:B (end exclusive; A: and :B allowed) or one index."""
+    every: int = 1
+    """Record every N-th frame of the range."""
+    variant: str | None = None
+    """Fusion variant of F_est: none, ef1, ef2, ef3 or laser-only (no network). Default: ef2 when
+    its checkpoint is there (shipped weights or --checkpoints-dir), else laser-only."""
+    refine: bool | None = None
+    """Run F_refine: default when a refine checkpoint for the variant exists."""
+    depth_checkpoint: Path | None = None
+    """Depth checkpoint (default: depth_<variant>.pt in --checkpoints-dir or the shipped weights)."""
+    refine_checkpoint: Path | None = None
+    """F_refine checkpoint (default: refine_<variant>.pt next to the depth checkpoint)."""
+    checkpoints_dir: Path | None = None
+    """Folder with depth_<variant>.pt / refine_<variant>.pt (default: the shipped weights)."""
+    laser_source: Literal["extracted", "native"] = "extracted"
+    """2D laser: sliced out of the Velodyne scan, or the synthetic planar scanner's own scan."""
+    pose_source: Literal["odometry", "ground-truth"] = "odometry"
+    """Poses for Map_t and the trajectory: kiss-icp LiDAR odometry or the sequence's ground truth."""
+    stride: int = 2
+    """Back-project every stride-th pixel into pseudo-LiDAR."""
+    compute_emd: bool = True
+    """Compute EMD per frame (the slowest metric, ~0.4 s per cloud)."""
+    sessions_dir: Path = Path("sessions")
+    """Where session folders and the `latest` link go."""
+    name: str | None = None
+    """Session name (default: <sequence>_<variant>[+refine])."""
+    jpeg_quality: int = 85
+    """JPEG quality of the logged camera image."""
+    pl_max_points: int = 60_000
+    """hat / tilde PL_t points logged per frame (uniform decimation beyond)."""
+    map_max_points: int = 40_000
+    """Map_t points logged per frame (voxel + uniform decimation beyond)."""
+    lidar_max_points: int = 20_000
+    """Velodyne points logged per frame (0: none)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+def parse_range(spec: str, n: int, every: int = 1) -> list[int]:
+    """``"A:B"`` / ``"A:"`` / ``":B"`` / ``"I"`` -> frame indices of an ``n``-frame sequence."""
+    if every < 1:
+        raise _api.ConfigError(f"--every must be >= 1, got {every}")
+    s = spec.strip()
+    try:
+        if ":" in s:
+            a, _, b = s.partition(":")
+            idx = list(range(*slice(int(a) if a else None, int(b) if b else None).indices(n)))[::every]
+        else:
+            i = int(s)
+            if not -n <= i < n:
+                raise _api.ConfigError(f"--frames {i} out of range: the sequence has {n} frames")
+            idx = [i % n]
+    except ValueError:
+        raise _api.ConfigError(f"cannot read --frames {spec!r}: use A:B (end exclusive) or one index") from None
+    if not idx:
+        raise _api.ConfigError(f"--frames {spec!r} selects no frame of a {n}-frame sequence")
+    return idx
+
+
+def _open_sequence(cfg: RecordConfig):
+    if cfg.sequence is None and cfg.data_root is None:
+        root, seq_id = _api.default_sequence()
+        return _api.open_sequence(root, seq_id)
+    root = cfg.data_root or (Path(os.environ["KITTI_ROOT"]) if os.environ.get("KITTI_ROOT") else None)
+    if root is None:
+        raise _api.ConfigError("--sequence given without --data-root (and $KITTI_ROOT is not set)")
+    if cfg.sequence is None:
+        raise _api.ConfigError(f"--sequence is needed with --data-root {root}")
+    return _api.open_sequence(root, cfg.sequence)
+
+
+def _file_info(path: Path | None) -> dict[str, Any] | None:
+    if path is None:
+        return None
+    import hashlib
+
+    p = Path(path)
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"path": str(p.resolve()), "bytes": p.stat().st_size, "sha256": h.hexdigest()}
+
+
+def default_variant(cfg: RecordConfig) -> str | None:
+    """ef2 when its depth checkpoint can be found, else the network-free laser-only; None when
+    --depth-checkpoint is given (its own variant is used)."""
+    if cfg.depth_checkpoint is not None:
+        return None
+    ef2 = cfg.checkpoints_dir / "depth_ef2.pt" if cfg.checkpoints_dir else _api.default_depth_checkpoint("ef2")
+    return "ef2" if Path(ef2).is_file() else "laser-only"
+
+
+def _checkpoint_path(cfg: RecordConfig, kind: str, variant: str) -> Path:
+    if cfg.checkpoints_dir is not None:
+        return Path(cfg.checkpoints_dir) / f"{kind}_{variant}.pt"
+    if kind == "depth":
+        return Path(_api.default_depth_checkpoint(variant))
+    return Path(_api.default_refine_checkpoint(variant))
+
+
+def build_pipeline(cfg: RecordConfig):
+    """(Pipeline, depth checkpoint or None, refine checkpoint or None) for a record config.
+
+    Checkpoints: ``--depth-checkpoint`` / ``--refine-checkpoint`` if given, else
+    ``depth_<variant>.pt`` / ``refine_<variant>.pt`` in ``--checkpoints-dir`` (default: the shipped
+    weights; next to ``--depth-checkpoint`` for the refine one). F_refine runs when its
+    checkpoint exists unless ``--no-refine``; ``--refine`` makes a missing one an error.
+    """
+    variant = cfg.variant if cfg.variant is not None else default_variant(cfg)
+    if cfg.variant is None and variant == "laser-only":
+        print("note: no ef2 depth checkpoint found; recording the laser-only variant", file=sys.stderr)
+    if variant is not None and variant not in VARIANTS:
+        raise _api.ConfigError(f"unknown --variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    depth: Path | None = None
+    if variant != "laser-only":
+        depth = Path(cfg.depth_checkpoint) if cfg.depth_checkpoint else _checkpoint_path(cfg, "depth", variant)
+        if not depth.is_file():
+            raise _api.ConfigError(f"{depth}: no depth checkpoint for variant {variant or '?'!r} "
+                                   "(pass --depth-checkpoint / --checkpoints-dir, or --variant laser-only)")
+    pcfg = _api.PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
+                               compute_emd=cfg.compute_emd,
+                               expected_variant=None if variant in (None, "laser-only") else variant)
+    refine: Path | None = Path(cfg.refine_checkpoint) if cfg.refine_checkpoint else None
+    if refine is None and cfg.refine is not False and variant is not None:
+        refine = (depth.parent / f"refine_{variant}.pt" if cfg.depth_checkpoint
+                  else _checkpoint_path(cfg, "refine", variant))
+        if not refine.is_file():
+            if cfg.refine:
+                raise _api.ConfigError(f"{refine}: no F_refine checkpoint for variant {variant!r} "
+                                       "(pass --refine-checkpoint, or --no-refine)")
+            refine = None
+    if cfg.refine is False:
+        refine = None
+    pipe = _api.Pipeline.from_checkpoints(depth_ckpt=depth, refine_ckpt=refine, config=pcfg)
+    return pipe, depth, refine
+
+
+def _jsonable_config(obj: Any) -> Any:
+    import dataclasses
+
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _jsonable_config(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable_config(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): _jsonable_config(v) for k, v in obj.items()}
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (np.generic,)):
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    return repr(obj)
+
+
+def main(argv: list[str] | None = None, prog: str = "fm-viewer record") -> int:
+    import tyro
+
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cfg = tyro.cli(RecordConfig, args=argv, prog=prog)
+    seq = _open_sequence(cfg)
+    indices = parse_range(cfg.frames, len(seq), cfg.every)
+    pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
+    variant = pipe.variant + ("+refine" if refine_ckpt is not None else "")
+    name = cfg.name or f"{seq.name}_{variant}"
+    poses, pose_source, pose_note = pipe.poses_world_velo(seq)
+    if pose_note:
+        print(f"note: {pose_note}", file=sys.stderr)
+    session = new_session_dir(cfg.sessions_dir, name)
+    run_info = {
+        "command": ["fm-viewer", "record", *argv],
+        "config": _jsonable_config(cfg),
+        "sequence": {"name": seq.name, "root": str(seq.root), "layout": seq.layout, "num_frames": len(seq),
+                     "synthetic": bool(seq.is_synthetic)},
+        "frames_requested": indices,
+        "pipeline": {"variant": variant, "config": _jsonable_config(pipe.config),
+                     "depth_checkpoint": _file_info(depth_ckpt), "refine_checkpoint": _file_info(refine_ckpt),
+                     "pose_source": pose_source},
+    }
+    print(f"recording {len(indices)} frame(s) of {seq.name} [{variant}] into {session}", file=sys.stderr)
+    results = (pipe.process(seq, i) for i in indices)
+    summary = record_session(results, session, run_info=run_info, poses_world_velo=poses,
+                             options=rr_log.LogOptions(jpeg_quality=cfg.jpeg_quality, pl_max_points=cfg.pl_max_points,
+                                                       map_max_points=cfg.map_max_points,
+                                                       lidar_max_points=cfg.lidar_max_points),
+                             total=len(indices), progress=cfg.progress, recording_name=name)
+    print(f"wrote {summary.rrd_path} ({summary.num_frames} frames, {summary.rrd_bytes / 1e6:.1f} MB, "
+          f"{summary.mb_per_frame:.2f} MB/frame, {summary.seconds:.1f} s)", file=sys.stderr)
+    print(summary.session_dir)
+    return 0

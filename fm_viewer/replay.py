@@ -1,0 +1,254 @@
+"""Session replay: serve rerun's web viewer on localhost for a recorded session.
+
+``fm-viewer replay [SESSION_DIR_or_rrd]`` (default ``sessions/latest``) starts rerun's gRPC
+server and web viewer for the recording and prints the URL; ``--native`` opens the native
+viewer instead where a display exists.
+
+Why the rerun CLI and not ``rr.serve_grpc`` + ``rr.serve_web_viewer``: in rerun-sdk 0.41 both
+of those bind 0.0.0.0 and take no address (checked with ``ss -ltnp``), while the ``rerun``
+binary that ships in the same wheel takes ``--bind``. Replay runs that binary with
+``--serve-web --bind 127.0.0.1`` so a recording is never served to the network by accident;
+the recording's own blueprint (stored in the .rrd) is used. ``--engine sdk`` keeps the pure
+Python path (it warns when it binds all interfaces).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from . import _api
+from .record import LATEST_NAME, RRD_NAME
+
+
+@dataclass
+class ReplayConfig:
+    """Serve a recorded session in rerun's web viewer (or open the native viewer)."""
+
+    path: tyro.conf.Positional[Path] = Path("sessions") / LATEST_NAME
+    """Session folder (holding session.rrd) or an .rrd file; default: sessions/latest."""
+    host: str = "127.0.0.1"
+    """Address the web viewer and the gRPC server bind to."""
+    web_port: int = 9090
+    """HTTP port of the web viewer (the next free one is used when taken)."""
+    grpc_port: int = 9876
+    """Port of rerun's gRPC server that streams the recording (next free one when taken)."""
+    native: bool = False
+    """Open rerun's native viewer instead (needs a display: $DISPLAY or $WAYLAND_DISPLAY)."""
+    engine: Literal["cli", "sdk"] = "cli"
+    """``cli``: the rerun binary with --bind (default); ``sdk``: rr.serve_grpc + rr.serve_web_viewer
+    (rerun 0.41 binds those to all interfaces)."""
+    server_memory_limit: str = "2GiB"
+    """How much of the recording the gRPC server keeps in memory for viewers that connect."""
+
+
+def resolve_rrd(path: str | Path) -> Path:
+    """The .rrd a session path names: ``DIR/session.rrd``, or the file itself."""
+    p = Path(path)
+    if p.is_dir():
+        rrd = p / RRD_NAME
+        if not rrd.is_file():
+            raise _api.DataError(p, f"is not a session folder: it has no {RRD_NAME}")
+        return rrd.resolve()
+    if p.is_file():
+        if p.suffix != ".rrd":
+            raise _api.DataError(p, "is not a rerun recording (expected a session folder or an .rrd file)")
+        return p.resolve()
+    if p.is_symlink():
+        raise _api.DataError(p, f"is a dangling link (to {os.readlink(p)!r}); record a session first")
+    hint = " (record one with `fm-viewer record`)" if p.name == LATEST_NAME else ""
+    raise _api.DataError(p, f"no such session folder or .rrd file{hint}")
+
+
+def has_footer(rrd: str | Path) -> bool:
+    """Whether the recording was closed properly (False: cut off, e.g. killed while recording;
+    rerun then scans the whole file). Raises DataError for a file rerun cannot read at all."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            RrdReader(str(rrd))
+        except (RuntimeError, OSError, ValueError) as e:
+            raise _api.DataError(rrd, f"is not a readable rerun recording ({e})") from None
+    return not any("no footer" in str(w.message) for w in caught)
+
+
+def rerun_binary() -> Path:
+    """The ``rerun`` executable shipped in the rerun-sdk wheel (rerun_cli/rerun)."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin:
+        exe = Path(spec.origin).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if exe.is_file():
+            return exe
+    found = shutil.which("rerun")
+    if found:
+        return Path(found)
+    raise _api.ConfigError("cannot find the rerun executable (rerun-sdk's rerun_cli); reinstall rerun-sdk")
+
+
+def port_is_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(host: str, start: int, *, avoid: set[int] = frozenset(), tries: int = 50) -> int:
+    for port in range(start, start + tries):
+        if port not in avoid and port_is_free(host, port):
+            return port
+    raise _api.ConfigError(f"no free port on {host} in {start}..{start + tries - 1}")
+
+
+def viewer_url(host: str, web_port: int, grpc_port: int) -> str:
+    grpc = f"rerun+http://{host}:{grpc_port}/proxy"
+    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc, safe='')}"
+
+
+def _wait_http(url: str, timeout_s: float, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise _api.FusionMappingError(f"rerun exited with code {proc.returncode} before serving {url}")
+        with contextlib.suppress(OSError):
+            with urllib.request.urlopen(url, timeout=1.0) as r:
+                if r.status == 200:
+                    return
+        time.sleep(0.1)
+    raise _api.FusionMappingError(f"rerun's web viewer did not answer at {url} within {timeout_s:.0f} s")
+
+
+class ReplayServer:
+    """rerun's web viewer + gRPC server for one recording (a child process); a context manager."""
+
+    def __init__(self, rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = 9090,
+                 grpc_port: int = 9876, server_memory_limit: str = "2GiB", startup_timeout_s: float = 30.0):
+        self.rrd = resolve_rrd(rrd)
+        self.complete = has_footer(self.rrd)
+        self.host = host
+        self.web_port = free_port(host, web_port)
+        self.grpc_port = free_port(host, grpc_port, avoid={self.web_port})
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+        self.url = viewer_url(shown, self.web_port, self.grpc_port)
+        self.log_path: Path | None = None
+        cmd = [str(rerun_binary()), str(self.rrd), "--serve-web", "--bind", host,
+               "--port", str(self.grpc_port), "--web-viewer-port", str(self.web_port),
+               "--server-memory-limit", server_memory_limit]
+        env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
+        self._log = tempfile.TemporaryFile()  # rerun's own log, quoted if it fails to start
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     stdin=subprocess.DEVNULL)
+        try:
+            _wait_http(f"http://{shown}:{self.web_port}/", startup_timeout_s, self.proc)
+        except _api.FusionMappingError as e:
+            tail = self.log_tail()
+            self.stop()
+            raise _api.FusionMappingError(f"{e}{': ' + tail if tail else ''}") from None
+        except BaseException:
+            self.stop()
+            raise
+
+    def log_tail(self, max_chars: int = 800) -> str:
+        """The end of rerun's output (ANSI colours stripped)."""
+        import re
+
+        try:
+            self._log.seek(0)
+            text = self._log.read().decode("utf-8", "replace")
+        except (OSError, ValueError):
+            return ""
+        return re.sub(r"\x1b\[[0-9;]*m", "", text).strip()[-max_chars:]
+
+    def wait(self) -> int:
+        return self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+    def __enter__(self) -> "ReplayServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _serve_sdk(rrd: Path, cfg: ReplayConfig) -> int:
+    """rr.serve_grpc + rr.serve_web_viewer, streaming the recording's chunks (binds 0.0.0.0)."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from . import rr_log
+
+    print("warning: rerun-sdk 0.41's serve_grpc/serve_web_viewer listen on all interfaces", file=sys.stderr)
+    rec = rr.RecordingStream(rr_log.APPLICATION_ID, recording_id=rrd.parent.name)
+    grpc_port = free_port("0.0.0.0", cfg.grpc_port)
+    web_port = free_port("0.0.0.0", cfg.web_port, avoid={grpc_port})
+    uri = rec.serve_grpc(grpc_port=grpc_port, default_blueprint=rr_log.default_blueprint(),
+                         server_memory_limit=cfg.server_memory_limit)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(str(rrd))
+    rec.send_chunks(reader.stream())
+    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
+    print(viewer_url("127.0.0.1", web_port, grpc_port), flush=True)
+    print("serving; Ctrl-C to stop", file=sys.stderr)
+    with contextlib.suppress(KeyboardInterrupt):
+        while True:
+            time.sleep(3600)
+    return 0
+
+
+def main(argv: list[str] | None = None, prog: str = "fm-viewer replay") -> int:
+    cfg = tyro.cli(ReplayConfig, args=argv, prog=prog)
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+    rrd = resolve_rrd(cfg.path)
+    if not has_footer(rrd):  # also refuses files that are not rerun recordings
+        print(f"note: {rrd} was not closed (recording interrupted); it replays up to its last flushed frame",
+              file=sys.stderr)
+    if cfg.native:
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise _api.ConfigError("--native needs a display ($DISPLAY / $WAYLAND_DISPLAY are unset); "
+                                   "drop --native to use the web viewer")
+        return subprocess.call([str(rerun_binary()), str(rrd)],
+                               env=dict(os.environ, RERUN_TELEMETRY_ENABLED="false"))
+    if cfg.engine == "sdk":
+        return _serve_sdk(rrd, cfg)
+    server = ReplayServer(rrd, host=cfg.host, web_port=cfg.web_port, grpc_port=cfg.grpc_port,
+                          server_memory_limit=cfg.server_memory_limit)
+    if server.web_port != cfg.web_port or server.grpc_port != cfg.grpc_port:
+        print(f"note: port {cfg.web_port} or {cfg.grpc_port} was busy; using web {server.web_port}, "
+              f"gRPC {server.grpc_port}", file=sys.stderr)
+    print(f"replaying {rrd}", file=sys.stderr)
+    print(server.url, flush=True)
+    print("serving; Ctrl-C to stop", file=sys.stderr)
+    try:
+        return server.wait()
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        server.stop()

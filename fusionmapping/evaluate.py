@@ -1,0 +1,385 @@
+"""``fusionmapping eval``: the ablation table of the paper's Table I over a sequence.
+
+Rows (each names its checkpoint): ``laser-only`` (no network: 3D-Mask + ground plane),
+``none`` (Monodepth2 baseline), ``ef1``, ``ef2``, ``ef3`` and ``ef2+refine`` (ef2 + F_refine).
+
+Per frame, every row sees the same frame, laser scan, 3D-Mask and Map_t (built once with the
+pipeline's odometry poses). Columns:
+
+* 2D (:func:`fusionmapping.metrics.depth_metrics`): Eigen metrics of the predicted depth at
+  image resolution against the frame's projected LiDAR (KITTI protocol, 80 m cap), metric
+  (primary) and median-scaled; over all ground-truth pixels and over the pixels outside the
+  3D-Mask; on synthetic sequences also against the dense ground-truth depth. The refinement
+  row moves 3D points, not the depth image: its 2D cells are NA, as in the paper.
+* 3D (:mod:`fusionmapping.metrics` protocol): EMD and EFS of hat PL_t (tilde PL_t for the
+  refinement row) against Map_t; and the share of points labelled long tail / misaligned
+  (:mod:`fusionmapping.diagnostics`).
+
+Numbers are means over frames (each frame weighs the same). Markdown to stdout, or one JSON
+object with ``--json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+from .errors import ConfigError
+from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
+    project_lidar_depth
+
+logger = logging.getLogger(__name__)
+
+ROWS: tuple[str, ...] = ("laser-only", "none", "ef1", "ef2", "ef3", "ef2+refine")
+PROTOCOLS_2D: tuple[tuple[str, str, str], ...] = tuple(
+    (gt, region, scaling) for gt in ("lidar", "dense") for region in ("all", "outside_mask")
+    for scaling in ("metric", "median"))
+"""(ground truth, pixel set, scaling) combinations, keyed ``gt/region/scaling``."""
+
+
+@dataclass
+class EvalConfig:
+    """Evaluate the variants over a sequence and print the ablation table (paper Table I).
+
+    Example: fusionmapping eval --data-root ROOT --sequence 00 --frames 10:40 --json
+    """
+
+    data_root: Path | None = None
+    """Folder holding the sequence; default: the embedded synthetic sequence."""
+    sequence: str | None = None
+    """Sequence id (may be left out when the data root holds exactly one sequence)."""
+    frames: str | None = None
+    """Frame range ``A:B`` (B exclusive; either side may be empty), default all frames."""
+    json: bool = False
+    """Print one JSON object instead of Markdown tables."""
+    rows: tuple[str, ...] = ROWS
+    """Rows to evaluate, among laser-only, none, ef1, ef2, ef3, ef2+refine."""
+    weights_dir: Path | None = None
+    """Where default checkpoints are looked up (depth_<variant>.pt, refine_ef2.pt);
+    default: the package's shipped weights."""
+    ckpt_none: Path | None = None
+    """Depth checkpoint of the ``none`` row (default: weights_dir/depth_none.pt)."""
+    ckpt_ef1: Path | None = None
+    """Depth checkpoint of the ``ef1`` row."""
+    ckpt_ef2: Path | None = None
+    """Depth checkpoint of the ``ef2`` and ``ef2+refine`` rows."""
+    ckpt_ef3: Path | None = None
+    """Depth checkpoint of the ``ef3`` row."""
+    ckpt_refine: Path | None = None
+    """F_refine checkpoint of the ``ef2+refine`` row (default: weights_dir/refine_ef2.pt)."""
+    laser_source: Literal["extracted", "native"] = "extracted"
+    """Laser scan: sliced from the Velodyne scan, or the native planar scan (synthetic)."""
+    pose_source: Literal["odometry", "ground-truth"] = "odometry"
+    """Poses of Map_t: kiss-icp odometry or the sequence's ground truth."""
+    stride: int = 2
+    """Pseudo-LiDAR pixel stride."""
+    emd_points: int = 1024
+    """EMD subsample size per cloud (see fusionmapping.metrics)."""
+    emd_draws: int = 3
+    """EMD is averaged over this many subsamples per frame and cloud."""
+    no_emd: bool = False
+    """Skip EMD (the slowest metric)."""
+    output: Path | None = None
+    """Also write the JSON result to this file (atomically)."""
+    threads: int | None = None
+    """torch CPU threads (default: torch's choice)."""
+    progress: bool = True
+    """Show a progress bar on stderr."""
+
+
+def parse_frames(spec: str | None, n: int) -> range:
+    """``"A:B"`` -> range(A, B) within [0, n); ConfigError for anything else."""
+    if spec is None:
+        return range(n)
+    parts = spec.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        a = int(parts[0]) if parts[0].strip() else 0
+        b = int(parts[1]) if parts[1].strip() else n
+    except ValueError:
+        raise ConfigError(f"--frames must look like A:B (e.g. 10:40), got {spec!r}") from None
+    if a < 0:
+        a += n
+    if b < 0:
+        b += n
+    if not 0 <= a < b <= n:
+        raise ConfigError(f"--frames {spec}: the sequence has frames 0..{n - 1}, so need 0 <= A < B <= {n}")
+    return range(a, b)
+
+
+@dataclass
+class RowSpec:
+    name: str
+    depth_ckpt: Path | None
+    refine_ckpt: Path | None
+    skipped: str | None = None
+
+
+def row_specs(cfg: EvalConfig) -> list[RowSpec]:
+    """Checkpoint paths per row; a row whose *default* checkpoint is missing is skipped (with a
+    reason), an explicitly given path that is missing is an error at load time."""
+    from .pipeline import WEIGHTS_DIR
+
+    wdir = cfg.weights_dir or WEIGHTS_DIR
+    explicit = {"none": cfg.ckpt_none, "ef1": cfg.ckpt_ef1, "ef2": cfg.ckpt_ef2, "ef3": cfg.ckpt_ef3}
+    specs = []
+    for name in cfg.rows:
+        if name not in ROWS:
+            raise ConfigError(f"unknown row {name!r}; choose among {list(ROWS)}")
+        if name == "laser-only":
+            specs.append(RowSpec(name, None, None))
+            continue
+        variant = "ef2" if name == "ef2+refine" else name
+        depth = explicit[variant] or wdir / f"depth_{variant}.pt"
+        refine = (cfg.ckpt_refine or wdir / "refine_ef2.pt") if name == "ef2+refine" else None
+        spec = RowSpec(name, depth, refine)
+        if explicit[variant] is None and not depth.is_file():
+            spec.skipped = f"no checkpoint at {depth} (pass --ckpt-{variant})"
+        elif refine is not None and cfg.ckpt_refine is None and not refine.is_file():
+            spec.skipped = f"no checkpoint at {refine} (pass --ckpt-refine)"
+        specs.append(spec)
+    return specs
+
+
+@dataclass
+class RowResult:
+    name: str
+    checkpoint: str | None
+    refine_checkpoint: str | None
+    variant: str | None = None
+    skipped: str | None = None
+    metrics_2d: dict[str, dict | None] = field(default_factory=dict)
+    emd_m: float | None = None
+    efs_m2: float | None = None
+    emd_hat_m: float | None = None
+    efs_hat_m2: float | None = None
+    frames_3d: int = 0
+    long_tail_frac: float | None = None
+    misaligned_frac: float | None = None
+    ms_per_frame: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def _mean(values: list[float | None]) -> float | None:
+    v = [x for x in values if x is not None and np.isfinite(x)]
+    return float(np.mean(v)) if v else None
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Run the table; returns the JSON-able result (see the module docstring)."""
+    import torch
+
+    threads_before = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _evaluate(cfg)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _evaluate(cfg: EvalConfig) -> dict:
+    from scipy.spatial import cKDTree
+
+    from .data import available_sequences, open_sequence
+    from .diagnostics import discontinuity_band, label_points, point_errors
+    from .pipeline import Pipeline, PipelineConfig
+
+    root, seq_id = cfg.data_root, cfg.sequence
+    if root is None:
+        if seq_id is not None:
+            raise ConfigError("--sequence given without --data-root")
+        from .data.synth import default_sequence
+
+        root, seq_id = default_sequence()
+    if seq_id is None:
+        ids = available_sequences(root)
+        if len(ids) != 1:
+            raise ConfigError(f"--sequence is needed for {root} (sequences: {', '.join(ids) or 'none found'})")
+        seq_id = ids[0]
+    seq = open_sequence(root, seq_id)
+    frames = parse_frames(cfg.frames, len(seq))
+    cloud_cfg = CloudEvalConfig(num_points=cfg.emd_points, emd_draws=cfg.emd_draws)
+    pcfg = PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
+                          compute_metrics=False, cloud_eval=cloud_cfg)
+    specs = row_specs(cfg)
+    pipes: dict[str, Pipeline] = {}
+    results: dict[str, RowResult] = {}
+    for s in specs:
+        r = RowResult(s.name, str(s.depth_ckpt) if s.depth_ckpt else None,
+                      str(s.refine_ckpt) if s.refine_ckpt else None, skipped=s.skipped)
+        results[s.name] = r
+        if s.skipped:
+            continue
+        pipes[s.name] = Pipeline.from_checkpoints(depth_ckpt=s.depth_ckpt, refine_ckpt=s.refine_ckpt, config=pcfg)
+        r.variant = pipes[s.name].variant
+    map_pipe = Pipeline.laser_only(pcfg)   # builds Map_t once per frame for every row
+
+    per_row: dict[str, dict[str, list]] = {n: {"2d": {"/".join(p): [] for p in PROTOCOLS_2D}, "emd": [], "efs": [],
+                                               "emd_hat": [], "efs_hat": [], "lt": [], "ma": [], "ms": []}
+                                           for n in pipes}
+    map_notes: list[str] = []
+    iterator = frames
+    if cfg.progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(frames, desc=f"eval {seq.name}", unit="frame", file=sys.stderr)
+    for i in iterator:
+        frame = seq[i]
+        notes: list[str] = []
+        lm = map_pipe.local_map(seq, i, notes)
+        map_notes += [f"frame {i}: {n}" for n in notes]
+        tree = (cKDTree(np.asarray(lm.points_velo, np.float64), balanced_tree=False, compact_nodes=False)
+                if lm is not None else None)
+        gt_lidar = project_lidar_depth(frame.points_velo, frame.calib)
+        gts = {"lidar": gt_lidar, "dense": frame.gt_depth_m}
+        for name, pipe in pipes.items():
+            acc = per_row[name]
+            t0 = time.perf_counter()
+            res = pipe.process(seq, i, local_map=lm, frame=frame)
+            acc["ms"].append((time.perf_counter() - t0) * 1e3)
+            outside = res.mask.depth_m <= 0
+            if name != "ef2+refine":
+                for gt_name, region, scaling in PROTOCOLS_2D:
+                    gt = gts[gt_name]
+                    key = f"{gt_name}/{region}/{scaling}"
+                    if gt is None:
+                        continue
+                    acc["2d"][key].append(depth_metrics(res.depth_m, gt, outside if region == "outside_mask" else None,
+                                                        median_scaling=scaling == "median"))
+            if lm is None:
+                continue
+            cloud = res.pl_tilde_velo if res.pl_tilde_velo is not None else res.pl_hat_velo
+            c = cloud_metrics(cloud, lm.points_velo, cloud_cfg, frame.calib, compute_emd=not cfg.no_emd)
+            acc["emd"].append(c.emd_m)
+            acc["efs"].append(c.efs_m2)
+            if res.pl_tilde_velo is not None:
+                ch = cloud_metrics(res.pl_hat_velo, lm.points_velo, cloud_cfg, frame.calib,
+                                   compute_emd=not cfg.no_emd)
+                acc["emd_hat"].append(ch.emd_m)
+                acc["efs_hat"].append(ch.efs_m2)
+                errs = point_errors(cloud, lm.points_velo, tree)
+                lt, ma = label_points(errs, cloud, res.pl_uv, discontinuity_band(res.depth_m, pcfg.diagnostics),
+                                      pcfg.diagnostics)
+            else:
+                lt, ma = res.long_tail, res.misaligned
+            if len(cloud):
+                acc["lt"].append(float(lt.mean()))
+                acc["ma"].append(float(ma.mean()))
+            for n_ in res.notes:
+                if n_ not in results[name].notes:
+                    results[name].notes.append(n_)
+
+    for name, acc in per_row.items():
+        r = results[name]
+        for key, items in acc["2d"].items():
+            m = mean_depth_metrics(items)
+            r.metrics_2d[key] = m.as_dict() if m is not None else None
+        r.emd_m, r.efs_m2 = _mean(acc["emd"]), _mean(acc["efs"])
+        r.emd_hat_m, r.efs_hat_m2 = _mean(acc["emd_hat"]), _mean(acc["efs_hat"])
+        r.frames_3d = sum(v is not None for v in acc["efs"])
+        r.long_tail_frac, r.misaligned_frac = _mean(acc["lt"]), _mean(acc["ma"])
+        r.ms_per_frame = _mean(acc["ms"])
+    return {
+        "sequence": seq.name,
+        "data_root": str(root),
+        "layout": seq.layout,
+        "synthetic": bool(seq.is_synthetic),
+        "frames": [frames.start, frames.stop],
+        "num_frames": len(frames),
+        "laser_source": cfg.laser_source,
+        "pose_source": cfg.pose_source,
+        "cloud_protocol": asdict(cloud_cfg),
+        "map_notes": sorted(set(n.split(": ", 1)[1] for n in map_notes)) if map_notes else [],
+        "rows": [asdict(results[s.name]) for s in specs],
+    }
+
+
+def _fmt(v: float | None, digits: int = 3) -> str:
+    return "NA" if v is None else f"{v:.{digits}f}"
+
+
+def markdown(result: dict) -> str:
+    """The tables of ``result`` as Markdown."""
+    rows = result["rows"]
+    lines = [f"# Ablation on {result['sequence']} ({result['layout']}"
+             f"{', synthetic' if result['synthetic'] else ''}), frames {result['frames'][0]}:{result['frames'][1]} "
+             f"({result['num_frames']} frames)", ""]
+    cp = result["cloud_protocol"]
+    lines.append(f"3D protocol: crop x {cp['x_min_m']:g}..{cp['x_max_m']:g} m, |y| <= {cp['y_abs_max_m']:g} m, "
+                 f"z {cp['z_min_m']:g}..{cp['z_max_m']:g} m{' + camera frustum' if cp['frustum'] else ''}; "
+                 f"EMD exact on {cp['num_points']} points after {cp['emd_voxel_m']} m voxels, mean of "
+                 f"{cp['emd_draws']} draws (mean matched distance, m); EFS = PCL fitness score (m^2). Map_t poses: {result['pose_source']}.")
+    lines.append("")
+    head = "| row | AbsRel | SqRel | RMSE | RMSE log | d<1.25 | d<1.25^2 | d<1.25^3 |"
+    sep = "|---|" + "---|" * 7
+
+    def metric_cells(m: dict | None) -> str:
+        if m is None:
+            return " NA |" * 7
+        return "".join(f" {m[k]:.3f} |" for k in METRIC_NAMES)
+
+    lines += ["## Table I: metric depth vs projected LiDAR (all GT pixels); 3D vs Map_t", "",
+              head + " EMD (m) | EFS (m^2) | long tail % | misaligned % | ms/frame | checkpoint |",
+              sep + "---|" * 6]
+    for r in rows:
+        ck = r["checkpoint"] or "(no network)"
+        if r["refine_checkpoint"]:
+            ck += f" + {r['refine_checkpoint']}"
+        if r["skipped"]:
+            lines.append(f"| {r['name']} |" + " - |" * 12 + f" skipped: {r['skipped']} |")
+            continue
+        m = r["metrics_2d"].get("lidar/all/metric")
+        lt = None if r["long_tail_frac"] is None else 100 * r["long_tail_frac"]
+        ma = None if r["misaligned_frac"] is None else 100 * r["misaligned_frac"]
+        lines.append(f"| {r['name']} |{metric_cells(m)} {_fmt(r['emd_m'])} | {_fmt(r['efs_m2'], 4)} | "
+                     f"{_fmt(lt, 1)} | {_fmt(ma, 1)} | {_fmt(r['ms_per_frame'], 0)} | {ck} |")
+    titles = {"lidar/all/median": "median-scaled vs projected LiDAR (all GT pixels)",
+              "lidar/outside_mask/metric": "metric depth vs projected LiDAR, outside the 3D-Mask",
+              "lidar/outside_mask/median": "median-scaled vs projected LiDAR, outside the 3D-Mask",
+              "dense/all/metric": "metric depth vs dense ground-truth depth (all pixels)",
+              "dense/all/median": "median-scaled vs dense ground-truth depth (all pixels)",
+              "dense/outside_mask/metric": "metric depth vs dense ground-truth depth, outside the 3D-Mask",
+              "dense/outside_mask/median": "median-scaled vs dense ground-truth depth, outside the 3D-Mask"}
+    for key, title in titles.items():
+        if key.startswith("dense") and not result["synthetic"]:
+            continue
+        lines += ["", f"## {title}", "", head, sep]
+        for r in rows:
+            if r["skipped"]:
+                continue
+            lines.append(f"| {r['name']} |{metric_cells(r['metrics_2d'].get(key))}")
+    refine = [r for r in rows if r["name"] == "ef2+refine" and not r["skipped"]]
+    if refine:
+        r = refine[0]
+        lines += ["", f"ef2+refine: hat PL_t EMD {_fmt(r['emd_hat_m'])} m / EFS {_fmt(r['efs_hat_m2'], 4)} m^2 -> "
+                      f"tilde PL_t EMD {_fmt(r['emd_m'])} m / EFS {_fmt(r['efs_m2'], 4)} m^2 "
+                      f"(2D metrics NA: F_refine moves points, not the depth image)."]
+    if result["map_notes"]:
+        lines += ["", "Map_t notes: " + "; ".join(result["map_notes"])]
+    notes = [(r["name"], n) for r in rows for n in r["notes"]]
+    if notes:
+        lines += ["", "Notes:"] + [f"- {name}: {n}" for name, n in notes[:20]]
+    return "\n".join(lines)
+
+
+def main(argv: list[str], prog: str = "fusionmapping eval") -> int:
+    cfg = tyro.cli(EvalConfig, args=argv, prog=prog)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
+    result = evaluate(cfg)
+    if cfg.output is not None:
+        from .io import atomic_write_json
+
+        atomic_write_json(cfg.output, result)
+    print(json.dumps(result) if cfg.json else markdown(result))
+    return 0

@@ -1,0 +1,605 @@
+"""The per-frame pipeline: Frame -> :class:`~fusionmapping.result.FusionResult`.
+
+One object for the viewer, the recorder, the figures and the evaluation::
+
+    pipe = Pipeline.from_checkpoints(depth_ckpt="weights/depth_ef2.pt", refine_ckpt="weights/refine_ef2.pt")
+    result = pipe.process(sequence, index)       # FusionResult
+    save_bin("pl.bin", result.pl_tilde_velo)     # KITTI .bin (x, y, z, intensity)
+
+:meth:`Pipeline.process` reads as the table of contents of the paper's Fig. 2:
+
+1. load the frame;
+2. 2D laser scan L_t (the frame's native planar scan when ``laser_source="native"`` and it
+   has one, else sliced out of the Velodyne scan);
+3. 3D-Mask at image resolution (returned) and at network resolution (fed to F_est);
+4. F_est at network resolution, disparity upsampled bilinearly to the image size;
+   the ``laser-only`` variant (no network) instead fills the image from the 3D-Mask plus a
+   ground plane at the platform height (see :func:`laser_only_depth`);
+5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, depth capped
+   at ``max_depth_m``);
+6. F_refine -> tilde PL_t (when a refine checkpoint is loaded);
+7. Map_t from LiDAR-odometry poses (computed once per sequence and kept);
+8. per-point errors and long-tail / misaligned labels (:mod:`fusionmapping.diagnostics`);
+9. frame metrics: Eigen metrics against the frame's projected LiDAR (metric depth, all GT
+   pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.metrics`).
+
+Fallbacks never raise; they are written to ``FusionResult.notes``: empty laser scan or 3D-Mask
+(F_est runs with an all-zero mask, F_refine is the identity), no Map_t (no poses, or the map
+is empty: errors, labels and 3D metrics are left out), a frame near the start of the sequence
+(Map_t built from fewer scans), native laser asked for but absent (extracted instead).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .data.laser import LaserConfig, extract_laser_scan
+from .data.localmap import LocalMapConfig, build_local_map
+from .data.mask import MaskConfig, build_mask
+from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
+from .diagnostics import DiagnosticsConfig, diagnose, point_errors
+from .errors import CheckpointError, ConfigError
+from .geometry import backproject_pixels, transform_points
+from .io import atomic_write
+from .metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
+from .odometry import OdometryConfig, load_or_run_odometry
+from .result import FrameMetrics, FusionResult
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+"""Shipped checkpoints: ``depth_<variant>.pt`` and ``refine_ef2.pt``."""
+
+LASER_ONLY = "laser-only"
+
+
+def default_depth_checkpoint(variant: str) -> Path:
+    """Path of the shipped depth checkpoint of a fusion variant."""
+    return WEIGHTS_DIR / f"depth_{variant}.pt"
+
+
+def default_refine_checkpoint(variant: str = "ef2") -> Path:
+    """Path of the shipped F_refine checkpoint trained behind ``variant``."""
+    return WEIGHTS_DIR / f"refine_{variant}.pt"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the per-frame pipeline needs besides the checkpoints."""
+
+    laser_source: Literal["extracted", "native"] = "extracted"
+    """``extracted``: slice the Velodyne scan at the laser plane (what F_est is trained with);
+    ``native``: the frame's own planar scan where it has one (synthetic), else extracted."""
+    laser: LaserConfig | None = None
+    """Laser extraction; None = the defaults with the heights of synth.json on synthetic data."""
+    mask: MaskConfig = MaskConfig()
+    """3D-Mask band and segment joining."""
+    stride: int = 2
+    """Back-project every ``stride``-th pixel in u and v (1 = every pixel)."""
+    max_depth_m: float = 80.0
+    """Pseudo-LiDAR points deeper than this are dropped (KITTI's evaluation cap)."""
+    min_depth_m: float = 0.5
+    """... and shallower than this."""
+    refine: bool = True
+    """Run F_refine when a refine checkpoint is loaded."""
+    pose_source: Literal["odometry", "ground-truth"] = "odometry"
+    """Poses for Map_t: kiss-icp LiDAR odometry (the paper's LO module) or the sequence's GT."""
+    odometry: OdometryConfig = OdometryConfig()
+    """kiss-icp settings (results are cached on disk per sequence and config)."""
+    local_map: LocalMapConfig = LocalMapConfig()
+    """Scans merged into Map_t and its crop radius."""
+    compute_metrics: bool = True
+    """Compute the frame metrics (2D vs projected LiDAR, EFS; EMD if ``compute_emd``)."""
+    compute_emd: bool = True
+    """EMD is the costly metric (~0.4 s per cloud at 1024 points): switch off for live use."""
+    diagnostics: DiagnosticsConfig = DiagnosticsConfig()
+    """Long-tail / misalignment thresholds."""
+    cloud_eval: CloudEvalConfig = CloudEvalConfig()
+    """Crop and sample protocol of EMD / EFS."""
+    expected_variant: str | None = None
+    """If set, a depth checkpoint of another fusion variant is refused (CheckpointError)."""
+    network_size: tuple[int, int] | None = None
+    """If set, (height, width) the depth checkpoint must have been trained at."""
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"stride must be >= 1, got {self.stride}")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ConfigError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}")
+
+
+def laser_only_depth(mask: Mask3D, calib: Calibration, ground_z_velo_m: float, *,
+                     max_depth_m: float = 80.0) -> np.ndarray:
+    """A network-free depth image from the 3D-Mask and a ground plane ("laser-only" baseline).
+
+    The world is modelled as a flat ground at ``z_velo = ground_z_velo_m`` plus, in every image
+    column, a fronto-parallel wall at the laser's depth in that column (median 3D-Mask depth of the
+    column; columns without a mask take the nearest masked column's). Masked pixels keep the
+    mask depth; other pixels see whichever of ground and wall their ray meets first; rays that
+    meet neither (sky, no laser at all) get ``max_depth_m``.
+
+    Returns:
+        (H, W) float32 depth in metres at ``calib``'s resolution.
+    """
+    H, W = calib.height, calib.width
+    md = np.asarray(mask.depth_m, dtype=np.float64)
+    # ground: ray d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the z-depth)
+    Kinv = np.linalg.inv(calib.K)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T                 # (H, W, 3)
+    T = calib.T_velo_cam2
+    dz = rays @ T[2, :3]                                                      # velo z per unit depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = (ground_z_velo_m - T[2, 3]) / dz
+    t_ground = np.where((dz < 0) & (t_ground > 0), t_ground, np.inf)
+    # walls: per-column median mask depth, gaps filled from the nearest masked column
+    masked = md > 0
+    col = np.full(W, np.inf)
+    has = masked.any(axis=0)
+    if has.any():
+        med = np.array([np.median(md[masked[:, c], c]) for c in np.flatnonzero(has)])
+        cols = np.flatnonzero(has)
+        nearest = cols[np.clip(np.searchsorted(cols, np.arange(W)), 0, len(cols) - 1)]
+        left = cols[np.clip(np.searchsorted(cols, np.arange(W)) - 1, 0, len(cols) - 1)]
+        pick = np.where(np.abs(left - np.arange(W)) < np.abs(nearest - np.arange(W)), left, nearest)
+        col = np.full(W, np.nan)
+        col[cols] = med
+        col = col[pick]
+    depth = np.minimum(t_ground, col[None, :])
+    depth = np.where(masked, md, depth)
+    depth = np.where(np.isfinite(depth), np.minimum(depth, max_depth_m), max_depth_m)
+    return depth.astype(np.float32)
+
+
+def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 1, min_depth_m: float = 0.5,
+                      max_depth_m: float = 80.0) -> tuple[np.ndarray, np.ndarray]:
+    """hat PL_t from a depth image: ``(points_velo (N, 3) float32, uv (N, 2) int32)``.
+
+    Pixels on a ``stride`` grid with ``min_depth_m < depth <= max_depth_m`` are lifted with the
+    camera-2 intrinsics and moved into the Velodyne frame.
+    """
+    H, W = depth_m.shape
+    vv, uu = np.mgrid[0:H:stride, 0:W:stride]
+    d = depth_m[vv, uu]
+    keep = (d > min_depth_m) & (d <= max_depth_m) & np.isfinite(d)
+    uv = np.stack([uu[keep], vv[keep]], axis=1).astype(np.int32)
+    cam = backproject_pixels(calib.K, uv.astype(np.float64), d[keep].astype(np.float64))
+    velo = transform_points(calib.T_velo_cam2, cam).astype(np.float32)
+    return velo, uv
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+class Pipeline:
+    """Laser -> 3D-Mask -> F_est -> hat PL_t -> F_refine -> diagnostics, for one frame at a time.
+
+    Build with :meth:`from_checkpoints` (or :meth:`laser_only`). Keeps the odometry poses of
+    each sequence it has seen, so a sweep over a sequence runs odometry once.
+    """
+
+    def __init__(self, depth_net=None, refine_net=None, *, config: PipelineConfig = PipelineConfig(),
+                 depth_checkpoint: Path | None = None, refine_checkpoint: Path | None = None):
+        self.config = config
+        self.depth_net = depth_net.eval() if depth_net is not None else None
+        self.refine_net = refine_net.eval() if refine_net is not None else None
+        self.depth_checkpoint = Path(depth_checkpoint) if depth_checkpoint else None
+        self.refine_checkpoint = Path(refine_checkpoint) if refine_checkpoint else None
+        self._poses: dict[tuple[str, str], tuple[np.ndarray | None, str, str | None]] = {}
+
+    # -- construction ------------------------------------------------------------------------
+
+    @classmethod
+    def from_checkpoints(cls, *, depth_ckpt: str | Path | None = "shipped", refine_ckpt: str | Path | None = None,
+                         config: PipelineConfig = PipelineConfig()) -> "Pipeline":
+        """Load F_est and optionally F_refine.
+
+        Args:
+            depth_ckpt: a depth checkpoint; ``"shipped"`` (default) = the package's weights of
+                ``config.expected_variant`` (ef2 when unset); None = the ``laser-only`` variant.
+            refine_ckpt: an F_refine checkpoint, ``"shipped"`` for the package's, or None (no
+                refinement).
+
+        Raises:
+            CheckpointError: a file that is not such a checkpoint, one of another kind, a depth
+                checkpoint of another variant or resolution than ``config`` asks for, or a refine
+                checkpoint trained behind another depth variant / resolution.
+        """
+        from .models.depth import load_depth_checkpoint
+        from .models.refine import load_refine_checkpoint
+
+        want = config.expected_variant if config.expected_variant not in (None, LASER_ONLY) else "ef2"
+        if isinstance(depth_ckpt, str) and depth_ckpt == "shipped":
+            depth_ckpt = default_depth_checkpoint(want)
+            if not depth_ckpt.is_file():
+                raise CheckpointError(f"{depth_ckpt}: no shipped depth checkpoint for {want!r} (pass depth_ckpt=..., "
+                                      "or depth_ckpt=None for the laser-only variant)")
+        if isinstance(refine_ckpt, str) and refine_ckpt == "shipped":
+            refine_ckpt = default_refine_checkpoint(want)
+        depth_net = None
+        variant, size = LASER_ONLY, None
+        if depth_ckpt is not None:
+            depth_net, _ = load_depth_checkpoint(depth_ckpt)
+            variant = depth_net.config.fusion
+            size = (depth_net.config.height, depth_net.config.width)
+            if config.expected_variant is not None and variant != config.expected_variant:
+                raise CheckpointError(f"{depth_ckpt}: holds fusion variant {variant!r}, but the pipeline "
+                                      f"was asked for {config.expected_variant!r}")
+            if config.network_size is not None and tuple(config.network_size) != size:
+                raise CheckpointError(f"{depth_ckpt}: trained at {size[0]}x{size[1]}, but the pipeline "
+                                      f"was asked for {config.network_size[0]}x{config.network_size[1]}")
+        elif config.expected_variant not in (None, LASER_ONLY):
+            raise ConfigError(f"variant {config.expected_variant!r} needs a depth checkpoint")
+        refine_net = None
+        if refine_ckpt is not None:
+            refine_net, rck = load_refine_checkpoint(refine_ckpt)
+            want_v = rck.extra.get("depth_variant")
+            want_s = rck.extra.get("depth_resolution")
+            if want_v is not None and want_v != variant:
+                raise CheckpointError(f"{refine_ckpt}: F_refine was trained behind depth variant {want_v!r}, "
+                                      f"but the depth network is {variant!r}")
+            if want_s is not None and size is not None and tuple(want_s) != size:
+                raise CheckpointError(f"{refine_ckpt}: F_refine was trained behind a {want_s[0]}x{want_s[1]} "
+                                      f"depth network, this one runs at {size[0]}x{size[1]}")
+        return cls(depth_net, refine_net, config=config, depth_checkpoint=depth_ckpt, refine_checkpoint=refine_ckpt)
+
+    @classmethod
+    def laser_only(cls, config: PipelineConfig = PipelineConfig(), *,
+                   refine_ckpt: str | Path | None = None) -> "Pipeline":
+        """The network-free baseline: depth from the 3D-Mask and a ground plane."""
+        return cls.from_checkpoints(depth_ckpt=None, refine_ckpt=refine_ckpt, config=config)
+
+    @property
+    def variant(self) -> str:
+        return self.depth_net.config.fusion if self.depth_net is not None else LASER_ONLY
+
+    @property
+    def network_size(self) -> tuple[int, int] | None:
+        """(height, width) F_est runs at, None for laser-only."""
+        return None if self.depth_net is None else (self.depth_net.config.height, self.depth_net.config.width)
+
+    # -- stages ------------------------------------------------------------------------------
+
+    def laser_config(self, sequence: Sequence) -> LaserConfig:
+        if self.config.laser is not None:
+            return self.config.laser
+        from .datasets import laser_config_for
+
+        return laser_config_for(sequence)
+
+    def laser_scan(self, frame: Frame, sequence: Sequence, notes: list[str]) -> LaserScan:
+        if self.config.laser_source == "native":
+            if frame.gt_laser is not None:
+                return frame.gt_laser
+            notes.append("native laser scan asked for but the frame has none: extracted from the Velodyne scan")
+        scan = extract_laser_scan(frame.points_velo, self.laser_config(sequence))
+        if scan.num_hits == 0:
+            notes.append("empty laser scan: no Velodyne points at the laser plane")
+        return scan
+
+    def ground_z_velo(self, sequence: Sequence, laser: LaserScan) -> float:
+        """Ground height for the laser-only baseline: the platform's, else laser plane - 1.2 m."""
+        cfg = self.laser_config(sequence)
+        if cfg.ground_z_velo_m is not None:
+            return float(cfg.ground_z_velo_m)
+        if np.isfinite(laser.plane_z_velo_m):
+            return float(laser.plane_z_velo_m - cfg.laser_height_m)
+        return -1.73
+
+    @torch.no_grad()
+    def predict_depth(self, frame: Frame, laser: LaserScan) -> np.ndarray:
+        """F_est at network resolution, upsampled (bilinear in disparity) to the image: (H, W) metres."""
+        from .datasets import image_to_tensor
+
+        c = self.depth_net.config
+        img = image_to_tensor(frame.image, c.height, c.width)[None]                # (1, 3, h, w)
+        mask = None
+        if self.depth_net.uses_mask:
+            m = build_mask(laser, frame.calib.scaled(c.width, c.height), self.config.mask).depth_m
+            mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
+        depth = self.depth_net(img, mask).depth_full_m                              # (1, 1, h, w)
+        H, W = frame.calib.height, frame.calib.width
+        if (c.height, c.width) != (H, W):
+            disp = F.interpolate(1.0 / depth, size=(H, W), mode="bilinear", align_corners=False)
+            depth = 1.0 / disp
+        return depth[0, 0].numpy().astype(np.float32)
+
+    def poses_world_velo(self, sequence: Sequence) -> tuple[np.ndarray | None, str, str | None]:
+        """(poses or None, source name, note) for ``sequence``; computed once and kept."""
+        key = (str(getattr(sequence, "root", "")), str(sequence.name))
+        if key in self._poses:
+            return self._poses[key]
+        poses, source, note = None, self.config.pose_source, None
+        if self.config.pose_source == "ground-truth":
+            poses = sequence.poses_world_velo
+            if poses is None:
+                note = "no ground-truth poses for this sequence: no Map_t"
+        else:
+            try:
+                poses = load_or_run_odometry(sequence, self.config.odometry).poses_world_velo
+                source = "kiss-icp"
+            except Exception as e:  # noqa: BLE001 - a missing map is a fallback, not a crash
+                note = f"LiDAR odometry failed ({type(e).__name__}: {e}): no Map_t"
+                logger.warning(note)
+        self._poses[key] = (poses, source, note)
+        return self._poses[key]
+
+    def local_map(self, sequence: Sequence, index: int, notes: list[str]) -> LocalMap | None:
+        poses, source, note = self.poses_world_velo(sequence)
+        if poses is None:
+            notes.append(note or "no poses: no Map_t")
+            return None
+        cfg = self.config.local_map
+        try:
+            lm = build_local_map(sequence, index, poses, cfg, pose_source=source)
+        except Exception as e:  # noqa: BLE001 - a missing map is a fallback, not a crash
+            notes.append(f"Map_t could not be built ({type(e).__name__}: {e})")
+            return None
+        if len(lm.points_velo) == 0:
+            notes.append("Map_t is empty: errors and 3D metrics left out")
+            return None
+        if len(lm.frame_indices) < cfg.num_scans:
+            notes.append(f"Map_t built from {len(lm.frame_indices)} scan(s) instead of {cfg.num_scans} "
+                         "(frame near the start of the sequence)")
+        return lm
+
+    # -- the frame ---------------------------------------------------------------------------
+
+    def process(self, sequence: Sequence, index: int, *, local_map: LocalMap | None | Literal["auto"] = "auto",
+                frame: Frame | None = None) -> FusionResult:
+        """Run every stage on frame ``index`` of ``sequence``.
+
+        Args:
+            local_map: ``"auto"`` builds Map_t; pass one (or None for "no map") to reuse a map
+                built elsewhere (the evaluation shares one map across its variants).
+            frame: the already loaded frame, to skip reading it again.
+        """
+        cfg = self.config
+        timer = _Timer()
+        notes: list[str] = []
+        with timer("load"):
+            if frame is None:
+                frame = sequence[index]
+        with timer("laser"):
+            laser = self.laser_scan(frame, sequence, notes)
+        with timer("mask"):
+            mask = build_mask(laser, frame.calib, cfg.mask)
+            notes += [f"3D-Mask: {d}" for d in mask.diagnostics]
+            if not (mask.depth_m > 0).any():
+                notes.append("empty 3D-Mask: F_est sees no laser constraint")
+        with timer("f_est"):
+            if self.depth_net is None:
+                depth = laser_only_depth(mask, frame.calib, self.ground_z_velo(sequence, laser),
+                                         max_depth_m=cfg.max_depth_m)
+            else:
+                depth = self.predict_depth(frame, laser)
+        with timer("backproject"):
+            pl_hat, uv = backproject_depth(depth, frame.calib, stride=cfg.stride, min_depth_m=cfg.min_depth_m,
+                                           max_depth_m=cfg.max_depth_m)
+        pl_tilde = None
+        if self.refine_net is not None and cfg.refine:
+            from .models.refine import refine_points
+
+            with timer("refine"):
+                out = refine_points(self.refine_net, pl_hat, laser.points_velo,
+                                    laser_plane_z_m=laser.plane_z_velo_m if np.isfinite(laser.plane_z_velo_m) else 0.0)
+                pl_tilde = out.points_velo
+                notes += [f"F_refine: {n}" for n in out.notes]
+        with timer("local_map"):
+            lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
+        with timer("diagnostics"):
+            if lm is not None:
+                from scipy.spatial import cKDTree
+
+                tree = cKDTree(np.asarray(lm.points_velo, dtype=np.float64), balanced_tree=False,
+                               compact_nodes=False)
+                diag = diagnose(pl_hat, uv, depth, lm.points_velo, cfg.diagnostics, map_tree=tree)
+                errors_hat, long_tail, misaligned = diag.errors, diag.long_tail, diag.misaligned
+                errors_tilde = point_errors(pl_tilde, lm.points_velo, tree) if pl_tilde is not None else None
+            else:
+                errors_hat = errors_tilde = None
+                long_tail = np.zeros(len(pl_hat), bool)
+                misaligned = np.zeros(len(pl_hat), bool)
+        metrics = FrameMetrics(num_long_tail=int(long_tail.sum()), num_misaligned=int(misaligned.sum()))
+        if cfg.compute_metrics:
+            with timer("metrics"):
+                self._frame_metrics(metrics, frame, depth, pl_hat, pl_tilde, lm)
+        return FusionResult(frame=frame, laser=laser, mask=mask, depth_m=depth, pl_hat_velo=pl_hat, pl_uv=uv,
+                            pl_tilde_velo=pl_tilde, local_map=lm, errors_hat=errors_hat,
+                            errors_tilde=errors_tilde, long_tail=long_tail, misaligned=misaligned,
+                            metrics=metrics, variant=self.variant, notes=notes, timings_ms=timer.ms)
+
+    def _frame_metrics(self, m: FrameMetrics, frame: Frame, depth: np.ndarray, pl_hat: np.ndarray,
+                       pl_tilde: np.ndarray | None, lm: LocalMap | None) -> None:
+        gt = project_lidar_depth(frame.points_velo, frame.calib)
+        dm = depth_metrics(depth, gt)
+        if dm is not None:
+            for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3"):
+                setattr(m, k, getattr(dm, k))
+        if lm is None:
+            return
+        c = cloud_metrics(pl_hat, lm.points_velo, self.config.cloud_eval, frame.calib,
+                          compute_emd=self.config.compute_emd)
+        m.emd_hat, m.efs_hat = c.emd_m, c.efs_m2
+        if pl_tilde is not None:
+            c = cloud_metrics(pl_tilde, lm.points_velo, self.config.cloud_eval, frame.calib,
+                              compute_emd=self.config.compute_emd)
+            m.emd_tilde, m.efs_tilde = c.emd_m, c.efs_m2
+
+
+# -- export ----------------------------------------------------------------------------------------
+
+def _xyz(points: np.ndarray, dtype) -> np.ndarray:
+    a = np.asarray(points, dtype=dtype)
+    return a.reshape(-1, a.shape[-1])[:, :3] if a.size else np.zeros((0, 3), dtype)
+
+
+def save_bin(path: str | Path, points: np.ndarray, intensity: np.ndarray | None = None) -> Path:
+    """Write a cloud as a KITTI Velodyne ``.bin`` (float32 x, y, z, intensity), atomically.
+
+    ``intensity`` (N,) defaults to 0 (pseudo-LiDAR has no reflectance).
+    """
+    p = _xyz(points, np.float32)
+    inten = np.zeros(len(p), np.float32) if intensity is None else np.asarray(intensity, np.float32).reshape(-1)
+    if len(inten) != len(p):
+        raise ValueError(f"{len(p)} points but {len(inten)} intensities")
+    data = np.concatenate([p, inten[:, None]], axis=1).astype("<f4")
+    path = Path(path)
+    with atomic_write(path, "wb") as f:
+        f.write(data.tobytes())
+    return path
+
+
+def save_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
+    """Write a binary little-endian ``.ply`` (float x, y, z [+ uchar red, green, blue]), atomically.
+
+    ``colors`` is (N, 3) uint8 or float in [0, 1].
+    """
+    p = _xyz(points, "<f4")
+    n = len(p)
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
+              "property float x", "property float y", "property float z"]
+    if colors is not None:
+        c = np.asarray(colors)
+        if c.shape != (n, 3):
+            raise ValueError(f"colors must be ({n}, 3), got {c.shape}")
+        if np.issubdtype(c.dtype, np.floating):
+            c = np.clip(np.round(c * 255.0), 0, 255)
+        c = c.astype(np.uint8)
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+        rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+        rec["r"], rec["g"], rec["b"] = c[:, 0], c[:, 1], c[:, 2]
+    else:
+        rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    rec["x"], rec["y"], rec["z"] = p[:, 0], p[:, 1], p[:, 2]
+    header.append("end_header")
+    path = Path(path)
+    with atomic_write(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(rec.tobytes())
+    return path
+
+
+def read_bin(path: str | Path) -> np.ndarray:
+    """(N, 4) float32 of a KITTI ``.bin`` written by :func:`save_bin` (round-trip helper)."""
+    return np.fromfile(Path(path), dtype="<f4").reshape(-1, 4)
+
+
+
+
+# -- benchmark rows (registered by fusionmapping.bench) --------------------------------------------
+
+def _bench_nets(ctx, size: tuple[int, int] | None = None):
+    """(depth net, refine net, description) for the bench: the shipped ef2 weights when present,
+    else same-architecture networks with fresh weights (the cost is the same)."""
+    from .models.depth import DepthNetConfig, load_depth_checkpoint
+    from .models.refine import load_refine_checkpoint
+
+    def make():
+        d_path, r_path = default_depth_checkpoint("ef2"), default_refine_checkpoint("ef2")
+        if d_path.is_file() and (size is None or size == _ckpt_size(d_path)):
+            depth, what = load_depth_checkpoint(d_path)[0], f"shipped {d_path.name}"
+        else:
+            from .models.depth import FusionDepthNet
+
+            h, w = size or (192, 640)
+            depth, what = FusionDepthNet(DepthNetConfig(fusion="ef2", height=h, width=w)).eval(), \
+                f"ef2 resnet18 {h}x{w}, fresh weights"
+        if r_path.is_file():
+            refine = load_refine_checkpoint(r_path)[0]
+            what += f" + shipped {r_path.name}"
+        else:
+            from .models.refine import RefineNet
+
+            refine = RefineNet().eval()
+            what += " + F_refine (default widths, fresh weights)"
+        return depth, refine, what
+
+    return ctx.memo(f"fm_nets_{size}", make)
+
+
+def _ckpt_size(path: Path) -> tuple[int, int]:
+    from .checkpoint import load_checkpoint
+
+    c = load_checkpoint(path).model_config
+    return int(c.get("height", 0)), int(c.get("width", 0))
+
+
+def _bench_hat(ctx) -> tuple[np.ndarray, LaserScan]:
+    """Full-resolution hat PL_t (stride 1, laser-only depth: no network needed) and the laser scan."""
+    def make():
+        pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
+        frame = ctx.frame()
+        laser = pipe.laser_scan(frame, ctx.sequence, [])
+        depth = laser_only_depth(build_mask(laser, frame.calib), frame.calib, pipe.ground_z_velo(ctx.sequence, laser))
+        return backproject_depth(depth, frame.calib, stride=1)[0], laser
+    return ctx.memo("fm_hat_full", make)
+
+
+def _bench_refine(ctx):
+    from .models.refine import refine_points
+
+    pl, laser = _bench_hat(ctx)
+    refine = _bench_nets(ctx)[1]
+    return lambda: refine_points(refine, pl, laser.points_velo, laser_plane_z_m=laser.plane_z_velo_m)
+
+
+def _bench_pipeline(ctx):
+    depth, refine, _ = _bench_nets(ctx, (192, 640))
+    pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False))
+    return lambda: pipe.process(ctx.sequence, ctx.frame_index)
+
+
+def _bench_cloud_metric(which: str):
+    def setup(ctx):
+        from .metrics import CloudEvalConfig, cloud_metrics, crop_cloud, efs_m2
+
+        pl, _ = _bench_hat(ctx)
+        lm = Pipeline.laser_only(PipelineConfig(compute_metrics=False)).local_map(ctx.sequence, ctx.frame_index, [])
+        if lm is None:
+            raise ConfigError("no Map_t for this frame (odometry unavailable)")
+        calib, cfg = ctx.frame().calib, CloudEvalConfig()
+        if which == "emd":
+            return lambda: cloud_metrics(pl, lm.points_velo, cfg, calib, compute_emd=True)
+        return lambda: efs_m2(crop_cloud(pl, cfg, calib), crop_cloud(lm.points_velo, cfg, calib))
+    return setup
+
+
+def bench_stages() -> list[dict]:
+    """Benchmark rows of this module as keyword arguments of
+    :func:`fusionmapping.bench.register_stage` (``for kw in bench_stages(): register_stage(**kw)``)."""
+    return [
+        dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
+             description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
+        dict(name="pipeline_192x640", setup=_bench_pipeline, unit="frame",
+             description="Pipeline.process at 192x640: load, laser, mask, F_est ef2, back-projection (stride 2), "
+                         "F_refine, Map_t, diagnostics (no metrics)"),
+        dict(name="emd_per_frame", setup=_bench_cloud_metric("emd"), unit="frame",
+             description="EMD + EFS of one full-resolution cloud vs Map_t (crop, 0.2 m voxels, 1024-point Hungarian)"),
+        dict(name="efs_per_frame", setup=_bench_cloud_metric("efs"), unit="frame",
+             description="EFS (PCL fitness score) of one full-resolution cloud vs Map_t (crop + KD-tree)"),
+    ]
+
+
+__all__ = ["LASER_ONLY", "WEIGHTS_DIR", "Pipeline", "PipelineConfig", "backproject_depth", "bench_stages",
+           "default_depth_checkpoint", "default_refine_checkpoint", "laser_only_depth", "read_bin",
+           "save_bin", "save_ply"]

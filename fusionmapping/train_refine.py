@@ -1,0 +1,416 @@
+"""``fusionmapping train-refine``: train F_refine behind a frozen F_est (paper Eq. 6-10).
+
+::
+
+    fusionmapping train-refine --depth-ckpt fusionmapping/weights/depth_ef2.pt --steps 3000 \\
+        --run-dir sessions/train-refine-ef2
+    fusionmapping train-refine --run-dir sessions/train-refine-ef2 --depth-ckpt ... --resume
+    torchrun --standalone --nproc-per-node 2 -m fusionmapping.cli train-refine ...   # DDP (gloo on CPU)
+
+Data: every training frame is passed once through the frozen depth network (the same stages as
+:class:`fusionmapping.pipeline.Pipeline`: laser scan, 3D-Mask at network resolution, F_est,
+disparity upsampled to the image, back-projection with ``--stride``) to give hat PL_t, and
+Map_t is merged from the last ``num_scans`` LiDAR scans with odometry (or ground-truth)
+poses. The F_refine features of hat PL_t are computed once and kept. Each step takes
+``frames-per-step`` frames (a stateless seeded walk, so ``--resume`` sees the batches an
+uninterrupted run would) and ``points-per-frame`` random points of each, and minimises the mean
+squared distance of the refined points to their nearest Map_t point (Eq. 10).
+
+Supervised points: Map_t can only supervise what the LiDAR sees. Points farther than the map's
+crop radius, and points above the LiDAR's vertical field of view (elevation from the sensor
+above the map's 99.5th-percentile elevation plus ``fov_margin_deg``: upper facades, tree tops)
+have no map counterpart; pulling them onto the nearest map point would flatten correct
+geometry. Their target is their own position instead (weight ``unsupervised_weight``, 0 leaves
+them out): where the map says nothing, F_refine learns to leave points alone.
+
+Loss form (``--loss``): ``point`` is Eq. 10 as written. The default ``plane`` keeps only the
+component of ``tilde p - Map_t(j*)`` along the normal of the map at ``j*`` (point-to-plane, as in
+ICP), plus ``offset_weight * |tilde p - hat p|^2``. Why: Map_t is a few LiDAR scans, i.e. rings
+on the ground about a metre apart at 20 m; with the point-to-point form, pseudo-LiDAR lying
+correctly on the road between two rings lowers its loss by sliding onto a ring, and on synthetic
+frames F_refine learned exactly that (ground points moved ~1 m sideways; EFS fell 3x while EMD
+rose by ~25 %). Point-to-plane is indifferent to sliding along the surface and the small offset
+penalty then keeps such points in place.
+
+Run folder: ``config.json`` (resolved config), ``run.json`` (loss at identity and after
+training on a fixed evaluation sample, timings, world size) and ``checkpoints/last.pt``
+(atomic, carries the model config, the optimizer state, the step and the depth checkpoint's
+variant and resolution, which the pipeline checks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .data.localmap import LocalMapConfig, build_local_map
+from .errors import ConfigError, DataError, FusionMappingError
+from .io import atomic_write_json
+from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
+    refine_loss, save_refine_checkpoint
+from .train import DataConfig, _barrier, _init_distributed, _jsonable, _replicas_in_sync, _seed_everything, \
+    batch_indices, open_training_data
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainRefineConfig:
+    """Train the refinement network F_refine on the output of a frozen depth checkpoint."""
+
+    depth_ckpt: Path = Path(__file__).resolve().parent / "weights" / "depth_ef2.pt"
+    """Frozen F_est whose hat PL_t is refined (default: the shipped ef2 weights)."""
+    model: RefineConfig = field(default_factory=RefineConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    local_map: LocalMapConfig = field(default_factory=LocalMapConfig)
+    """Map_t: scans merged, crop radius, voxel size."""
+    run_dir: Path | None = None
+    """Run folder; None: ``sessions/train-refine-<depth variant>``."""
+    resume: bool = False
+    """Continue from ``<run-dir>/checkpoints/last.pt``."""
+    steps: int = 2000
+    """Total optimiser steps."""
+    frames_per_step: int = 2
+    """Frames per step and process."""
+    points_per_frame: int = 4096
+    """Random hat PL_t points per frame and step."""
+    lr: float = 1e-3
+    """Adam learning rate (decayed x0.1 after 75 % of the steps)."""
+    stride: int = 4
+    """Pixel stride of hat PL_t for training (4: ~29k points per KITTI-sized frame)."""
+    max_depth_m: float = 80.0
+    """Pseudo-LiDAR depth cap."""
+    loss: Literal["point", "plane"] = "plane"
+    """``point``: Eq. 10 as written (squared distance to the nearest Map_t point); ``plane``: its
+    component along that point's normal (see the module docstring)."""
+    tangential_weight: float = 0.0
+    """``plane`` loss: weight of the tangential rest of the squared distance."""
+    offset_weight: float = 0.1
+    """Weight of ``|tilde p - hat p|^2`` over all sampled points (move only where it pays)."""
+    normal_radius_m: float = 1.0
+    """Neighbourhood radius of the Map_t normals (``plane`` loss)."""
+    loss_max_dist_m: float | None = None
+    """Leave out points whose nearest Map_t point is farther than this (None: keep all)."""
+    fov_margin_deg: float = 0.5
+    """Points more than this above the LiDAR's vertical field of view are not supervised."""
+    unsupervised_weight: float = 1.0
+    """Weight of the identity target of unsupervised points (0: leave them out of the loss)."""
+    checkpoint_every: int = 250
+    """Write ``checkpoints/last.pt`` every N steps and at the end."""
+    eval_points: int = 20000
+    """Size of the fixed sample the identity / trained losses are reported on."""
+    seed: int = 0
+    """Seed of the initialisation and of the sample walk."""
+    threads: int | None = None
+    """torch CPU threads per process."""
+    progress: bool = True
+    """Progress bar (rank 0)."""
+
+    def __post_init__(self) -> None:
+        if min(self.steps, self.frames_per_step, self.points_per_frame, self.checkpoint_every, self.stride) < 1:
+            raise ConfigError("steps, frames_per_step, points_per_frame, checkpoint_every and stride must be positive")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be positive, got {self.lr}")
+
+
+_RESUME_MUST_MATCH = ("model", "data", "local_map", "frames_per_step", "points_per_frame", "lr", "stride",
+                      "max_depth_m", "loss_max_dist_m", "fov_margin_deg",
+                      "unsupervised_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed")
+
+
+@dataclass
+class RefineFrame:
+    """One training frame, prepared once: hat PL_t, its features, Map_t."""
+
+    index: int
+    pl_hat: torch.Tensor
+    """(N, 3) float32 hat PL_t points within the map's crop radius."""
+    supervised: torch.Tensor
+    """(N,) bool: inside the LiDAR's vertical field of view (Map_t can supervise them)."""
+    f_xy: torch.Tensor
+    f_z: torch.Tensor
+    map_points: torch.Tensor
+    """(M, 3) float32 Map_t."""
+    map_tree: cKDTree
+    map_normals: torch.Tensor | None = None
+    """(M, 3) float32 unit normals of Map_t (``plane`` loss)."""
+
+
+@dataclass
+class TrainRefineResult:
+    run_dir: Path
+    checkpoint: Path
+    start_step: int
+    final_step: int
+    losses: list[float]
+    identity_loss: float | None = None
+    """Eq. 10 on the fixed evaluation sample with no refinement (m^2)."""
+    trained_loss: float | None = None
+    """The same after training (m^2)."""
+
+
+def supervised(points: np.ndarray, map_points: np.ndarray, crop_radius_m: float, fov_margin_deg: float) -> np.ndarray:
+    """(N,) bool: points Map_t can supervise (inside its crop radius and the LiDAR's vertical FOV)."""
+    from .metrics import elevation_deg, fov_top_deg
+
+    keep = np.linalg.norm(points, axis=1) <= crop_radius_m
+    if len(map_points):
+        keep &= elevation_deg(points) <= fov_top_deg(map_points, fov_margin_deg)
+    return keep
+
+
+def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_velo: np.ndarray,
+                   indices: list[int], report: Callable[[str], None] = logger.info) -> list[RefineFrame]:
+    """hat PL_t (frozen F_est), features and Map_t of each training frame."""
+    from .pipeline import Pipeline, PipelineConfig, backproject_depth
+
+    pipe = Pipeline(depth_net, None, config=PipelineConfig(laser_source=config.data.laser,
+                                                           max_depth_m=config.max_depth_m,
+                                                           stride=config.stride))
+    frames = []
+    for i in indices:
+        frame = sequence[i]
+        notes: list[str] = []
+        laser = pipe.laser_scan(frame, sequence, notes)
+        depth = pipe.predict_depth(frame, laser)
+        pl, _ = backproject_depth(depth, frame.calib, stride=config.stride, max_depth_m=config.max_depth_m)
+        lm = build_local_map(sequence, i, poses_world_velo, config.local_map)
+        if len(lm.points_velo) == 0 or laser.num_hits == 0:
+            report(f"frame {i}: skipped ({'empty Map_t' if len(lm.points_velo) == 0 else 'empty laser scan'})")
+            continue
+        plane_z = laser.plane_z_velo_m if np.isfinite(laser.plane_z_velo_m) else 0.0
+        feats = compute_features(pl, laser.points_velo, config.model, laser_plane_z_m=plane_z)
+        inside = np.linalg.norm(pl, axis=1) <= config.local_map.crop_radius_m
+        sup = supervised(pl, lm.points_velo, config.local_map.crop_radius_m, config.fov_margin_deg)[inside]
+        if sup.sum() <= config.model.k_z:
+            report(f"frame {i}: skipped (only {int(sup.sum())} supervised points)")
+            continue
+        m = np.asarray(lm.points_velo, dtype=np.float32)
+        normals = (torch.from_numpy(map_normals(m, radius_m=config.normal_radius_m))
+                   if config.loss == "plane" else None)
+        frames.append(RefineFrame(i, torch.from_numpy(pl[inside]), torch.from_numpy(sup),
+                                  torch.from_numpy(feats.f_xy[inside]), torch.from_numpy(feats.f_z[inside]),
+                                  torch.from_numpy(m), cKDTree(m, balanced_tree=False, compact_nodes=False),
+                                  normals))
+    if not frames:
+        raise DataError(getattr(sequence, "root", None), "no usable training frame (all had an empty Map_t, "
+                                                         "an empty laser scan or no supervised points)")
+    return frames
+
+
+def _sample(frame: RefineFrame, n: int, rng: np.random.Generator) -> np.ndarray:
+    return rng.choice(len(frame.pl_hat), size=min(n, len(frame.pl_hat)), replace=False)
+
+
+def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, frame: RefineFrame,
+               config: TrainRefineConfig) -> torch.Tensor:
+    """Eq. 10 (point or point-to-plane form) over the supervised points, the identity target of the
+    others and the offset penalty, averaged per point."""
+    n = len(refined)
+    total = config.offset_weight * ((refined - hat) ** 2).sum(-1).mean() if config.offset_weight > 0 else \
+        refined.sum() * 0.0
+    if bool(sup.any()):
+        total = total + refine_loss(refined[sup], frame.map_tree, frame.map_points, config.loss_max_dist_m,
+                                    map_normals=frame.map_normals,
+                                    tangential_weight=config.tangential_weight) * (float(sup.sum()) / n)
+    free = ~sup
+    if config.unsupervised_weight > 0 and bool(free.any()):
+        total = total + config.unsupervised_weight * ((refined[free] - hat[free]) ** 2).sum(-1).mean() * (
+            float(free.sum()) / n)
+    return total
+
+
+def _eval_loss(model: RefineNet | None, frames: list[RefineFrame], n_total: int, seed: int) -> float:
+    """Eq. 10 over supervised points of a fixed sample spread over all frames (identity when
+    ``model`` is None)."""
+    rng = np.random.default_rng([seed, 10**6])
+    per = max(1, n_total // len(frames))
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for fr in frames:
+            idx = torch.from_numpy(_sample(fr, per, rng))
+            idx = idx[fr.supervised[idx]]
+            if len(idx) == 0:
+                continue
+            p = fr.pl_hat[idx]
+            refined = p if model is None else model.refine(p, fr.f_xy[idx], fr.f_z[idx])
+            total += float(refine_loss(refined, fr.map_tree, fr.map_points)) * len(idx)
+            count += len(idx)
+    return total / max(count, 1)
+
+
+def _check_resumable(saved: dict[str, Any] | None, config: TrainRefineConfig, path: Path) -> None:
+    if not saved:
+        return
+    now = _jsonable(dataclasses.asdict(config))
+    diffs = [f"{k}: checkpoint {saved.get(k)!r} != now {now[k]!r}" for k in _RESUME_MUST_MATCH
+             if k in saved and saved.get(k) != now[k]]
+    if diffs:
+        raise ConfigError(f"{path}: cannot resume with a different configuration (" + "; ".join(diffs)
+                          + "); pass the same options, or use another --run-dir")
+
+
+def train_refine(config: TrainRefineConfig, *, sequence=None, poses_world_velo: np.ndarray | None = None,
+                 report: Callable[[str], None] = logger.info) -> TrainRefineResult:
+    """Run (or resume) F_refine training; ``sequence``/``poses_world_velo`` override the data config."""
+    dist = _init_distributed("cpu")
+    threads_before = torch.get_num_threads()
+    try:
+        return _train(config, dist, sequence, poses_world_velo, report)
+    finally:
+        torch.set_num_threads(threads_before)
+        if dist.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> TrainRefineResult:
+    from tqdm import tqdm
+
+    from .checkpoint import load_checkpoint
+    from .models.depth import load_depth_checkpoint
+
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    _seed_everything(config.seed)
+    say = report if dist.is_main else (lambda _msg: None)
+    depth_net, _ = load_depth_checkpoint(config.depth_ckpt)
+    variant = depth_net.config.fusion
+    resolution = [depth_net.config.height, depth_net.config.width]
+    run_dir = Path(config.run_dir) if config.run_dir is not None else Path("sessions") / f"train-refine-{variant}"
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    ckpt = None
+    if config.resume:
+        if not ckpt_path.is_file():
+            raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
+        ckpt = load_checkpoint(ckpt_path, kind=REFINE_CHECKPOINT_KIND)
+        _check_resumable(ckpt.extra.get("train_config"), config, ckpt_path)
+    elif ckpt_path.exists():
+        raise ConfigError(f"{ckpt_path}: the run folder already has a checkpoint; pass --resume to "
+                          "continue it or choose another --run-dir")
+
+    if sequence is None:
+        if not dist.is_main:
+            _barrier(dist)
+        sequence, poses_cam2 = open_training_data(config.data)
+        if dist.is_main:
+            _barrier(dist)
+        poses_velo = poses_cam2 @ sequence.calib.T_cam2_velo
+    elif poses_velo is None:
+        from .train import camera_poses
+
+        poses_velo = camera_poses(sequence, config.data.poses) @ sequence.calib.T_cam2_velo
+    n = len(sequence) if config.data.max_frames is None else min(len(sequence), config.data.max_frames)
+    t0 = time.perf_counter()
+    frames = prepare_frames(config, depth_net, sequence, np.asarray(poses_velo), list(range(n)), report=say)
+    prep_s = time.perf_counter() - t0
+    say(f"prepared {len(frames)} frames of {sequence.name!r} behind {config.depth_ckpt} ({variant}, "
+        f"{resolution[0]}x{resolution[1]}): {sum(len(f.pl_hat) for f in frames)} points "
+        f"({sum(int(f.supervised.sum()) for f in frames)} supervised by Map_t) in {prep_s:.1f} s")
+
+    model = RefineNet(config.model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    start = 0
+    if ckpt is not None:
+        model.load_state_dict(ckpt.model_state)
+        if ckpt.optimizer_state is not None:
+            optimizer.load_state_dict(ckpt.optimizer_state)
+        start = ckpt.step
+        say(f"resuming {ckpt_path} at step {start}")
+    resolved = dataclasses.asdict(config) | {"run_dir": str(run_dir), "depth_variant": variant,
+                                             "depth_resolution": resolution, "world_size": dist.world_size,
+                                             "frames_used": [f.index for f in frames]}
+    if dist.is_main:
+        atomic_write_json(run_dir / "config.json", _jsonable(resolved))
+    identity_loss = _eval_loss(None, frames, config.eval_points, config.seed)
+    net: torch.nn.Module = model
+    if dist.enabled:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+
+    def save(step: int, loss: float | None) -> None:
+        if dist.is_main:
+            save_refine_checkpoint(ckpt_path, model, step=step, optimizer_state=optimizer.state_dict(),
+                                   extra={"train_config": _jsonable(dataclasses.asdict(config)),
+                                          "depth_variant": variant, "depth_resolution": resolution,
+                                          "depth_checkpoint": str(config.depth_ckpt), "loss": loss,
+                                          "world_size": dist.world_size})
+
+    schedule = dict(num_samples=len(frames), batch_size=config.frames_per_step, world_size=dist.world_size,
+                    seed=config.seed)
+    losses: list[float] = []
+    step, last = start, None
+    bar = tqdm(total=config.steps, initial=start, unit="step", dynamic_ncols=True, desc=f"train-refine {variant}",
+               disable=not (config.progress and dist.is_main))
+    net.train()
+    t_start = time.perf_counter()
+    while step < config.steps:
+        lr = config.lr * (0.1 if step >= 0.75 * config.steps else 1.0)
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        rng = np.random.default_rng([config.seed, step, dist.rank])
+        picks = [frames[k] for k in batch_indices(step, dist.rank, **schedule)]
+        idxs = [torch.from_numpy(_sample(fr, config.points_per_frame, rng)) for fr in picks]
+        p = torch.cat([fr.pl_hat[i] for fr, i in zip(picks, idxs)])             # (n, 3) hat PL_t
+        refined = p + net(torch.cat([fr.f_xy[i] for fr, i in zip(picks, idxs)]),
+                          torch.cat([fr.f_z[i] for fr, i in zip(picks, idxs)]))  # (n, 3) tilde PL_t
+        sizes = [len(i) for i in idxs]
+        total = sum(frame_loss(r, h, fr.supervised[i], fr, config) for r, h, fr, i in
+                    zip(torch.split(refined, sizes), torch.split(p, sizes), picks, idxs)) / len(picks)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        loss = float(total.detach())
+        step += 1
+        last = loss
+        if not math.isfinite(loss):
+            raise FusionMappingError(f"training diverged at step {step}: loss {loss} (try a lower --lr); "
+                                     f"last good checkpoint: {ckpt_path}")
+        losses.append(loss)
+        bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+        bar.update(1)
+        if step % config.checkpoint_every == 0 and step < config.steps:
+            save(step, loss)
+    bar.close()
+    elapsed = time.perf_counter() - t_start
+    save(step, last)
+    trained_loss = _eval_loss(model.eval(), frames, config.eval_points, config.seed)
+    in_sync = _replicas_in_sync(model, dist)
+    if dist.is_main:
+        atomic_write_json(run_dir / "run.json", _jsonable({
+            "kind": "train-refine", "start_step": start, "final_step": step, "final_loss": last,
+            "identity_loss_m2": identity_loss, "trained_loss_m2": trained_loss,
+            "depth_checkpoint": str(config.depth_ckpt), "depth_variant": variant,
+            "frames": len(frames), "prepare_s": prep_s, "world_size": dist.world_size,
+            "ddp_replicas_in_sync": in_sync,
+            "steps_per_s": (step - start) / elapsed if elapsed > 0 and step > start else None,
+            "torch": torch.__version__, "python": platform.python_version(),
+        }))
+    say(f"done: step {step}; Eq. 10 on {config.eval_points} fixed points: identity {identity_loss:.4f} m^2 -> "
+        f"trained {trained_loss:.4f} m^2; checkpoint {ckpt_path}")
+    _barrier(dist)
+    return TrainRefineResult(run_dir, ckpt_path, start, step, losses, identity_loss, trained_loss)
+
+
+def main(argv: list[str], prog: str = "fusionmapping train-refine") -> int:
+    import tyro
+
+    config = tyro.cli(TrainRefineConfig, args=argv, prog=prog, config=(tyro.conf.OmitArgPrefixes,))
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = train_refine(config, report=print)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({"run_dir": str(result.run_dir), "checkpoint": str(result.checkpoint),
+                          "final_step": result.final_step, "identity_loss_m2": result.identity_loss,
+                          "trained_loss_m2": result.trained_loss}))
+    return 0
+

@@ -1,0 +1,96 @@
+"""``fusionmapping train-refine`` and ``fusionmapping eval`` end to end on a tiny synthetic sequence."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from fusionmapping.checkpoint import load_checkpoint
+from fusionmapping.cli import main as cli_main
+from fusionmapping.errors import ConfigError
+from fusionmapping.evaluate import ROWS, EvalConfig, evaluate, markdown, parse_frames
+from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from fusionmapping.data.synth import SynthConfig, generate
+
+    root = generate(SynthConfig(num_frames=4, seed=4, image_width=416, image_height=128, lidar_columns=1024),
+                    tmp_path_factory.mktemp("synth_eval"))
+    return root, "00"
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    d = tmp_path_factory.mktemp("weights")
+    torch.manual_seed(0)
+    for fusion in ("none", "ef1", "ef2", "ef3"):
+        FusionDepthNet(DepthNetConfig(fusion=fusion, width_mult=0.25, height=64, width=208)).save_checkpoint(
+            d / f"depth_{fusion}.pt", step=2)
+    return d
+
+
+def test_parse_frames():
+    assert parse_frames(None, 5) == range(5)
+    assert parse_frames("1:3", 5) == range(1, 3)
+    assert parse_frames(":2", 5) == range(0, 2) and parse_frames("3:", 5) == range(3, 5)
+    assert parse_frames("-2:", 5) == range(3, 5)
+    for bad in ("3", "a:b", "4:2", "0:9", "1:2:3"):
+        with pytest.raises(ConfigError):
+            parse_frames(bad, 5)
+
+
+@pytest.mark.slow
+def test_train_refine_then_eval(data, weights, tmp_path, capsys):
+    root, seq = data
+    run = tmp_path / "run"
+    args = ["train-refine", "--depth-ckpt", str(weights / "depth_ef2.pt"), "--data-root", str(root),
+            "--sequence", seq, "--poses", "gt", "--run-dir", str(run), "--frames-per-step", "2",
+            "--points-per-frame", "512", "--eval-points", "2000", "--hidden-xy", "16", "--hidden-z", "16",
+            "--threads", "1", "--no-progress"]
+    assert cli_main(args + ["--steps", "3"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["final_step"] == 3
+    # resume continues to the new step count; a changed config is refused
+    assert cli_main(args + ["--steps", "5", "--resume"]) == 0
+    ck = load_checkpoint(run / "checkpoints" / "last.pt", kind="fusionmapping.refine")
+    assert ck.step == 5 and ck.extra["depth_variant"] == "ef2" and ck.extra["depth_resolution"] == [64, 208]
+    assert (run / "config.json").is_file() and json.loads((run / "run.json").read_text())["final_step"] == 5
+    assert cli_main(args + ["--steps", "6", "--resume", "--lr", "0.5"]) == 2
+    assert "cannot resume" in capsys.readouterr().err
+    (weights / "refine_ef2.pt").write_bytes((run / "checkpoints" / "last.pt").read_bytes())
+
+    cfg = EvalConfig(data_root=root, sequence=seq, frames="2:4", weights_dir=weights, pose_source="ground-truth",
+                     emd_points=128, emd_draws=1, threads=1, progress=False)
+    res = evaluate(cfg)
+    assert res["num_frames"] == 2 and res["synthetic"] and [r["name"] for r in res["rows"]] == list(ROWS)
+    rows = {r["name"]: r for r in res["rows"]}
+    assert rows["laser-only"]["checkpoint"] is None and rows["ef1"]["checkpoint"].endswith("depth_ef1.pt")
+    assert rows["ef2+refine"]["refine_checkpoint"].endswith("refine_ef2.pt")
+    for name in ("laser-only", "none", "ef1", "ef2", "ef3"):
+        r = rows[name]
+        assert r["skipped"] is None and r["emd_m"] > 0 and r["efs_m2"] > 0 and r["frames_3d"] == 2
+        for key in ("lidar/all/metric", "lidar/all/median", "lidar/outside_mask/metric", "dense/all/metric",
+                    "dense/outside_mask/median"):
+            m = r["metrics_2d"][key]
+            assert 0 <= m["delta1"] <= m["delta2"] <= m["delta3"] <= 1 and m["abs_rel"] >= 0
+        assert r["metrics_2d"]["lidar/all/median"]["scale"] != 1.0
+    ref = rows["ef2+refine"]
+    assert ref["metrics_2d"]["lidar/all/metric"] is None          # NA, as in the paper
+    assert ref["emd_hat_m"] == pytest.approx(rows["ef2"]["emd_m"]) and ref["efs_m2"] is not None
+    md = markdown(res)
+    assert "| ef2+refine |" in md and "depth_ef3.pt" in md and "dense ground-truth" in md
+
+    # the CLI: JSON on stdout; a missing default checkpoint skips its row; a missing explicit one fails
+    (weights / "depth_ef3.pt").rename(weights / "moved.pt")
+    assert cli_main(["eval", "--data-root", str(root), "--sequence", seq, "--frames", "3:4", "--weights-dir",
+                     str(weights), "--pose-source", "ground-truth", "--rows", "laser-only", "ef3", "--no-emd",
+                     "--json", "--no-progress"]) == 0
+    js = json.loads(capsys.readouterr().out)
+    assert js["rows"][1]["skipped"].startswith("no checkpoint at") and js["rows"][0]["emd_m"] is None
+    assert cli_main(["eval", "--data-root", str(root), "--sequence", seq, "--rows", "ef1", "--ckpt-ef1",
+                     str(tmp_path / "nope.pt"), "--no-progress"]) == 2
+    assert "nope.pt" in capsys.readouterr().err

@@ -1,0 +1,155 @@
+"""The per-frame pipeline on a small synthetic sequence: geometry, fallbacks, checkpoints, export."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fusionmapping.data.laser import LaserConfig
+from fusionmapping.errors import CheckpointError
+from fusionmapping.geometry import project, transform_points
+from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
+from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
+from fusionmapping.pipeline import Pipeline, PipelineConfig, read_bin, save_bin, save_ply
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    from fusionmapping.data import open_sequence
+    from fusionmapping.data.synth import SynthConfig, generate
+
+    root = generate(SynthConfig(num_frames=4, seed=3, image_width=416, image_height=128, lidar_columns=1024),
+                    tmp_path_factory.mktemp("synth_pipe"))
+    return open_sequence(root, "00")
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    for fusion in ("ef1", "ef2"):
+        FusionDepthNet(DepthNetConfig(fusion=fusion, width_mult=0.25, height=64, width=208)).save_checkpoint(
+            d / f"depth_{fusion}.pt")
+    net = RefineNet(RefineConfig(hidden_xy=(16,), hidden_z=(16,)))
+    with torch.no_grad():
+        net.mlp_xy[-1].bias.fill_(0.5)      # a visible, known refinement: tanh(0.5) * 2 m in x and y
+    save_refine_checkpoint(d / "refine_ef2.pt", net, extra={"depth_variant": "ef2", "depth_resolution": [64, 208]})
+    save_refine_checkpoint(d / "refine_ef1.pt", net, extra={"depth_variant": "ef1", "depth_resolution": [64, 208]})
+    return d
+
+
+GT = PipelineConfig(pose_source="ground-truth", compute_emd=False)
+
+
+def test_process_network_variant(seq, ckpts):
+    pipe = Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef2.pt",
+                                     config=PipelineConfig(pose_source="ground-truth", stride=2))
+    r = pipe.process(seq, 2)
+    H, W = seq.calib.height, seq.calib.width
+    assert r.variant == "ef2" and pipe.network_size == (64, 208)
+    assert r.depth_m.shape == (H, W) and r.depth_m.dtype == np.float32
+    n = len(r.pl_hat_velo)
+    assert n > 1000 and r.pl_uv.shape == (n, 2) and r.pl_tilde_velo.shape == (n, 3)
+    assert (r.pl_uv[:, 0] % 2 == 0).all() and (r.pl_uv[:, 1] % 2 == 0).all()
+    # hat PL_t re-projects onto the pixel it came from, at the predicted depth
+    cam = transform_points(seq.calib.T_cam2_velo, r.pl_hat_velo.astype(np.float64))
+    uv, z, ok = project(seq.calib.K, cam)
+    assert ok.all()
+    np.testing.assert_allclose(uv, r.pl_uv, atol=1e-3)
+    np.testing.assert_allclose(z, r.depth_m[r.pl_uv[:, 1], r.pl_uv[:, 0]], rtol=1e-5)
+    # the known refinement: +2 tanh(0.5) m in x and y, z untouched
+    np.testing.assert_allclose(r.pl_tilde_velo - r.pl_hat_velo, np.tile([2 * np.tanh(0.5), 2 * np.tanh(0.5), 0], (n, 1)),
+                               atol=1e-5)
+    assert r.local_map is not None and r.local_map.frame_indices == [2, 1, 0]
+    assert any("3 scan(s) instead of 5" in s for s in r.notes)
+    for e in (r.errors_hat, r.errors_tilde):
+        assert e.error_m.shape == (n,) and np.isfinite(e.error_m).all()
+        assert (e.bev_m <= e.error_m + 1e-5).all()
+    assert r.long_tail.shape == (n,) and r.misaligned.dtype == bool and not (r.long_tail & r.misaligned).any()
+    m = r.metrics
+    assert m.abs_rel is not None and 0 <= m.delta1 <= 1 and m.emd_hat is not None and m.efs_tilde is not None
+    assert m.num_long_tail == int(r.long_tail.sum())
+    assert {"load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "diagnostics"} <= set(r.timings_ms)
+
+
+def test_laser_only_is_exact_on_the_flat_synthetic_road(seq):
+    r = Pipeline.laser_only(GT).process(seq, 1)
+    f = r.frame
+    masked = r.mask.depth_m > 0
+    np.testing.assert_array_equal(r.depth_m[masked], r.mask.depth_m[masked])
+    kinds = seq.synth_meta["surface_kinds"]
+    road = np.isin(f.gt_surface_id, [i for i, k in enumerate(kinds) if k == "road"]) & ~masked
+    gt = f.gt_depth_m
+    rel = np.abs(r.depth_m[road & (gt > 0)] - gt[road & (gt > 0)]) / gt[road & (gt > 0)]
+    assert road.sum() > 1000 and np.median(rel) < 0.01         # ground plane from the platform height
+    assert r.variant == "laser-only" and r.pl_tilde_velo is None and r.errors_tilde is None
+
+
+def test_fallbacks_empty_laser_and_no_map(seq, ckpts):
+    cfg = PipelineConfig(pose_source="ground-truth", compute_emd=False, laser=LaserConfig(laser_height_m=60.0))
+    pipe = Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef2.pt",
+                                     config=cfg)
+    r = pipe.process(seq, 0)
+    assert r.laser.num_hits == 0 and not (r.mask.depth_m > 0).any()
+    text = " | ".join(r.notes)
+    assert "empty laser scan" in text and "empty 3D-Mask" in text and "tilde PL_t = hat PL_t" in text
+    np.testing.assert_array_equal(r.pl_tilde_velo, r.pl_hat_velo)   # identity refinement
+    assert "1 scan(s) instead of 5" in text                         # first frame
+    r = Pipeline.laser_only(GT).process(seq, 1, local_map=None)
+    assert r.errors_hat is None and r.metrics.emd_hat is None and r.metrics.efs_hat is None
+    assert not r.long_tail.any() and not r.misaligned.any() and r.metrics.abs_rel is not None
+
+
+def test_odometry_runs_once_per_sequence(seq, monkeypatch):
+    import fusionmapping.pipeline as pl
+
+    calls = []
+    real = pl.load_or_run_odometry
+    monkeypatch.setattr(pl, "load_or_run_odometry", lambda s, c: calls.append(1) or real(s, c))
+    pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
+    a, b = pipe.process(seq, 3), pipe.process(seq, 2)
+    assert len(calls) == 1 and a.local_map.pose_source == "kiss-icp" and len(b.local_map.points_velo) > 0
+
+
+def test_wrong_checkpoints_are_refused(ckpts, tmp_path):
+    with pytest.raises(CheckpointError, match="ef1.*asked for 'ef2'"):
+        Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef1.pt", config=PipelineConfig(expected_variant="ef2"))
+    with pytest.raises(CheckpointError, match="64x208.*192x640"):
+        Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", config=PipelineConfig(network_size=(192, 640)))
+    with pytest.raises(CheckpointError, match="behind depth variant 'ef1'"):
+        Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef1.pt")
+    with pytest.raises(CheckpointError, match="fusionmapping.depth.*expected 'fusionmapping.refine'"):
+        Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "depth_ef2.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        Pipeline.from_checkpoints(depth_ckpt=junk)
+
+
+def test_export_bin_and_ply(tmp_path):
+    import open3d as o3d
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3)).astype(np.float32)
+    save_bin(tmp_path / "pl.bin", pts)
+    back = read_bin(tmp_path / "pl.bin")
+    assert back.shape == (500, 4) and (back[:, 3] == 0).all()
+    np.testing.assert_array_equal(back[:, :3], pts)
+    assert (tmp_path / "pl.bin").stat().st_size == 500 * 16
+    colors = rng.uniform(size=(500, 3))
+    save_ply(tmp_path / "pl.ply", pts, colors)
+    pcd = o3d.io.read_point_cloud(str(tmp_path / "pl.ply"))
+    np.testing.assert_allclose(np.asarray(pcd.points), pts, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(pcd.colors), np.round(colors * 255) / 255, atol=1e-6)
+    save_ply(tmp_path / "plain.ply", pts)
+    assert len(o3d.io.read_point_cloud(str(tmp_path / "plain.ply")).points) == 500
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pl.bin", "pl.ply", "plain.ply"]   # no temp files
+
+
+def test_shipped_default_names_the_missing_file(monkeypatch, tmp_path):
+    import fusionmapping.pipeline as pl
+
+    monkeypatch.setattr(pl, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(CheckpointError, match=r"depth_ef1\.pt.*laser-only"):
+        Pipeline.from_checkpoints(config=PipelineConfig(expected_variant="ef1"))

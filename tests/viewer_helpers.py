@@ -1,0 +1,76 @@
+"""Shared helpers of the fm-viewer tests: a small synthetic sequence and tiny checkpoints.
+
+Both are made once per test session under pytest's base temp folder (about 10 s on 2 cores).
+The checkpoints are untrained but real: tiny ``none`` / ``ef2`` depth networks and an ``ef2``
+F_refine whose z-MLP bias is set so that refinement lifts every point by a known amount
+(tilde PL_t = hat PL_t + REFINE_DZ_M), which lets the tests tell the two clouds apart exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import socket
+from pathlib import Path
+
+SEQ_ID = "00"
+NUM_FRAMES = 5
+REFINE_DZ_M = 0.25
+
+
+def synthetic_root(base: Path) -> Path:
+    """A 5-frame 416x128 synthetic urban sequence (KITTI odometry layout) under ``base``."""
+    from fusionmapping.data.synth import SynthConfig, generate
+
+    root = base / "fm_viewer_synth"
+    if not (root / "sequences" / SEQ_ID / "calib.txt").exists():
+        tmp = base / "fm_viewer_synth.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        generate(SynthConfig(num_frames=NUM_FRAMES, image_width=416, image_height=128, lidar_columns=512, seed=3),
+                 tmp, workers=1)
+        tmp.rename(root)
+    return root
+
+
+def tiny_checkpoints(base: Path) -> Path:
+    """depth_none.pt, depth_ef2.pt and refine_ef2.pt (64x192 networks) under ``base``."""
+    import torch
+
+    from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
+    from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
+
+    out = base / "fm_viewer_ckpt"
+    if (out / "refine_ef2.pt").exists():
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    for variant in ("none", "ef2"):
+        net = FusionDepthNet(DepthNetConfig(fusion=variant, width_mult=0.125, height=64, width=192))
+        net.save_checkpoint(out / f"depth_{variant}.pt")
+    cfg = RefineConfig()
+    ref = RefineNet(cfg)
+    with torch.no_grad():   # tanh(b) * max_offset_z = REFINE_DZ_M, every point lifted by it
+        ref.mlp_z[-1].bias.fill_(math.atanh(REFINE_DZ_M / cfg.max_offset_z_m))
+    save_refine_checkpoint(out / "refine_ef2.pt", ref, extra={"depth_variant": "ef2", "depth_resolution": [64, 192]})
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--no-first-run"]
+
+
+def all_computed(app) -> bool:
+    """Every frame of the open sequence is in the cache, with its Map_t (odometry done)."""
+    op = app.opened
+    if op is None or not op.source.poses_ready:
+        return False
+    vals = [op.worker.cache.peek(op.state.key(i)) for i in range(len(op.source.seq))]
+    return all(v is not None and not getattr(getattr(v, "scene", None), "map_pending", False) for v in vals)
