@@ -296,6 +296,13 @@ class BenchCommand:
     """List the stages and exit."""
     json: bool = False
     """Print one JSON object instead of a markdown table."""
+    depth_variants: bool = True
+    """Also time F_est's variants none/ef1/ef2/ef3 side by side in one run (ms/frame, ratio to
+    ``none``, GFLOPs), at ``--depth-size`` and ``--depth-width-mult``."""
+    depth_size: tuple[int, int] = (192, 640)
+    """Height and width of the F_est variant benchmark (Monodepth2's 192 x 640)."""
+    depth_width_mult: tuple[float, ...] = (1.0, 0.5)
+    """Channel multipliers to benchmark (1.0: the paper's ResNet-18; 0.5: the shipped weights)."""
 
 
 def _finite(d: dict) -> dict:
@@ -339,15 +346,32 @@ def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
     ctx = BenchContext(seq, index, cmd.repeats)
     rows = run_benchmarks(ctx, cmd.stages)
     frame = ctx.frame()
+    depth_rows = []
+    if cmd.depth_variants and not cmd.stages:
+        from .models.bench_depth import benchmark_depth_variants
+
+        h, w = cmd.depth_size
+        for wm in cmd.depth_width_mult:
+            depth_rows.append((wm, benchmark_depth_variants(height=h, width=w, width_mult=wm,
+                                                            repeats=max(3, min(cmd.repeats, 10)))))
     if cmd.json:
         print(json.dumps({
             "sequence": seq.name, "layout": seq.layout, "data_root": str(root), "frame": index,
             "num_frames": len(seq), "num_points": int(len(frame.points_velo)),
             "image_size": list(seq.calib.image_size), "repeats": cmd.repeats,
             "stages": [_finite(asdict(r)) for r in rows],
+            "depth_variants": [{"width_mult": wm, "rows": [_finite(r.as_dict()) for r in rs]}
+                               for wm, rs in depth_rows],
         }, indent=2))
     else:
         print(f"{seq.name} ({seq.layout}), frame {index} of {len(seq)}, {len(frame.points_velo)} points, "
               f"image {seq.calib.width}x{seq.calib.height}; median of {cmd.repeats} runs\n")
         print(format_table(rows))
+        if depth_rows:
+            from .models.bench_depth import format_rows
+
+            for wm, rs in depth_rows:
+                print(f"\nF_est variants at {cmd.depth_size[0]}x{cmd.depth_size[1]}, width_mult {wm} "
+                      "(timed round-robin in one run; ratio = ms / ms of none)\n")
+                print(format_rows(rs))
     return 0

@@ -25,3 +25,13 @@ train() {  # $1 = fusion variant; an interrupted run resumes from its last check
 train none & train ef2 & wait
 train ef1 & train ef3 & wait
 echo "depth variants trained in $WORK"
+
+# F_refine on the frozen ef2 network, supervised by Map_t (5 scans, kiss-icp poses)
+resume=(); [ -f "$WORK/refine-ef2/checkpoints/last.pt" ] && resume=(--resume)
+$FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/last.pt" --data-root "$WORK/urban_s1" --sequence 00 \
+    --poses odometry --steps "${REFINE_STEPS:-600}" --threads 2 --no-progress --run-dir "$WORK/refine-ef2" \
+    "${resume[@]}" >> "$WORK/refine-ef2.log" 2>&1
+echo "F_refine trained in $WORK"
+
+# ship: weights only (no optimizer state), stored as float16
+.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights

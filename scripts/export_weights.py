@@ -1,0 +1,28 @@
+"""Copy trained checkpoints into fusionmapping/weights/ in shippable form (fp16, no optimizer).
+
+    python scripts/export_weights.py WORK_DIR fusionmapping/weights
+
+WORK_DIR is scripts/train_weights.sh's work folder (depth-<variant>/, refine-ef2/).
+"""
+
+import sys
+from pathlib import Path
+
+from fusionmapping.checkpoint import export_for_release
+
+
+def main() -> int:
+    work, out = Path(sys.argv[1]), Path(sys.argv[2])
+    pairs = [(work / f"depth-{v}/checkpoints/last.pt", out / f"depth_{v}.pt") for v in ("none", "ef1", "ef2", "ef3")]
+    pairs.append((work / "refine-ef2/checkpoints/last.pt", out / "refine_ef2.pt"))
+    for src, dst in pairs:
+        if not src.is_file():
+            print(f"skip: {src} does not exist", file=sys.stderr)
+            continue
+        export_for_release(src, dst)
+        print(f"{dst}  {dst.stat().st_size / 1e6:.1f} MB  (from {src})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
