@@ -19,6 +19,7 @@ import importlib.util
 import os
 import shutil
 import socket
+import signal
 import subprocess
 import sys
 import tempfile
@@ -136,6 +137,16 @@ def _wait_http(url: str, timeout_s: float, proc: subprocess.Popen | None = None)
     raise _api.FusionMappingError(f"rerun's web viewer did not answer at {url} within {timeout_s:.0f} s")
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to SIGTERM it when the replay process dies, so a
+    ``kill -9`` of ``fm-viewer replay`` never leaves rerun's server holding the ports."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 class ReplayServer:
     """rerun's web viewer + gRPC server for one recording (a child process); a context manager."""
 
@@ -155,7 +166,7 @@ class ReplayServer:
         env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
         self._log = tempfile.TemporaryFile()  # rerun's own log, quoted if it fails to start
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env,
-                                     stdin=subprocess.DEVNULL)
+                                     stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
         try:
             _wait_http(f"http://{shown}:{self.web_port}/", startup_timeout_s, self.proc)
         except _api.FusionMappingError as e:

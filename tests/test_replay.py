@@ -165,3 +165,24 @@ def test_web_viewer_shows_the_recording_in_headless_chromium(session_dir):
             finally:
                 browser.close()
     assert srv.proc.poll() is not None
+
+
+def test_rerun_server_dies_with_a_killed_replay(session_dir):
+    """kill -9 of fm-viewer replay (no chance to clean up) still frees rerun's ports."""
+    from fm_viewer.replay import free_port
+
+    web = free_port("127.0.0.1", 19500)
+    grpc = free_port("127.0.0.1", 19600)
+    proc = subprocess.Popen([sys.executable, "-m", "fm_viewer.cli", "replay", str(session_dir / "session.rrd"),
+                             "--web-port", str(web), "--grpc-port", str(grpc)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, RERUN_TELEMETRY_ENABLED="false"))
+    try:
+        assert proc.stdout.readline().strip().startswith(f"http://127.0.0.1:{web}/")
+        assert _listening(web) == ["127.0.0.1"]
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 15
+    while (_listening(web) or _listening(grpc)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _listening(web) and not _listening(grpc), "rerun's server outlived a killed fm-viewer replay"
