@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
 from . import _api
 from . import panels as P
@@ -198,50 +197,13 @@ def boundary_segments(points: np.ndarray, segment_id: np.ndarray) -> np.ndarray:
     return np.stack([pts[idx], pts[idx + 1]], axis=1).astype(np.float32)
 
 
-def plane_residual_separable(depth_m: np.ndarray, window_px: int) -> np.ndarray:
-    """``fusionmapping.diagnostics.plane_residual`` with separable filters (same maths).
-
-    The (w, w) correlation kernels of the plane fit are outer products (offsets x box), so two
-    1D passes replace one 2D pass: 8-16x faster at KITTI resolution (0.15 s against 1.2-2.4 s
-    per window on this machine), equal to ~1e-10. The viewer recomputes the residual because
-    FusionResult does not carry it.
-    """
-    d = np.asarray(depth_m, dtype=np.float64)
-    inv = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
-    r = window_px // 2
-    offs = np.arange(-r, r + 1, dtype=np.float64)
-    m2 = float(np.mean(offs**2))
-    box = np.full(window_px, 1.0 / window_px)
-    mean = ndimage.uniform_filter(inv, size=window_px, mode="reflect")
-    mean_sq = ndimage.uniform_filter(inv * inv, size=window_px, mode="reflect")
-    su = ndimage.correlate1d(ndimage.correlate1d(inv, offs / window_px, axis=1, mode="reflect"), box, axis=0,
-                             mode="reflect")
-    sv = ndimage.correlate1d(ndimage.correlate1d(inv, offs / window_px, axis=0, mode="reflect"), box, axis=1,
-                             mode="reflect")
-    var = mean_sq - mean**2 - (su**2 + sv**2) / m2
-    rms = np.sqrt(np.maximum(var, 0.0))
-    rel = np.where(mean > 1e-9, rms / np.maximum(mean, 1e-9), 0.0)
-    return rel.astype(np.float32)
-
-
 def band_scores(depth_m: np.ndarray, config: Any) -> np.ndarray:
-    """(H, W) score whose threshold ``> band_rel_residual`` is fusionmapping's discontinuity band.
-
-    fusionmapping's band is ``binary_dilation(max_w residual_w > t, iterations=d)``.
-    Thresholding commutes with the maximum over windows and with a grey dilation over the same
-    (cross-shaped, iterated) footprint, so one score image serves every threshold the user
-    picks live. The viewer checks this against the pipeline's own labels for every frame
+    """(H, W) score whose threshold ``> band_rel_residual`` is fusionmapping's discontinuity band
+    (``fusionmapping.band_score``): one score image serves every threshold the user picks live.
+    The viewer checks this against the pipeline's own labels for every frame
     (:meth:`FrameSource._model_frame`) and falls back to those labels if they ever disagree.
     """
-    if hasattr(config, "scaled"):
-        wins, dilate = config.scaled(np.shape(depth_m)[1])
-    else:  # single-window form of the definition
-        wins, dilate = [config.window_px], config.band_dilate_px
-    score = np.maximum.reduce([plane_residual_separable(depth_m, w) for w in wins])
-    cross = ndimage.generate_binary_structure(2, 1)
-    for _ in range(max(0, int(dilate))):
-        score = ndimage.grey_dilation(score, footprint=cross, mode="nearest")
-    return score.astype(np.float32)
+    return _api.band_score(depth_m, config)
 
 
 def fov_y(calib: Any) -> float:

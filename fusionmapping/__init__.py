@@ -68,6 +68,8 @@ _EXPORTS: dict[str, str] = {
     "save_bin": "fusionmapping.pipeline",
     "save_ply": "fusionmapping.pipeline",
     "DiagnosticsConfig": "fusionmapping.diagnostics",
+    "band_score": "fusionmapping.diagnostics",
+    "discontinuity_band": "fusionmapping.diagnostics",
     "project_lidar_depth": "fusionmapping.metrics",
 }
 

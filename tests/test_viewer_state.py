@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fm_viewer import panels as P
-from fm_viewer.frames import Cloud, band_scores, boundary_segments, plane_residual_separable, shuffled_order
+from fm_viewer.frames import Cloud, band_scores, boundary_segments, shuffled_order
 from fm_viewer.scene import cloud_colors, colors_for, live_labels
 from fm_viewer.state import (
     BookmarkStore, FrameKey, MetricsHistory, Playback, Thresholds, ViewerState, frames_ahead, label_points,
@@ -121,15 +121,6 @@ def test_band_score_threshold_equals_fusionmapping_band(thr, dilate, windows):
     mine = band_scores(depth, cfg) > thr
     assert ref.any() and not ref.all()
     np.testing.assert_array_equal(mine, ref)
-
-
-def test_separable_plane_residual_equals_fusionmapping():
-    from fusionmapping.diagnostics import plane_residual
-
-    depth = _depth_with_edge()
-    depth[0:5, 0:10] = 0.0                      # sky: inverse depth 0
-    for w in (3, 5, 9):
-        np.testing.assert_allclose(plane_residual_separable(depth, w), plane_residual(depth, w), atol=1e-6)
 
 
 def test_live_labels_match_fusionmapping_at_its_thresholds():
