@@ -153,7 +153,7 @@ class _Dist:
         return self.world_size > 1
 
 
-def _init_distributed(device: str) -> _Dist:
+def init_distributed(device: str) -> _Dist:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -168,7 +168,7 @@ def _init_distributed(device: str) -> _Dist:
     return _Dist(rank=rank, world_size=world, local_rank=local_rank, device=dev)
 
 
-def _barrier(dist: _Dist) -> None:
+def barrier(dist: _Dist) -> None:
     if dist.enabled:
         torch.distributed.barrier()
 
@@ -239,7 +239,7 @@ class _StepBatches(torch.utils.data.Sampler):
 # -- training --------------------------------------------------------------------------------
 
 
-def _seed_everything(seed: int) -> None:
+def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
@@ -281,7 +281,7 @@ def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: Dep
 def _check_resumable(saved: dict[str, Any] | None, config: TrainDepthConfig, path: Path) -> None:
     if not saved:
         return
-    now = _jsonable(dataclasses.asdict(config))
+    now = jsonable(dataclasses.asdict(config))
     diffs = [f"{k}: checkpoint {saved.get(k)!r} != now {now[k]!r}" for k in _RESUME_MUST_MATCH
              if k in saved and saved.get(k) != now[k]]
     if diffs:
@@ -289,7 +289,7 @@ def _check_resumable(saved: dict[str, Any] | None, config: TrainDepthConfig, pat
                           + "; ".join(diffs) + "); pass the same options, or use another --run-dir")
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
@@ -298,7 +298,7 @@ def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarr
     """Run (or resume) a training run. ``sequence``/``poses_world_cam2``/``mask_fn`` override the
     data config (tests, notebooks); ``report`` receives the human-readable status lines."""
     threads = torch.get_num_threads()
-    dist = _init_distributed(config.device)
+    dist = init_distributed(config.device)
     try:
         if config.threads is not None:
             torch.set_num_threads(config.threads)
@@ -311,14 +311,14 @@ def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarr
 
 def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, report) -> TrainResult:
     say = report if dist.is_main else (lambda _msg: None)
-    _seed_everything(config.seed)
+    seed_everything(config.seed)
     run_dir, ckpt_path, ckpt = _open_run(config)
     dataset = _build_dataset(config, dist, sequence, poses, mask_fn)
     model, optimizer, start = _build_model(config, dist, ckpt)
     if ckpt is not None:
         say(f"resuming {ckpt_path} at step {start}")
     if dist.is_main:
-        atomic_write_json(run_dir / "config.json", _jsonable(dataclasses.asdict(config) | {
+        atomic_write_json(run_dir / "config.json", jsonable(dataclasses.asdict(config) | {
             "run_dir": str(run_dir), "world_size": dist.world_size,
             "data_resolved": {"root": str(getattr(dataset.sequence, "root", "")), "sequence": dataset.sequence.name,
                               "frames": len(dataset.sequence), "samples": len(dataset)},
@@ -339,7 +339,7 @@ def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, repo
     def save(step: int, loss: float | None) -> None:
         if dist.is_main:
             model.save_checkpoint(ckpt_path, step=step, optimizer_state=optimizer.state_dict(),
-                                  extra={"train_config": _jsonable(dataclasses.asdict(config)),
+                                  extra={"train_config": jsonable(dataclasses.asdict(config)),
                                          "loss": loss, "world_size": dist.world_size})
 
     t0 = time.perf_counter()
@@ -348,9 +348,9 @@ def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, repo
     step = start + len(losses)
     last_loss = losses[-1] if losses else None
     save(step, last_loss)
-    in_sync = _replicas_in_sync(model, dist)
+    in_sync = replicas_in_sync(model, dist)
     if dist.is_main:
-        atomic_write_json(run_dir / "run.json", _jsonable({
+        atomic_write_json(run_dir / "run.json", jsonable({
             "kind": "train-depth", "start_step": start, "final_step": step, "final_loss": last_loss,
             "world_size": dist.world_size, "device": str(dist.device), "ddp_replicas_in_sync": in_sync,
             "ms_per_step_probe": ms, "gflops_per_step": gflops,
@@ -359,7 +359,7 @@ def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, repo
         }))
     say(f"done: step {step}, loss {last_loss if last_loss is not None else float('nan'):.4f}, "
         f"checkpoint {ckpt_path}")
-    _barrier(dist)
+    barrier(dist)
     return TrainResult(run_dir=run_dir, checkpoint=ckpt_path, start_step=start, final_step=step,
                        losses=losses, ms_per_step=ms, gflops_per_step=gflops)
 
@@ -386,10 +386,10 @@ def _build_dataset(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_
     if sequence is None:
         # rank 0 first, so odometry and the synthetic sequence are computed and cached once
         if not dist.is_main:
-            _barrier(dist)
+            barrier(dist)
         sequence, poses = open_training_data(config.data)
         if dist.is_main:
-            _barrier(dist)
+            barrier(dist)
     elif poses is None:
         poses = camera_poses(sequence, config.data.poses)
     fused = config.model.fusion_stages > 0
@@ -458,7 +458,7 @@ def _run_steps(config: TrainDepthConfig, dist: _Dist, model: FusionDepthNet, opt
     return losses
 
 
-def _replicas_in_sync(model: torch.nn.Module, dist: _Dist) -> bool | None:
+def replicas_in_sync(model: torch.nn.Module, dist: _Dist) -> bool | None:
     """Under DDP, whether every process ended with the same weights (None: single process)."""
     if not dist.enabled:
         return None

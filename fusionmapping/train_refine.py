@@ -60,7 +60,7 @@ from .errors import ConfigError, DataError, FusionMappingError
 from .io import atomic_write_json
 from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
     refine_loss, save_refine_checkpoint
-from .train import DataConfig, _barrier, _init_distributed, _jsonable, _replicas_in_sync, _seed_everything, \
+from .train import DataConfig, barrier, init_distributed, jsonable, replicas_in_sync, seed_everything, \
     batch_indices, open_training_data
 
 logger = logging.getLogger(__name__)
@@ -254,7 +254,7 @@ def _eval_loss(model: RefineNet | None, frames: list[RefineFrame], n_total: int,
 def _check_resumable(saved: dict[str, Any] | None, config: TrainRefineConfig, path: Path) -> None:
     if not saved:
         return
-    now = _jsonable(dataclasses.asdict(config))
+    now = jsonable(dataclasses.asdict(config))
     diffs = [f"{k}: checkpoint {saved.get(k)!r} != now {now[k]!r}" for k in _RESUME_MUST_MATCH
              if k in saved and saved.get(k) != now[k]]
     if diffs:
@@ -265,7 +265,7 @@ def _check_resumable(saved: dict[str, Any] | None, config: TrainRefineConfig, pa
 def train_refine(config: TrainRefineConfig, *, sequence=None, poses_world_velo: np.ndarray | None = None,
                  report: Callable[[str], None] = logger.info) -> TrainRefineResult:
     """Run (or resume) F_refine training; ``sequence``/``poses_world_velo`` override the data config."""
-    dist = _init_distributed("cpu")
+    dist = init_distributed("cpu")
     threads_before = torch.get_num_threads()
     try:
         return _train(config, dist, sequence, poses_world_velo, report)
@@ -283,7 +283,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
 
     if config.threads is not None:
         torch.set_num_threads(config.threads)
-    _seed_everything(config.seed)
+    seed_everything(config.seed)
     say = report if dist.is_main else (lambda _msg: None)
     depth_net, _ = load_depth_checkpoint(config.depth_ckpt)
     variant = depth_net.config.fusion
@@ -302,10 +302,10 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
 
     if sequence is None:
         if not dist.is_main:
-            _barrier(dist)
+            barrier(dist)
         sequence, poses_cam2 = open_training_data(config.data)
         if dist.is_main:
-            _barrier(dist)
+            barrier(dist)
         poses_velo = poses_cam2 @ sequence.calib.T_cam2_velo
     elif poses_velo is None:
         from .train import camera_poses
@@ -332,7 +332,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
                                              "depth_resolution": resolution, "world_size": dist.world_size,
                                              "frames_used": [f.index for f in frames]}
     if dist.is_main:
-        atomic_write_json(run_dir / "config.json", _jsonable(resolved))
+        atomic_write_json(run_dir / "config.json", jsonable(resolved))
     identity_loss = _eval_loss(None, frames, config.eval_points, config.seed)
     net: torch.nn.Module = model
     if dist.enabled:
@@ -341,7 +341,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     def save(step: int, loss: float | None) -> None:
         if dist.is_main:
             save_refine_checkpoint(ckpt_path, model, step=step, optimizer_state=optimizer.state_dict(),
-                                   extra={"train_config": _jsonable(dataclasses.asdict(config)),
+                                   extra={"train_config": jsonable(dataclasses.asdict(config)),
                                           "depth_variant": variant, "depth_resolution": resolution,
                                           "depth_checkpoint": str(config.depth_ckpt), "loss": loss,
                                           "world_size": dist.world_size})
@@ -385,9 +385,9 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     elapsed = time.perf_counter() - t_start
     save(step, last)
     trained_loss = _eval_loss(model.eval(), frames, config.eval_points, config.seed)
-    in_sync = _replicas_in_sync(model, dist)
+    in_sync = replicas_in_sync(model, dist)
     if dist.is_main:
-        atomic_write_json(run_dir / "run.json", _jsonable({
+        atomic_write_json(run_dir / "run.json", jsonable({
             "kind": "train-refine", "start_step": start, "final_step": step, "final_loss": last,
             "identity_loss_m2": identity_loss, "trained_loss_m2": trained_loss,
             "depth_checkpoint": str(config.depth_ckpt), "depth_variant": variant,
@@ -398,7 +398,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
         }))
     say(f"done: step {step}; Eq. 10 on {config.eval_points} fixed points: identity {identity_loss:.4f} m^2 -> "
         f"trained {trained_loss:.4f} m^2; checkpoint {ckpt_path}")
-    _barrier(dist)
+    barrier(dist)
     return TrainRefineResult(run_dir, ckpt_path, start, step, losses, identity_loss, trained_loss)
 
 
