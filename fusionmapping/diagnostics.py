@@ -2,7 +2,9 @@
 
 Per-point error (:func:`point_errors`)
     For every pseudo-LiDAR point p, ``error = |p - m|`` with m the nearest Map_t point (3D,
-    cKDTree), split into ``bev = |(p - m).xy|`` and signed ``height = p.z - m.z``.
+    kd-tree), split into ``bev = |(p - m).xy|`` and signed ``height = p.z - m.z``. The pipeline
+    searches the part of Map_t in the camera's view (:func:`crop_map_to_view`, margin
+    ``map_margin_px``).
 
 Erroneous point
     ``error > max(error_abs_m, error_rel * range(p))`` with ``range`` the distance from the
@@ -40,11 +42,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
+from .knn import KnnIndex
 from .result import PointErrors
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+"""3 x 3 cross: one dilation step grows the band by one pixel in u or v."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +68,12 @@ class DiagnosticsConfig:
     """Grow the band by this many pixels (at ``reference_width_px``)."""
     reference_width_px: int = 640
     """Image width the two sizes above are given for; they scale with the depth image width."""
+    map_margin_px: float = 80.0
+    """The pipeline measures errors against the part of Map_t *in view*: inside camera 2's
+    frustum widened by this many pixels on every side (80 px is ~6 degrees at KITTI's focal
+    length). Map_t covers 360 degrees, pseudo-LiDAR only what the camera sees; a map point the
+    camera cannot see explains no pseudo-LiDAR point (the 3D metrics crop Map_t to the frustum
+    for the same reason), and the cut makes the search ~5x cheaper."""
 
     def __post_init__(self) -> None:
         if not self.windows_px or min(self.windows_px) < 3:
@@ -76,20 +87,42 @@ class DiagnosticsConfig:
 
 
 def point_errors(points_velo: np.ndarray, map_velo: np.ndarray | None,
-                 map_tree: cKDTree | None = None) -> PointErrors:
-    """Nearest-Map_t error of each point; NaN everywhere when there is no map."""
-    p = np.asarray(points_velo, dtype=np.float64).reshape(-1, 3)
+                 map_index: KnnIndex | None = None) -> PointErrors:
+    """Nearest-Map_t error of each point; NaN everywhere when there is no map.
+
+    ``map_index``: a :class:`~fusionmapping.knn.KnnIndex` over ``map_velo`` to reuse (the
+    pipeline builds one per frame for both hat and tilde PL_t).
+    """
+    p = np.asarray(points_velo, dtype=np.float32).reshape(-1, 3)
     n = len(p)
     if map_velo is None or len(map_velo) == 0 or n == 0:
         nan = np.full(n, np.nan, np.float32)
         return PointErrors(error_m=nan, bev_m=nan.copy(), height_m=nan.copy())
-    m = np.asarray(map_velo, dtype=np.float64)[:, :3]
-    tree = map_tree if map_tree is not None else cKDTree(m, balanced_tree=False, compact_nodes=False)
-    d, j = tree.query(p, k=1, workers=-1)
-    off = p - m[j]
-    return PointErrors(error_m=d.astype(np.float32),
+    index = map_index if map_index is not None else KnnIndex(np.asarray(map_velo)[:, :3])
+    d, j = index.query(p, 1)
+    off = p - index.points[j[:, 0]]
+    return PointErrors(error_m=d[:, 0],
                        bev_m=np.hypot(off[:, 0], off[:, 1]).astype(np.float32),
                        height_m=off[:, 2].astype(np.float32))
+
+
+def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
+                     max_depth_m: float = 80.0) -> np.ndarray:
+    """(M', 3) float32 rows of Map_t ``map_velo`` (M, >=3) inside camera 2's frustum widened by
+    ``margin_px`` pixels, with camera depth in (0, ``max_depth_m`` + the same margin in metres]."""
+    from .data.localmap import rigid_f32
+
+    m = np.ascontiguousarray(np.asarray(map_velo, dtype=np.float32)[:, :3])
+    cam = rigid_f32(calib.T_cam2_velo, m)
+    K = calib.K
+    x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
+    # u = fx x / z + cx in [-margin, W + margin]  <=>  x in z * [lo, hi] for z > 0 (no division)
+    u_lo, u_hi = (-margin_px - K[0, 2]) / K[0, 0], (calib.width + margin_px - K[0, 2]) / K[0, 0]
+    v_lo, v_hi = (-margin_px - K[1, 2]) / K[1, 1], (calib.height + margin_px - K[1, 2]) / K[1, 1]
+    far = max_depth_m * (1.0 + margin_px / K[0, 0])
+    keep = ((z > 0) & (z <= far) & (x >= np.float32(u_lo) * z) & (x <= np.float32(u_hi) * z)
+            & (y >= np.float32(v_lo) * z) & (y <= np.float32(v_hi) * z))
+    return m[keep]
 
 
 def plane_residual(depth_m: np.ndarray, window_px: int) -> np.ndarray:
@@ -100,24 +133,34 @@ def plane_residual(depth_m: np.ndarray, window_px: int) -> np.ndarray:
     ``c = mean(I dv) / mean(dv^2)`` and residual variance ``mean(I^2) - a^2 - (b^2 + c^2)
     mean(du^2)``. Borders use reflected padding.
     """
-    d = np.asarray(depth_m, dtype=np.float64)
-    inv = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
+    d = np.asarray(depth_m, dtype=np.float32)
+    inv = np.zeros(d.shape, np.float32)
+    np.divide(np.float32(1.0), d, out=inv, where=d > 0)
     r = window_px // 2
     offs = np.arange(-r, r + 1, dtype=np.float64)
-    m2 = float(np.mean(offs**2))
-    mean = ndimage.uniform_filter(inv, size=window_px, mode="reflect")
-    mean_sq = ndimage.uniform_filter(inv * inv, size=window_px, mode="reflect")
-    # mean(I * du) and mean(I * dv): separable (offsets along one axis, box mean along the other)
-    w = offs / window_px
-    su = ndimage.uniform_filter1d(ndimage.correlate1d(inv, w, axis=1, mode="reflect"), window_px, axis=0,
-                                  mode="reflect")
-    sv = ndimage.uniform_filter1d(ndimage.correlate1d(inv, w, axis=0, mode="reflect"), window_px, axis=1,
-                                  mode="reflect")
-    var = mean_sq - mean**2 - (su**2 + sv**2) / m2
-    rms = np.sqrt(np.maximum(var, 0.0))
+    m2 = np.float32(np.mean(offs**2))
+    # Box filters and separable correlations through OpenCV in float32 (SIMD, ~10x faster than
+    # scipy.ndimage in float64; the residual's rounding error is ~1e-4 of the mean, far below
+    # any useful threshold), with scipy's "reflect" border (d c b a | a b c d) = BORDER_REFLECT.
+    box = np.full(window_px, 1.0 / window_px, np.float32)
+    w = (offs / window_px).astype(np.float32)
+    border = cv2.BORDER_REFLECT
+    mean = cv2.boxFilter(inv, cv2.CV_32F, (window_px, window_px), borderType=border)
+    var = cv2.boxFilter(inv * inv, cv2.CV_32F, (window_px, window_px), borderType=border)   # mean(I^2)
+    su = cv2.sepFilter2D(inv, cv2.CV_32F, w, box, borderType=border)    # mean(I du): du along u
+    sv = cv2.sepFilter2D(inv, cv2.CV_32F, box, w, borderType=border)    # mean(I dv)
+    var -= mean * mean
+    su *= su
+    sv *= sv
+    su += sv
+    su /= m2
+    var -= su
+    np.maximum(var, 0.0, out=var)
+    np.sqrt(var, out=var)                                               # RMS residual
     # Relative to the mean inverse depth; where the window is all sky (mean 0) there is no edge.
-    rel = np.where(mean > 1e-9, rms / np.maximum(mean, 1e-9), 0.0)
-    return rel.astype(np.float32)
+    rel = np.zeros(d.shape, np.float32)
+    np.divide(var, mean, out=rel, where=mean > 1e-9)
+    return rel
 
 
 def band_score(depth_m: np.ndarray, config: DiagnosticsConfig = DiagnosticsConfig()) -> np.ndarray:
@@ -129,9 +172,8 @@ def band_score(depth_m: np.ndarray, config: DiagnosticsConfig = DiagnosticsConfi
     """
     wins, dilate = config.scaled(np.shape(depth_m)[1])
     score = np.maximum.reduce([plane_residual(depth_m, w) for w in wins])
-    cross = ndimage.generate_binary_structure(2, 1)
-    for _ in range(max(0, dilate)):
-        score = ndimage.grey_dilation(score, footprint=cross, mode="nearest")
+    if dilate > 0:
+        score = cv2.dilate(score, _CROSS, iterations=dilate, borderType=cv2.BORDER_REPLICATE)
     return score.astype(np.float32)
 
 
@@ -140,7 +182,7 @@ def discontinuity_band(depth_m: np.ndarray, config: DiagnosticsConfig = Diagnost
     wins, dilate = config.scaled(np.shape(depth_m)[1])
     band = np.maximum.reduce([plane_residual(depth_m, w) for w in wins]) > config.band_rel_residual
     if dilate > 0:
-        band = ndimage.binary_dilation(band, iterations=dilate)
+        band = cv2.dilate(band.view(np.uint8), _CROSS, iterations=dilate, borderType=cv2.BORDER_REPLICATE) > 0
     return band
 
 
@@ -178,9 +220,9 @@ class Diagnosis:
 
 
 def diagnose(points_velo: np.ndarray, pl_uv: np.ndarray, depth_m: np.ndarray, map_velo: np.ndarray | None,
-             config: DiagnosticsConfig = DiagnosticsConfig(), map_tree: cKDTree | None = None) -> Diagnosis:
+             config: DiagnosticsConfig = DiagnosticsConfig(), map_index: KnnIndex | None = None) -> Diagnosis:
     """Errors, band and labels of a pseudo-LiDAR cloud made from ``depth_m`` at pixels ``pl_uv``."""
-    errs = point_errors(points_velo, map_velo, map_tree)
+    errs = point_errors(points_velo, map_velo, map_index)
     band = discontinuity_band(depth_m, config)
     lt, mis = label_points(errs, points_velo, pl_uv, band, config)
     return Diagnosis(errs, band, lt | mis, lt, mis)

@@ -79,8 +79,8 @@ class EvalConfig:
     """Laser scan: sliced from the Velodyne scan, or the native planar scan (synthetic)."""
     pose_source: Literal["odometry", "ground-truth"] = "odometry"
     """Poses of Map_t: kiss-icp odometry or the sequence's ground truth."""
-    stride: int = 2
-    """Pseudo-LiDAR pixel stride."""
+    stride: int = 4
+    """Pseudo-LiDAR pixel stride (4: the pipeline's and train-refine's default)."""
     emd_points: int = 1024
     """EMD subsample size per cloud (see fusionmapping.metrics)."""
     emd_draws: int = 3
@@ -188,8 +188,6 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 
 def _evaluate(cfg: EvalConfig) -> dict:
-    from scipy.spatial import cKDTree
-
     from .data import available_sequences, open_sequence
     from .diagnostics import discontinuity_band, label_points, point_errors
     from .pipeline import Pipeline, PipelineConfig
@@ -238,8 +236,6 @@ def _evaluate(cfg: EvalConfig) -> dict:
         notes: list[str] = []
         lm = map_pipe.local_map(seq, i, notes)
         map_notes += [f"frame {i}: {n}" for n in notes]
-        tree = (cKDTree(np.asarray(lm.points_velo, np.float64), balanced_tree=False, compact_nodes=False)
-                if lm is not None else None)
         gt_lidar = project_lidar_depth(frame.points_velo, frame.calib)
         gts = {"lidar": gt_lidar, "dense": frame.gt_depth_m}
         for name, pipe in pipes.items():
@@ -267,7 +263,7 @@ def _evaluate(cfg: EvalConfig) -> dict:
                                    compute_emd=not cfg.no_emd)
                 acc["emd_hat"].append(ch.emd_m)
                 acc["efs_hat"].append(ch.efs_m2)
-                errs = point_errors(cloud, lm.points_velo, tree)
+                errs = res.errors_tilde if res.errors_tilde is not None else point_errors(cloud, lm.points_velo)
                 lt, ma = label_points(errs, cloud, res.pl_uv, discontinuity_band(res.depth_m, pcfg.diagnostics),
                                       pcfg.diagnostics)
             else:

@@ -31,8 +31,10 @@ is empty: errors, labels and 3D metrics are left out), a frame near the start of
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,10 +48,11 @@ from .data.laser import LaserConfig, extract_laser_scan
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
-from .diagnostics import DiagnosticsConfig, diagnose, point_errors
+from .diagnostics import DiagnosticsConfig, crop_map_to_view, diagnose, point_errors
 from .errors import CheckpointError, ConfigError
 from .geometry import backproject_pixels, transform_points
 from .io import atomic_write
+from .knn import KnnIndex
 from .metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
 from .odometry import OdometryConfig, load_or_run_odometry
 from .result import FrameMetrics, FusionResult
@@ -83,8 +86,10 @@ class PipelineConfig:
     """Laser extraction; None = the defaults with the heights of synth.json on synthetic data."""
     mask: MaskConfig = MaskConfig()
     """3D-Mask band and segment joining."""
-    stride: int = 2
-    """Back-project every ``stride``-th pixel in u and v (1 = every pixel)."""
+    stride: int = 4
+    """Back-project every ``stride``-th pixel in u and v (1 = every pixel). 4 gives ~29k points
+    on a KITTI-sized image (about what an HDL-64E returns inside the camera's view) and is the
+    stride ``train-refine`` trains F_refine at, so F_refine sees the point spacing it learnt."""
     max_depth_m: float = 80.0
     """Pseudo-LiDAR points deeper than this are dropped (KITTI's evaluation cap)."""
     min_depth_m: float = 0.5
@@ -205,6 +210,7 @@ class Pipeline:
         self.depth_checkpoint = Path(depth_checkpoint) if depth_checkpoint else None
         self.refine_checkpoint = Path(refine_checkpoint) if refine_checkpoint else None
         self._poses: dict[tuple[str, str], tuple[np.ndarray | None, str, str | None]] = {}
+        self._scans: OrderedDict[tuple[str, str, int], np.ndarray] = OrderedDict()
 
     # -- construction ------------------------------------------------------------------------
 
@@ -350,7 +356,8 @@ class Pipeline:
             return None
         cfg = self.config.local_map
         try:
-            lm = build_local_map(sequence, index, poses, cfg, pose_source=source)
+            lm = build_local_map(sequence, index, poses, cfg, pose_source=source,
+                                 load_points=lambda k: self._load_scan(sequence, k))
         except Exception as e:  # noqa: BLE001 - a missing map is a fallback, not a crash
             notes.append(f"Map_t could not be built ({type(e).__name__}: {e})")
             return None
@@ -361,6 +368,20 @@ class Pipeline:
             notes.append(f"Map_t built from {len(lm.frame_indices)} scan(s) instead of {cfg.num_scans} "
                          "(frame near the start of the sequence)")
         return lm
+
+    def _load_scan(self, sequence: Sequence, index: int) -> np.ndarray:
+        """``sequence.load_points(index)`` through a small LRU cache: a sweep over a sequence reads
+        each scan once instead of ``num_scans`` times."""
+        key = (str(getattr(sequence, "root", "")), str(sequence.name), index)
+        pts = self._scans.get(key)
+        if pts is None:
+            pts = sequence.load_points(index)
+            self._scans[key] = pts
+            while len(self._scans) > self.config.local_map.num_scans + 1:
+                self._scans.popitem(last=False)
+        else:
+            self._scans.move_to_end(key)
+        return pts
 
     # -- the frame ---------------------------------------------------------------------------
 
@@ -401,21 +422,25 @@ class Pipeline:
 
             with timer("refine"):
                 out = refine_points(self.refine_net, pl_hat, laser.points_velo,
-                                    laser_plane_z_m=laser.plane_z_velo_m if np.isfinite(laser.plane_z_velo_m) else 0.0)
+                                    laser_plane_z_m=laser.plane_z_velo_m if np.isfinite(laser.plane_z_velo_m) else 0.0,
+                                    pixel_uv=uv, stride=cfg.stride)
                 pl_tilde = out.points_velo
                 notes += [f"F_refine: {n}" for n in out.notes]
         with timer("local_map"):
             lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
         with timer("diagnostics"):
+            near = None
             if lm is not None:
-                from scipy.spatial import cKDTree
-
-                tree = cKDTree(np.asarray(lm.points_velo, dtype=np.float64), balanced_tree=False,
-                               compact_nodes=False)
-                diag = diagnose(pl_hat, uv, depth, lm.points_velo, cfg.diagnostics, map_tree=tree)
+                near = crop_map_to_view(lm.points_velo, frame.calib, margin_px=cfg.diagnostics.map_margin_px,
+                                        max_depth_m=cfg.max_depth_m)
+            if near is not None and len(near):
+                index = KnnIndex(near)
+                diag = diagnose(pl_hat, uv, depth, near, cfg.diagnostics, map_index=index)
                 errors_hat, long_tail, misaligned = diag.errors, diag.long_tail, diag.misaligned
-                errors_tilde = point_errors(pl_tilde, lm.points_velo, tree) if pl_tilde is not None else None
+                errors_tilde = point_errors(pl_tilde, near, index) if pl_tilde is not None else None
             else:
+                if lm is not None:
+                    notes.append("Map_t has no points in the camera's view: no per-point errors or labels")
                 errors_hat = errors_tilde = None
                 long_tail = np.zeros(len(pl_hat), bool)
                 misaligned = np.zeros(len(pl_hat), bool)
@@ -509,9 +534,11 @@ def read_bin(path: str | Path) -> np.ndarray:
 # -- benchmark rows (registered by fusionmapping.bench) --------------------------------------------
 
 def _bench_nets(ctx, size: tuple[int, int] | None = None):
-    """(depth net, refine net, description) for the bench: the shipped ef2 weights when present,
-    else same-architecture networks with fresh weights (the cost is the same)."""
-    from .models.depth import DepthNetConfig, load_depth_checkpoint
+    """(depth net, refine net, description) for the bench: the shipped ef2 weights, or, when
+    ``size`` differs from theirs, the shipped architecture (encoder, width) at ``size`` with
+    fresh weights (the cost is the same); a ResNet-18 ef2 when nothing is shipped."""
+    from .checkpoint import load_checkpoint
+    from .models.depth import DepthNetConfig, FusionDepthNet, load_depth_checkpoint
     from .models.refine import load_refine_checkpoint
 
     def make():
@@ -519,11 +546,12 @@ def _bench_nets(ctx, size: tuple[int, int] | None = None):
         if d_path.is_file() and (size is None or size == _ckpt_size(d_path)):
             depth, what = load_depth_checkpoint(d_path)[0], f"shipped {d_path.name}"
         else:
-            from .models.depth import FusionDepthNet
-
+            base = load_checkpoint(d_path).model_config if d_path.is_file() else {"fusion": "ef2"}
             h, w = size or (192, 640)
-            depth, what = FusionDepthNet(DepthNetConfig(fusion="ef2", height=h, width=w)).eval(), \
-                f"ef2 resnet18 {h}x{w}, fresh weights"
+            cfg = DepthNetConfig.from_dict({**base, "height": h, "width": w})
+            depth = FusionDepthNet(cfg).eval().to(memory_format=torch.channels_last)
+            what = (f"{cfg.fusion} {cfg.encoder} x{cfg.width_mult:g} at {h}x{w}, fresh weights"
+                    + (f" (the architecture of {d_path.name})" if d_path.is_file() else ""))
         if r_path.is_file():
             refine = load_refine_checkpoint(r_path)[0]
             what += f" + shipped {r_path.name}"
@@ -544,36 +572,44 @@ def _ckpt_size(path: Path) -> tuple[int, int]:
     return int(c.get("height", 0)), int(c.get("width", 0))
 
 
-def _bench_hat(ctx) -> tuple[np.ndarray, LaserScan]:
-    """Full-resolution hat PL_t (stride 1, laser-only depth: no network needed) and the laser scan."""
+def _bench_hat(ctx) -> tuple[np.ndarray, np.ndarray, LaserScan]:
+    """Full-resolution hat PL_t (stride 1, laser-only depth: no network needed), its pixels and
+    the laser scan."""
     def make():
         pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
         frame = ctx.frame()
         laser = pipe.laser_scan(frame, ctx.sequence, [])
         depth = laser_only_depth(build_mask(laser, frame.calib), frame.calib, pipe.ground_z_velo(ctx.sequence, laser))
-        return backproject_depth(depth, frame.calib, stride=1)[0], laser
+        return (*backproject_depth(depth, frame.calib, stride=1), laser)
     return ctx.memo("fm_hat_full", make)
 
 
 def _bench_refine(ctx):
     from .models.refine import refine_points
 
-    pl, laser = _bench_hat(ctx)
+    pl, uv, laser = _bench_hat(ctx)
     refine = _bench_nets(ctx)[1]
-    return lambda: refine_points(refine, pl, laser.points_velo, laser_plane_z_m=laser.plane_z_velo_m)
+    return lambda: refine_points(refine, pl, laser.points_velo, laser_plane_z_m=laser.plane_z_velo_m,
+                                 pixel_uv=uv, stride=1)
 
 
 def _bench_pipeline(ctx):
+    """A sweep: every call processes the next frame of a 10-frame window around the bench frame
+    (as the viewer and the recorder do), so per-sequence state (odometry, cached scans) is what a
+    real run has, not a re-run of one frame."""
     depth, refine, _ = _bench_nets(ctx, (192, 640))
     pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False))
-    return lambda: pipe.process(ctx.sequence, ctx.frame_index)
+    n = len(ctx.sequence)
+    start = max(0, min(ctx.frame_index - 5, n - 10))
+    frames = itertools.cycle(range(start, min(n, start + 10)))
+    return lambda: pipe.process(ctx.sequence, next(frames))
 
 
 def _bench_cloud_metric(which: str):
     def setup(ctx):
         from .metrics import CloudEvalConfig, cloud_metrics, crop_cloud, efs_m2
 
-        pl, _ = _bench_hat(ctx)
+        pl, _, _ = _bench_hat(ctx)
         lm = Pipeline.laser_only(PipelineConfig(compute_metrics=False)).local_map(ctx.sequence, ctx.frame_index, [])
         if lm is None:
             raise ConfigError("no Map_t for this frame (odometry unavailable)")
@@ -591,8 +627,9 @@ def bench_stages() -> list[dict]:
         dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
              description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
         dict(name="pipeline_192x640", setup=_bench_pipeline, unit="frame",
-             description="Pipeline.process at 192x640: load, laser, mask, F_est ef2, back-projection (stride 2), "
-                         "F_refine, Map_t, diagnostics (no metrics)"),
+             description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 architecture): "
+                         "load, laser, mask, F_est, back-projection (stride 4), F_refine, Map_t, diagnostics "
+                         "(no metrics)"),
         dict(name="emd_per_frame", setup=_bench_cloud_metric("emd"), unit="frame",
              description="EMD + EFS of one full-resolution cloud vs Map_t (crop, 0.2 m voxels, 1024-point Hungarian)"),
         dict(name="efs_per_frame", setup=_bench_cloud_metric("efs"), unit="frame",

@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 
 from .data.localmap import LocalMapConfig, build_local_map
 from .errors import ConfigError, DataError, FusionMappingError
+from .diagnostics import crop_map_to_view
 from .io import atomic_write_json
 from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
     refine_loss, save_refine_checkpoint
@@ -103,6 +104,9 @@ class TrainRefineConfig:
     """Neighbourhood radius of the Map_t normals (``plane`` loss)."""
     loss_max_dist_m: float | None = None
     """Leave out points whose nearest Map_t point is farther than this (None: keep all)."""
+    map_margin_px: float = 80.0
+    """Map_t is cut to the camera frustum widened by this many pixels (as the pipeline's
+    diagnostics do, see ``DiagnosticsConfig.map_margin_px``)."""
     fov_margin_deg: float = 0.5
     """Points more than this above the LiDAR's vertical field of view are not supervised."""
     unsupervised_weight: float = 1.0
@@ -126,7 +130,7 @@ class TrainRefineConfig:
 
 
 _RESUME_MUST_MATCH = ("model", "data", "local_map", "frames_per_step", "points_per_frame", "lr", "stride",
-                      "max_depth_m", "loss_max_dist_m", "fov_margin_deg",
+                      "max_depth_m", "map_margin_px", "loss_max_dist_m", "fov_margin_deg",
                       "unsupervised_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed")
 
 
@@ -185,19 +189,27 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
         notes: list[str] = []
         laser = pipe.laser_scan(frame, sequence, notes)
         depth = pipe.predict_depth(frame, laser)
-        pl, _ = backproject_depth(depth, frame.calib, stride=config.stride, max_depth_m=config.max_depth_m)
+        pl, uv = backproject_depth(depth, frame.calib, stride=config.stride, max_depth_m=config.max_depth_m)
         lm = build_local_map(sequence, i, poses_world_velo, config.local_map)
         if len(lm.points_velo) == 0 or laser.num_hits == 0:
             report(f"frame {i}: skipped ({'empty Map_t' if len(lm.points_velo) == 0 else 'empty laser scan'})")
             continue
         plane_z = laser.plane_z_velo_m if np.isfinite(laser.plane_z_velo_m) else 0.0
-        feats = compute_features(pl, laser.points_velo, config.model, laser_plane_z_m=plane_z)
+        feats = compute_features(pl, laser.points_velo, config.model, laser_plane_z_m=plane_z, pixel_uv=uv,
+                                 stride=config.stride)
         inside = np.linalg.norm(pl, axis=1) <= config.local_map.crop_radius_m
         sup = supervised(pl, lm.points_velo, config.local_map.crop_radius_m, config.fov_margin_deg)[inside]
         if sup.sum() <= config.model.k_z:
             report(f"frame {i}: skipped (only {int(sup.sum())} supervised points)")
             continue
-        m = np.asarray(lm.points_velo, dtype=np.float32)
+        # Map_t in the camera's view, as the pipeline's diagnostics measure errors against it
+        # (a map point the camera cannot see explains no pseudo-LiDAR point); ~5x fewer points
+        # for the normals and the kd-tree.
+        m = crop_map_to_view(lm.points_velo, frame.calib, margin_px=config.map_margin_px,
+                             max_depth_m=config.max_depth_m)
+        if len(m) <= config.model.k_z:
+            report(f"frame {i}: skipped (only {len(m)} Map_t points in the camera's view)")
+            continue
         normals = (torch.from_numpy(map_normals(m, radius_m=config.normal_radius_m))
                    if config.loss == "plane" else None)
         frames.append(RefineFrame(i, torch.from_numpy(pl[inside]), torch.from_numpy(sup),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -92,7 +93,8 @@ def merge_scans(scans: list[np.ndarray], poses_world_velo: list[np.ndarray], T_w
 
 
 def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray,
-                    config: LocalMapConfig = LocalMapConfig(), *, pose_source: str = "kiss-icp") -> LocalMap:
+                    config: LocalMapConfig = LocalMapConfig(), *, pose_source: str = "kiss-icp",
+                    load_points: Callable[[int], np.ndarray] | None = None) -> LocalMap:
     """Map_t for frame ``index`` of ``sequence``.
 
     Args:
@@ -102,6 +104,8 @@ def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray
             ``OdometryResult.poses_world_velo``, or ground truth).
         config: number of scans, crop radius, voxel size.
         pose_source: recorded in the result (``kiss-icp``, ``ground-truth``).
+        load_points: reads scan k (default ``sequence.load_points``); the pipeline passes a
+            cached reader, since consecutive frames share ``num_scans - 1`` of their scans.
 
     Returns:
         :class:`LocalMap` with the merged points in the current Velodyne frame and the frame
@@ -117,7 +121,8 @@ def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray
     frames = map_frame_indices(index, config.num_scans)
     if len(frames) < config.num_scans:
         logger.debug("local map of frame %d: only %d of %d scans available", index, len(frames), config.num_scans)
-    scans = [sequence.load_points(k) for k in frames]
+    load = load_points if load_points is not None else sequence.load_points
+    scans = [load(k) for k in frames]
     pts = merge_scans(scans, [poses[k] for k in frames], poses[index], config)
     return LocalMap(points_velo=pts, frame_indices=frames, crop_radius_m=float(config.crop_radius_m),
                     pose_source=pose_source)

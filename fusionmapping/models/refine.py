@@ -21,8 +21,13 @@ Loss (Eq. 10): mean over points of ``|tilde p_i - Map_t(j*)|^2`` with ``j*`` the
 Map_t point *of the refined point* (recomputed every step on ``tilde p.detach()``; the gradient
 flows through the refined coordinates, not through the argmin).
 
-All neighbour searches go through :class:`scipy.spatial.cKDTree` (multi-threaded queries), never
-Python loops. Fallbacks, reported in :attr:`RefineOutput.notes`:
+Neighbour searches go through libraries, never Python loops: the laser kNN through
+:class:`fusionmapping.knn.KnnIndex` (pykdtree), the hat PL_t neighbours of Eq. 7 either through
+the organised-cloud search :func:`fusionmapping.knn.grid_neighbours` (``neighbours="grid"``, the
+default: hat PL_t is back-projected from a depth image, so the k nearest points in 3D are picked
+from each point's 5 x 5 pixel-grid window, about 10x cheaper than a kd-tree over the cloud) or
+an exact kd-tree over the whole cloud (``neighbours="kdtree"``, what checkpoints without the
+field were trained with). Fallbacks, reported in :attr:`RefineOutput.notes`:
 
 * empty laser scan -> no constraint exists: identity refinement (tilde PL_t = hat PL_t);
 * fewer than ``k`` laser points / hat points -> neighbour lists are padded by repeating the
@@ -38,6 +43,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import nn
+
+from ..knn import KnnIndex, grid_neighbours
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,12 @@ class RefineConfig:
     """Largest (x, y) correction per axis (tanh bound, metres)."""
     max_offset_z_m: float = 2.0
     """Largest z correction (tanh bound, metres)."""
+    neighbours: Literal["grid", "kdtree"] = "grid"
+    """How the k_z hat PL_t neighbours of Eq. 7 are found: ``grid`` = the k nearest in 3D among
+    each point's pixel-grid window (needs the points' pixels, as the pipeline has them);
+    ``kdtree`` = exact kNN over the whole cloud."""
+    grid_radius: int = 2
+    """Half-size of the ``grid`` window in grid cells (2: 5 x 5 cells, 24 candidates)."""
     self_features: bool = True
     """Append the point's own BEV confidence and its height above the laser plane to both
     feature vectors (an addition to Eq. 6-7: it lets the MLPs tell points on the laser's
@@ -74,6 +87,10 @@ class RefineConfig:
             raise ValueError(f"k_xy and k_z must be >= 1, got {self.k_xy}, {self.k_z}")
         if self.sigma_m <= 0 or self.feature_scale_m <= 0:
             raise ValueError("sigma_m and feature_scale_m must be positive")
+        if self.neighbours not in ("grid", "kdtree"):
+            raise ValueError(f"neighbours must be 'grid' or 'kdtree', got {self.neighbours!r}")
+        if self.neighbours == "grid" and (self.grid_radius < 1 or (2 * self.grid_radius + 1) ** 2 - 1 < self.k_z):
+            raise ValueError(f"grid_radius {self.grid_radius} gives fewer than k_z={self.k_z} candidates")
 
     @property
     def in_xy(self) -> int:
@@ -94,6 +111,7 @@ class RefineConfig:
         d = dict(d)
         d["hidden_xy"] = tuple(d.get("hidden_xy", cls.hidden_xy))
         d["hidden_z"] = tuple(d.get("hidden_z", cls.hidden_z))
+        d.setdefault("neighbours", "kdtree")  # checkpoints from before the field used the kd-tree
         known = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in d.items() if k in known})
 
@@ -155,22 +173,47 @@ def _as_xy(points: np.ndarray) -> np.ndarray:
 
 
 def bev_confidence(points_xy: np.ndarray, laser_xy: np.ndarray, config: RefineConfig,
-                   tree: cKDTree | None = None) -> np.ndarray:
+                   index: KnnIndex | None = None) -> np.ndarray:
     """(N,) Gaussian-kernel confidence of BEV positions ``points_xy`` (N, 2) against the laser
     points ``laser_xy`` (M, 2); zeros when the scan is empty."""
     laser_xy = _as_xy(laser_xy)
     if len(laser_xy) == 0:
         return np.zeros(len(points_xy), np.float32)
-    tree = tree if tree is not None else cKDTree(laser_xy)
-    k = min(config.k_xy, len(laser_xy))
-    dist, _ = _knn(tree, points_xy, k, len(laser_xy))
-    w = np.exp(-(dist**2) / (2.0 * config.sigma_m**2))
-    conf = w.max(axis=1) if config.confidence == "max" else w.sum(axis=1)
-    return conf.astype(np.float32)
+    index = index if index is not None else KnnIndex(laser_xy)
+    dist, _ = index.query(points_xy, min(config.k_xy, len(laser_xy)))
+    return _kernel(dist, config)
+
+
+def _kernel(dist: np.ndarray, config: RefineConfig) -> np.ndarray:
+    w = np.exp((dist.astype(np.float32) ** 2) * np.float32(-0.5 / config.sigma_m**2))
+    return (w.max(axis=1) if config.confidence == "max" else w.sum(axis=1)).astype(np.float32)
+
+
+def hat_neighbours(pl_hat_velo: np.ndarray, config: RefineConfig, *, pixel_uv: np.ndarray | None = None,
+                   stride: int | None = None) -> tuple[np.ndarray, str]:
+    """(N, k_z) int64 nearest hat PL_t neighbours of each point, itself excluded (Eq. 7), and
+    the search used (``grid`` or ``kdtree``).
+
+    ``neighbours="grid"`` searches the pixel grid when ``pixel_uv`` (N, 2) and the
+    back-projection ``stride`` are given; a cloud without pixels (not from a depth image) falls
+    back to the exact kd-tree, whose neighbours the grid search approximates.
+    """
+    p = np.asarray(pl_hat_velo, dtype=np.float32).reshape(-1, 3)
+    n, k_z = len(p), config.k_z
+    if config.neighbours == "grid" and pixel_uv is not None and stride is not None:
+        return grid_neighbours(p, pixel_uv, stride, k_z, config.grid_radius), "grid"
+    if n == 1:
+        return np.zeros((1, k_z), np.int64), "kdtree"
+    _, idx = _knn(cKDTree(p.astype(np.float64), balanced_tree=False, compact_nodes=False), p, min(k_z + 1, n), n)
+    idx = idx[:, 1:]                                                           # drop the point itself
+    if idx.shape[1] < k_z:
+        idx = np.concatenate([idx, np.repeat(idx[:, -1:], k_z - idx.shape[1], axis=1)], axis=1)
+    return idx, "kdtree"
 
 
 def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
-                     config: RefineConfig, *, laser_plane_z_m: float = 0.0) -> RefineFeatures:
+                     config: RefineConfig, *, laser_plane_z_m: float = 0.0, pixel_uv: np.ndarray | None = None,
+                     stride: int | None = None) -> RefineFeatures:
     """Eq. 6-7 features for every point of hat PL_t.
 
     Args:
@@ -178,9 +221,11 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
         laser_points_velo: (M, 3) or (M, 2) laser hits, Velodyne frame (only x, y are used).
         config: feature parameters.
         laser_plane_z_m: laser plane height in the Velodyne frame (used by ``self_features``).
+        pixel_uv, stride: (N, 2) source pixel of each point and the pixel stride of the
+            back-projection; needed by ``config.neighbours == "grid"``.
     """
-    p = np.asarray(pl_hat_velo, dtype=np.float64).reshape(-1, 3)
-    n = len(p)
+    p32 = np.ascontiguousarray(np.asarray(pl_hat_velo, dtype=np.float32).reshape(-1, 3))
+    n = len(p32)
     laser_xy = _as_xy(laser_points_velo)
     s, c = config.feature_scale_m, config.feature_clip_m
     notes: list[str] = []
@@ -192,28 +237,19 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
                               np.zeros(n, np.float32), identity=True,
                               notes=["empty laser scan: F_refine has no constraint, tilde PL_t = hat PL_t"])
     # --- F_xy (Eq. 6): BEV offsets to the k nearest laser points.
-    laser_tree = cKDTree(laser_xy)
     k_xy = config.k_xy
     if len(laser_xy) < k_xy:
         notes.append(f"only {len(laser_xy)} laser points (< k_xy={k_xy}): neighbours padded")
-    dist_l, idx_l = _knn(laser_tree, p[:, :2], k_xy, len(laser_xy))            # (N, k)
-    p32 = p.astype(np.float32)
+    dist_l, idx_l = KnnIndex(laser_xy).query(p32[:, :2], k_xy)                 # (N, k)
     lxy32 = laser_xy.astype(np.float32)
-    d2 = dist_l.astype(np.float32) ** 2
-    w = np.exp(d2 * np.float32(-0.5 / config.sigma_m**2))
-    conf = w.max(axis=1) if config.confidence == "max" else w.sum(axis=1)     # (N,)
+    conf = _kernel(dist_l, config)                                             # (N,)
     # --- F_z (Eq. 7): height differences to the k nearest hat points and their confidences.
     k_z = config.k_z
     if n - 1 < k_z:
         notes.append(f"only {n} pseudo-LiDAR points (<= k_z={k_z}): neighbours padded")
-    if n == 1:
-        idx_p = np.zeros((1, k_z), np.int64)
-    else:
-        pl_tree = cKDTree(p, balanced_tree=False, compact_nodes=False)
-        _, idx_p = _knn(pl_tree, p, min(k_z + 1, n), n)
-        idx_p = idx_p[:, 1:]                                                   # drop the point itself
-        if idx_p.shape[1] < k_z:
-            idx_p = np.concatenate([idx_p, np.repeat(idx_p[:, -1:], k_z - idx_p.shape[1], axis=1)], axis=1)
+    idx_p, how = hat_neighbours(p32, config, pixel_uv=pixel_uv, stride=stride)
+    if how != config.neighbours:
+        notes.append("no pixel grid given: hat PL_t neighbours from the exact kd-tree")
     # --- assemble (float32, in place): [F_xy | own], [F_z dz | F_z bev | own]
     inv_s = np.float32(1.0 / s)
     f_xy = np.empty((n, config.in_xy), np.float32)
@@ -232,7 +268,7 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
         for f in (f_xy, f_z):
             f[:, -2] = conf
             f[:, -1] = h
-    return RefineFeatures(f_xy, f_z, conf.astype(np.float32), notes=notes)
+    return RefineFeatures(f_xy, f_z, conf, notes=notes)
 
 
 def _mlp(d_in: int, hidden: tuple[int, ...], d_out: int) -> nn.Sequential:
@@ -269,10 +305,15 @@ class RefineNet(nn.Module):
 
 @torch.no_grad()
 def refine_points(model: RefineNet, pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray, *,
-                  laser_plane_z_m: float = 0.0, chunk: int = 262144) -> RefineOutput:
-    """Run F_refine on one frame (inference). Handles empty inputs with the identity fallback."""
+                  laser_plane_z_m: float = 0.0, pixel_uv: np.ndarray | None = None, stride: int | None = None,
+                  chunk: int = 262144) -> RefineOutput:
+    """Run F_refine on one frame (inference). Handles empty inputs with the identity fallback.
+
+    ``pixel_uv`` / ``stride``: see :func:`compute_features` (needed for ``neighbours="grid"``).
+    """
     pl = np.asarray(pl_hat_velo, dtype=np.float32).reshape(-1, 3)
-    feats = compute_features(pl, laser_points_velo, model.config, laser_plane_z_m=laser_plane_z_m)
+    feats = compute_features(pl, laser_points_velo, model.config, laser_plane_z_m=laser_plane_z_m,
+                             pixel_uv=pixel_uv, stride=stride)
     if feats.identity:
         return RefineOutput(pl.copy(), np.zeros_like(pl), feats.confidence, feats.notes)
     model.eval()

@@ -1,0 +1,110 @@
+"""k-nearest-neighbour search for the per-frame hot paths (F_refine features, Map_t errors).
+
+:class:`KnnIndex` wraps `pykdtree <https://github.com/storpipfugl/pykdtree>`_ (a kd-tree with
+OpenMP-parallel queries, float32): on this project's clouds it builds and queries 1.5-2x faster
+than :class:`scipy.spatial.cKDTree` (``fusionmapping bench --stages knn_map_errors``), and
+the per-frame pipeline makes three such searches per frame. Training code, which needs neither
+speed nor float32, keeps using cKDTree.
+
+:func:`grid_neighbours` is the organised-cloud search (PCL's ``OrganizedNeighbor`` idea): for
+points back-projected from a depth image on a regular pixel grid, a point's nearest 3D
+neighbours lie among its image neighbours, so the k nearest are picked, by true 3D distance,
+from the ``(2 r + 1)^2 - 1`` grid cells around it. No tree, O(N) and vectorised.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+
+_MISSING = np.iinfo(np.uint32).max  # pykdtree's index where fewer than k points exist
+
+
+class KnnIndex:
+    """Nearest neighbours in a fixed (M, D) point set, D = 2 or 3 (float32 internally)."""
+
+    def __init__(self, points: np.ndarray):
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float32))
+        if pts.ndim != 2 or len(pts) == 0:
+            raise ValueError(f"KnnIndex needs a non-empty (M, D) array, got shape {pts.shape}")
+        self.points = pts
+        self._tree = KDTree(pts)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def query(self, x: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``(dist (N, k) float32 metres, idx (N, k) int64)``, nearest first.
+
+        Where the set holds fewer than ``k`` points the missing columns repeat the farthest
+        neighbour found, so the result always has ``k`` columns.
+        """
+        q = np.ascontiguousarray(np.asarray(x, dtype=np.float32)[:, :self.points.shape[1]])
+        if len(q) == 0:
+            return np.zeros((0, k), np.float32), np.zeros((0, k), np.int64)
+        dist, idx = self._tree.query(q, k=k)
+        if k == 1:
+            dist, idx = dist[:, None], idx[:, None]
+        idx = idx.astype(np.int64)
+        missing = idx == _MISSING
+        if missing.any():
+            last = min(len(self.points), k) - 1          # the same for every row
+            idx = np.where(missing, idx[:, last:last + 1], idx)
+            dist = np.where(missing, dist[:, last:last + 1], dist)
+        return dist.astype(np.float32, copy=False), idx
+
+
+def grid_neighbours(points: np.ndarray, pixel_uv: np.ndarray, stride: int, k: int,
+                    radius: int = 2) -> np.ndarray:
+    """(N, k) int64 indices of each point's k nearest 3D neighbours among its grid neighbours.
+
+    Args:
+        points: (N, 3) points back-projected from pixels ``pixel_uv``.
+        pixel_uv: (N, 2) integer (u, v) pixel of each point, all on one ``stride`` grid
+            (as :func:`fusionmapping.pipeline.backproject_depth` returns them).
+        stride: pixel spacing of that grid.
+        k: neighbours per point (the point itself excluded).
+        radius: candidates are the grid cells within ``radius`` in u and v (2: a 5 x 5 window,
+            24 candidates).
+
+    Neighbours are sorted nearest first. Where fewer than ``k`` candidates exist (holes of the
+    grid: pixels without depth, image borders) the list is padded with the farthest one found,
+    and a point with no candidate at all is its own neighbour (zero offsets).
+    """
+    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    n = len(p)
+    if n == 0:
+        return np.zeros((0, k), np.int64)
+    g = np.asarray(pixel_uv, dtype=np.int64).reshape(-1, 2) // int(stride)
+    r = int(radius)
+    width = int(g[:, 0].max()) + 1 + 2 * r
+    lut = np.full((int(g[:, 1].max()) + 1 + 2 * r) * width, -1, np.int32)      # flat (rows, width)
+    centre = (g[:, 1] + r) * width + (g[:, 0] + r)
+    lut[centre] = np.arange(n, dtype=np.int32)
+    steps = np.array([dv * width + du for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)])
+    cand = lut[centre[:, None] + steps[None, :]]                                 # (N, C)
+    valid = cand >= 0
+    cand[~valid] = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], cand.shape)[~valid]
+    d2 = np.zeros(cand.shape, np.float32)
+    for a in range(3):                      # per axis, from contiguous columns: no (N, C, 3) temporary
+        col = np.ascontiguousarray(p[:, a])
+        diff = col[cand]
+        diff -= col[:, None]
+        diff *= diff
+        d2 += diff
+    d2[~valid] = np.inf
+    kk = min(k, cand.shape[1])
+    order = np.argsort(d2, axis=1)[:, :kk]          # 24 candidates: one sort beats partition + sort
+    idx = np.take_along_axis(cand, order, axis=1).astype(np.int64)
+    found = np.take_along_axis(valid, order, axis=1)
+    if not found.all():
+        last = np.maximum(found.sum(axis=1) - 1, 0)
+        rows = np.arange(n)
+        fill = np.where(found[:, 0], idx[rows, last], rows)
+        idx = np.where(found, idx, fill[:, None])
+    if kk < k:
+        idx = np.concatenate([idx, np.repeat(idx[:, -1:], k - kk, axis=1)], axis=1)
+    return idx
+
+
+__all__ = ["KnnIndex", "grid_neighbours"]
