@@ -2,7 +2,7 @@
 
 :class:`KnnIndex` wraps `pykdtree <https://github.com/storpipfugl/pykdtree>`_ (a kd-tree with
 OpenMP-parallel queries, float32): on this project's clouds it builds and queries 1.5-2x faster
-than :class:`scipy.spatial.cKDTree` (``fusionmapping bench --stages knn_map_errors``), and
+than :class:`scipy.spatial.cKDTree` (``fusionmapping bench --stages map_errors_ckdtree map_errors_pykdtree``), and
 the per-frame pipeline makes three such searches per frame. Training code, which needs neither
 speed nor float32, keeps using cKDTree.
 

@@ -45,11 +45,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from .data.types import Calibration
 from .geometry import project, transform_points
+from .knn import KnnIndex
 
 MIN_DEPTH_M = 1e-3
 MAX_DEPTH_M = 80.0
@@ -248,16 +248,15 @@ def emd_m(a: np.ndarray, b: np.ndarray, *, num_points: int = 1024, seed: int = 0
 
 
 def efs_m2(source: np.ndarray, target: np.ndarray, *, max_dist_m: float = float("inf"),
-           target_tree: cKDTree | None = None) -> float | None:
+           target_index: KnnIndex | None = None) -> float | None:
     """PCL fitness score: mean squared NN distance (m^2) of source points to ``target``, over
     source points whose NN distance is <= ``max_dist_m``; None when nothing is kept."""
     source = np.asarray(source, dtype=np.float64)[:, :3]
-    if len(source) == 0 or (target_tree is None and len(target) == 0):
+    if len(source) == 0 or (target_index is None and len(target) == 0):
         return None
-    tree = target_tree if target_tree is not None else cKDTree(np.asarray(target, dtype=np.float64)[:, :3],
-                                                                balanced_tree=False, compact_nodes=False)
-    d, _ = tree.query(source, k=1, workers=-1)
-    d2 = d**2
+    index = target_index if target_index is not None else KnnIndex(np.asarray(target)[:, :3])
+    d, _ = index.query(source, 1)
+    d2 = d[:, 0].astype(np.float64) ** 2
     keep = d2 <= max_dist_m**2
     if not keep.any():
         return None

@@ -620,6 +620,29 @@ def _bench_cloud_metric(which: str):
     return setup
 
 
+def _bench_map_errors(library: str):
+    """Nearest-Map_t errors of a stride-4 hat PL_t: index build + query, cKDTree vs pykdtree."""
+    def setup(ctx):
+        from .diagnostics import crop_map_to_view
+
+        def make():
+            pl, uv, _ = _bench_hat(ctx)
+            keep = (uv[:, 0] % 4 == 0) & (uv[:, 1] % 4 == 0)
+            lm = Pipeline.laser_only(PipelineConfig(compute_metrics=False)).local_map(ctx.sequence, ctx.frame_index, [])
+            if lm is None:
+                raise ConfigError("no Map_t for this frame (odometry unavailable)")
+            return pl[keep], crop_map_to_view(lm.points_velo, ctx.frame().calib)
+
+        pl, near = ctx.memo("fm_map_errors", make)
+        if library == "ckdtree":
+            from scipy.spatial import cKDTree
+
+            p64, m64 = pl.astype(np.float64), near.astype(np.float64)
+            return lambda: cKDTree(m64, balanced_tree=False, compact_nodes=False).query(p64, k=1, workers=-1)
+        return lambda: KnnIndex(near).query(pl, 1)
+    return setup
+
+
 def bench_stages() -> list[dict]:
     """Benchmark rows of this module as keyword arguments of
     :func:`fusionmapping.bench.register_stage` (``for kw in bench_stages(): register_stage(**kw)``)."""
@@ -630,6 +653,10 @@ def bench_stages() -> list[dict]:
              description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 architecture): "
                          "load, laser, mask, F_est, back-projection (stride 4), F_refine, Map_t, diagnostics "
                          "(no metrics)"),
+        dict(name="map_errors_ckdtree", setup=_bench_map_errors("ckdtree"), unit="frame",
+             description="nearest Map_t point (in view) of a stride-4 hat PL_t: scipy cKDTree build + query"),
+        dict(name="map_errors_pykdtree", setup=_bench_map_errors("pykdtree"), unit="frame",
+             description="the same through fusionmapping.knn.KnnIndex (pykdtree, float32)"),
         dict(name="emd_per_frame", setup=_bench_cloud_metric("emd"), unit="frame",
              description="EMD + EFS of one full-resolution cloud vs Map_t (crop, 0.2 m voxels, 1024-point Hungarian)"),
         dict(name="efs_per_frame", setup=_bench_cloud_metric("efs"), unit="frame",

@@ -63,9 +63,17 @@ def test_process_network_variant(seq, ckpts):
                                atol=1e-5)
     assert r.local_map is not None and r.local_map.frame_indices == [2, 1, 0]
     assert any("3 scan(s) instead of 5" in s for s in r.notes)
-    for e in (r.errors_hat, r.errors_tilde):
+    # errors: distance to the nearest point of Map_t in the camera's view (brute force)
+    from fusionmapping.diagnostics import crop_map_to_view
+
+    near = crop_map_to_view(r.local_map.points_velo, seq.calib, margin_px=pipe.config.diagnostics.map_margin_px)
+    assert 0 < len(near) < len(r.local_map.points_velo)
+    for cloud, e in ((r.pl_hat_velo, r.errors_hat), (r.pl_tilde_velo, r.errors_tilde)):
         assert e.error_m.shape == (n,) and np.isfinite(e.error_m).all()
         assert (e.bev_m <= e.error_m + 1e-5).all()
+        some = np.random.default_rng(0).choice(n, 200, replace=False)
+        brute = np.linalg.norm(cloud[some, None, :] - near[None, :, :], axis=2).min(axis=1)
+        np.testing.assert_allclose(e.error_m[some], brute, atol=1e-4)
     assert r.long_tail.shape == (n,) and r.misaligned.dtype == bool and not (r.long_tail & r.misaligned).any()
     m = r.metrics
     assert m.abs_rel is not None and 0 <= m.delta1 <= 1 and m.emd_hat is not None and m.efs_tilde is not None
