@@ -109,6 +109,12 @@ class TrainRefineConfig:
     diagnostics do, see ``DiagnosticsConfig.map_margin_px``)."""
     fov_margin_deg: float = 0.5
     """Points more than this above the LiDAR's vertical field of view are not supervised."""
+    coverage_weight: float = 0.0
+    """Weight of the reverse (coverage) term: for as many Map_t points as sampled hat points
+    (in view, within the crop radius), the squared distance to the nearest refined point. Eq. 10
+    alone only asks every refined point to lie near *some* map surface, which it can satisfy by
+    collapsing onto the nearest one; with this term the pair is a Chamfer distance, which also
+    asks every map surface to be covered (0: the paper's one-sided loss)."""
     unsupervised_weight: float = 1.0
     """Weight of the identity target of unsupervised points (0: leave them out of the loss)."""
     checkpoint_every: int = 250
@@ -131,7 +137,7 @@ class TrainRefineConfig:
 
 _RESUME_MUST_MATCH = ("model", "data", "local_map", "frames_per_step", "points_per_frame", "lr", "stride",
                       "max_depth_m", "map_margin_px", "loss_max_dist_m", "fov_margin_deg",
-                      "unsupervised_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed")
+                      "unsupervised_weight", "coverage_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed")
 
 
 @dataclass
@@ -150,6 +156,8 @@ class RefineFrame:
     map_tree: cKDTree
     map_normals: torch.Tensor | None = None
     """(M, 3) float32 unit normals of Map_t (``plane`` loss)."""
+    map_in_reach: np.ndarray | None = None
+    """Indices of the Map_t points within the crop radius (the ``coverage_weight`` term)."""
 
 
 @dataclass
@@ -215,7 +223,7 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
         frames.append(RefineFrame(i, torch.from_numpy(pl[inside]), torch.from_numpy(sup),
                                   torch.from_numpy(feats.f_xy[inside]), torch.from_numpy(feats.f_z[inside]),
                                   torch.from_numpy(m), cKDTree(m, balanced_tree=False, compact_nodes=False),
-                                  normals))
+                                  normals, np.flatnonzero(np.linalg.norm(m, axis=1) <= config.local_map.crop_radius_m)))
     if not frames:
         raise DataError(getattr(sequence, "root", None), "no usable training frame (all had an empty Map_t, "
                                                          "an empty laser scan or no supervised points)")
@@ -226,10 +234,21 @@ def _sample(frame: RefineFrame, n: int, rng: np.random.Generator) -> np.ndarray:
     return rng.choice(len(frame.pl_hat), size=min(n, len(frame.pl_hat)), replace=False)
 
 
+def coverage_loss(refined: torch.Tensor, frame: RefineFrame, rng: np.random.Generator) -> torch.Tensor:
+    """Mean squared distance from a sample of Map_t (as many points as ``refined``, within the
+    crop radius) to the nearest refined point: the reverse half of a Chamfer distance."""
+    reach = frame.map_in_reach
+    if reach is None or len(reach) == 0 or len(refined) == 0:
+        return refined.sum() * 0.0
+    pick = reach[rng.choice(len(reach), size=min(len(refined), len(reach)), replace=False)]
+    d = torch.cdist(frame.map_points[torch.from_numpy(pick)], refined)          # (m, n)
+    return (d.min(dim=1).values ** 2).mean()
+
+
 def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, frame: RefineFrame,
-               config: TrainRefineConfig) -> torch.Tensor:
+               config: TrainRefineConfig, rng: np.random.Generator | None = None) -> torch.Tensor:
     """Eq. 10 (point or point-to-plane form) over the supervised points, the identity target of the
-    others and the offset penalty, averaged per point."""
+    others, the offset penalty and (``coverage_weight``) the reverse Chamfer term, per point."""
     n = len(refined)
     total = config.offset_weight * ((refined - hat) ** 2).sum(-1).mean() if config.offset_weight > 0 else \
         refined.sum() * 0.0
@@ -241,6 +260,8 @@ def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, fram
     if config.unsupervised_weight > 0 and bool(free.any()):
         total = total + config.unsupervised_weight * ((refined[free] - hat[free]) ** 2).sum(-1).mean() * (
             float(free.sum()) / n)
+    if config.coverage_weight > 0 and rng is not None:
+        total = total + config.coverage_weight * coverage_loss(refined[sup], frame, rng)
     return total
 
 
@@ -377,7 +398,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
         refined = p + net(torch.cat([fr.f_xy[i] for fr, i in zip(picks, idxs)]),
                           torch.cat([fr.f_z[i] for fr, i in zip(picks, idxs)]))  # (n, 3) tilde PL_t
         sizes = [len(i) for i in idxs]
-        total = sum(frame_loss(r, h, fr.supervised[i], fr, config) for r, h, fr, i in
+        total = sum(frame_loss(r, h, fr.supervised[i], fr, config, rng) for r, h, fr, i in
                     zip(torch.split(refined, sizes), torch.split(p, sizes), picks, idxs)) / len(picks)
         optimizer.zero_grad(set_to_none=True)
         total.backward()

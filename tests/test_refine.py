@@ -138,3 +138,26 @@ def test_refinement_learns_to_remove_a_misalignment(one_thread):
     err_after = np.abs(out.points_velo[:, 0] - 10.0).mean()
     assert before > 0.6
     assert err_after < 0.15, err_after
+
+
+def test_coverage_term_is_zero_on_the_map_and_pulls_toward_uncovered_surfaces():
+    """The reverse Chamfer half of train-refine's ``coverage_weight``: zero when the refined points
+    are the map, positive when a map surface has no refined point near it, and its gradient moves
+    the nearest refined points toward that surface."""
+    from scipy.spatial import cKDTree
+
+    from fusionmapping.train_refine import RefineFrame, coverage_loss
+
+    rng = np.random.default_rng(0)
+    wall = np.c_[np.full(200, 10.0), rng.uniform(-5, 5, 200), rng.uniform(-1, 1, 200)].astype(np.float32)
+    far = wall + np.float32([5.0, 0.0, 0.0])                       # a second surface 5 m behind
+    m = np.concatenate([wall, far])
+    fr = RefineFrame(0, torch.zeros(0, 3), torch.zeros(0, dtype=torch.bool), torch.zeros(0, 1), torch.zeros(0, 1),
+                     torch.from_numpy(m), cKDTree(m), None, np.arange(len(m)))
+    on_map = torch.from_numpy(m.copy())
+    assert float(coverage_loss(on_map, fr, np.random.default_rng(1))) < 1e-5     # cdist rounding only
+    only_wall = torch.from_numpy(np.concatenate([wall, wall])).requires_grad_(True)
+    loss = coverage_loss(only_wall, fr, np.random.default_rng(1))
+    assert float(loss.detach()) > 5.0                               # half the map is 5 m from any point
+    loss.backward()
+    assert float(only_wall.grad[:, 0].min()) < 0.0                  # descent moves points toward x = 15 m
