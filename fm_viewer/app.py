@@ -27,7 +27,7 @@ import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import viser
@@ -50,32 +50,48 @@ PLOT_COLOURS = ("#4a8cff", "#ff8c00")
 
 @dataclass
 class AppConfig:
-    """How the viewer runs (the CLI fills it from flags; tests and the benchmark directly)."""
+    """How the viewer runs. ``fm-viewer``'s flags are these fields (``fm_viewer.cli.ServeConfig``
+    adds only which sequence to open); tests and the benchmark build it directly."""
 
     host: str = "127.0.0.1"
+    """Address to bind (``0.0.0.0`` exposes the viewer to the network)."""
     port: int = 8080
-    variant: str | None = None
-    """Initial variant; None = ``ef2`` when its checkpoint exists, else ``laser-only``."""
+    """Port to bind; when busy, the next free one is used (the printed URL is the real one)."""
+    variant: Literal["no model", "none", "ef1", "ef2", "ef3", "laser-only"] | None = None
+    """Initial fusion variant; default ``ef2`` with the shipped weights, else ``laser-only``."""
     refine: bool = True
+    """Start with F_refine on (tilde PL_t)."""
     checkpoints: Path | None = None
-    """Folder with ``depth_<variant>.pt`` / ``refine_<variant>.pt``; None = the shipped weights."""
+    """Folder with ``depth_<variant>.pt`` and ``refine_<variant>.pt``; default: the shipped weights."""
     max_points: int = 60_000
+    """Points per cloud sent to the browser (changeable in the page up to ``store_points``)."""
     store_points: int = 150_000
+    """Points per cloud kept in the frame cache."""
     cache_mb: int = 1024
+    """Memory budget of the frame cache."""
     workers: int = 1
+    """Background threads computing frames ahead."""
     lookahead: int = 30
+    """Frames computed ahead of the current one."""
     prefetch_all_max: int = 400
     """Sequences with at most this many frames are computed whole in the background."""
     fps: float = 10.0
+    """Playback frame rate at speed 1."""
     emd: bool = False
-    """Compute EMD per frame (about 0.4 s per cloud on 2 cores; EFS is always computed)."""
-    laser_source: str = "extracted"
+    """Compute EMD per frame too (about 0.4 s per cloud on 2 cores); EFS is always computed."""
+    laser_source: Literal["extracted", "native"] = "extracted"
+    """2D laser scan: sliced from the Velodyne scan, or the synthetic planar scanner's own."""
     bookmarks: Path | None = None
-    """bookmarks.json; None = ``sessions/bookmarks/<sequence>.json`` under the working folder."""
+    """Bookmarks file; default ``sessions/bookmarks/<sequence>.json`` under the working folder."""
     sessions_dir: Path = Path("sessions")
+    """Where the Record control writes sessions."""
     show_lidar: bool = False
+    """Show the raw LiDAR layer from the start."""
     panel_width: int = 640
-    precision: str = "float32"
+    """Width of the control panel (pixels)."""
+    precision: Literal["float16", "float32"] = "float32"
+    """Dtype of the point positions sent to the browser (viser's ``precision``; float16 halves
+    the traffic, float32 keeps centimetres far from the origin)."""
     torch_threads: int | None = 1
     """Threads torch may use per worker (None: torch's default, one per core). One keeps a
     core free for drawing and the server; on this 2-core box it is also faster than two

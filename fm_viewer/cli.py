@@ -13,11 +13,12 @@ import importlib
 import logging
 import os
 import sys
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from . import _api
+from .app import AppConfig
 
 SUBCOMMANDS = {"record": "fm_viewer.record", "replay": "fm_viewer.replay"}
 
@@ -30,7 +31,7 @@ KITTI_HINT = (
 
 
 @dataclass
-class ServeConfig:
+class ServeConfig(AppConfig):
     """Open a sequence in the browser debugger (prints the URL to open).
 
     Other verbs: ``fm-viewer record --help`` (write a rerun session), ``fm-viewer replay --help``.
@@ -41,40 +42,12 @@ class ServeConfig:
     ``object``. Default: the bundled synthetic sequence (generated on first use, then cached)."""
     data_root: Path | None = None
     """Folder holding the sequence; default ``$KITTI_ROOT``."""
-    host: str = "127.0.0.1"
-    """Address to bind (``0.0.0.0`` exposes the viewer to the network)."""
-    port: int = 8080
-    """Port to bind; when busy, the next free one is used (the printed URL is the real one)."""
-    variant: Literal["no model", "none", "ef1", "ef2", "ef3", "laser-only"] | None = None
-    """Initial fusion variant; default ``ef2`` with the shipped weights, else ``laser-only``."""
-    refine: bool = True
-    """Start with F_refine on (tilde PL_t)."""
-    checkpoints: Path | None = None
-    """Folder with ``depth_<variant>.pt`` and ``refine_<variant>.pt``; default: the shipped weights."""
-    max_points: int = 60_000
-    """Points per cloud sent to the browser (changeable in the page up to ``store_points``)."""
-    store_points: int = 150_000
-    """Points per cloud kept in the frame cache."""
-    cache_mb: int = 1024
-    """Memory budget of the frame cache."""
-    workers: int = 1
-    """Background threads computing frames ahead."""
-    lookahead: int = 30
-    """Frames computed ahead of the current one."""
-    fps: float = 10.0
-    """Playback frame rate at speed 1."""
-    emd: bool = False
-    """Compute EMD per frame too (about 0.4 s per cloud on 2 cores); EFS is always computed."""
-    laser_source: Literal["extracted", "native"] = "extracted"
-    """2D laser scan: sliced from the Velodyne scan, or the synthetic planar scanner's own."""
-    bookmarks: Path | None = None
-    """Bookmarks file; default ``sessions/bookmarks/<sequence>.json``."""
-    sessions_dir: Path = Path("sessions")
-    """Where the Record control writes sessions."""
-    lidar: bool = False
-    """Show the raw LiDAR layer from the start."""
     log_level: str = "INFO"
     """Logging level (DEBUG, INFO, WARNING)."""
+
+    def app_config(self) -> AppConfig:
+        """The :class:`~fm_viewer.app.AppConfig` part (everything but what to open)."""
+        return AppConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(AppConfig)})
 
 
 def resolve_sequence(cfg: ServeConfig) -> tuple[Path, str]:
@@ -113,13 +86,9 @@ def serve(argv: list[str], prog: str = "fm-viewer") -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     root, seq_id = resolve_sequence(cfg)   # missing -> clear error, non-zero exit, no server
 
-    from .app import AppConfig, ViewerApp
+    from .app import ViewerApp
 
-    app = ViewerApp(AppConfig(
-        host=cfg.host, port=cfg.port, variant=cfg.variant, refine=cfg.refine, checkpoints=cfg.checkpoints,
-        max_points=cfg.max_points, store_points=cfg.store_points, cache_mb=cfg.cache_mb, workers=cfg.workers,
-        lookahead=cfg.lookahead, fps=cfg.fps, emd=cfg.emd, laser_source=cfg.laser_source, bookmarks=cfg.bookmarks,
-        sessions_dir=cfg.sessions_dir, show_lidar=cfg.lidar))
+    app = ViewerApp(cfg.app_config())
     if cfg.port != app.port:
         print(f"fm-viewer: port {cfg.port} is busy; using {app.port}", flush=True)
     for note in app.notices.values():
