@@ -593,16 +593,18 @@ def _bench_refine(ctx):
                                  pixel_uv=uv, stride=1)
 
 
-def _bench_pipeline(ctx):
+def _bench_pipeline(size: tuple[int, int] | None):
     """A sweep: every call processes the next frame of a 10-frame window around the bench frame
     (as the viewer and the recorder do), so per-sequence state (odometry, cached scans) is what a
-    real run has, not a re-run of one frame."""
-    depth, refine, _ = _bench_nets(ctx, (192, 640))
-    pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False))
-    n = len(ctx.sequence)
-    start = max(0, min(ctx.frame_index - 5, n - 10))
-    frames = itertools.cycle(range(start, min(n, start + 10)))
-    return lambda: pipe.process(ctx.sequence, next(frames))
+    real run has, not a re-run of one frame. ``size`` None: the shipped weights as they are."""
+    def setup(ctx):
+        depth, refine, _ = _bench_nets(ctx, size)
+        pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False))
+        n = len(ctx.sequence)
+        start = max(0, min(ctx.frame_index - 5, n - 10))
+        frames = itertools.cycle(range(start, min(n, start + 10)))
+        return lambda: pipe.process(ctx.sequence, next(frames))
+    return setup
 
 
 def _bench_cloud_metric(which: str):
@@ -649,10 +651,13 @@ def bench_stages() -> list[dict]:
     return [
         dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
              description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
-        dict(name="pipeline_192x640", setup=_bench_pipeline, unit="frame",
+        dict(name="pipeline_192x640", setup=_bench_pipeline((192, 640)), unit="frame",
              description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 architecture): "
                          "load, laser, mask, F_est, back-projection (stride 4), F_refine, Map_t, diagnostics "
                          "(no metrics)"),
+        dict(name="pipeline_shipped", setup=_bench_pipeline(None), unit="frame",
+             description="the same with the shipped ef2 + F_refine weights at their own resolution (what "
+                         "fm-viewer runs)"),
         dict(name="map_errors_ckdtree", setup=_bench_map_errors("ckdtree"), unit="frame",
              description="nearest Map_t point (in view) of a stride-4 hat PL_t: scipy cKDTree build + query"),
         dict(name="map_errors_pykdtree", setup=_bench_map_errors("pykdtree"), unit="frame",

@@ -1,8 +1,9 @@
 """Copy trained checkpoints into fusionmapping/weights/ in shippable form (fp16, no optimizer).
 
-    python scripts/export_weights.py WORK_DIR fusionmapping/weights
+    python scripts/export_weights.py WORK_DIR fusionmapping/weights [REFINE_RUN]
 
-WORK_DIR is scripts/train_weights.sh's work folder (depth-<variant>/, refine-ef2/).
+WORK_DIR is scripts/train_weights.sh's work folder (depth-<variant>/ and the F_refine run
+folder REFINE_RUN, default refine-ef2/).
 """
 
 import sys
@@ -13,8 +14,9 @@ from fusionmapping.checkpoint import export_for_release
 
 def main() -> int:
     work, out = Path(sys.argv[1]), Path(sys.argv[2])
+    refine_run = sys.argv[3] if len(sys.argv) > 3 else "refine-ef2"
     pairs = [(work / f"depth-{v}/checkpoints/last.pt", out / f"depth_{v}.pt") for v in ("none", "ef1", "ef2", "ef3")]
-    pairs.append((work / "refine-ef2/checkpoints/last.pt", out / "refine_ef2.pt"))
+    pairs.append((work / refine_run / "checkpoints" / "last.pt", out / "refine_ef2.pt"))
     for src, dst in pairs:
         if not src.is_file():
             print(f"skip: {src} does not exist", file=sys.stderr)

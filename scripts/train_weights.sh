@@ -27,11 +27,13 @@ train ef1 & train ef3 & wait
 echo "depth variants trained in $WORK"
 
 # F_refine on the frozen ef2 network, supervised by Map_t (5 scans, kiss-icp poses)
-resume=(); [ -f "$WORK/refine-ef2/checkpoints/last.pt" ] && resume=(--resume)
+REFINE_RUN=${REFINE_RUN:-refine-ef2}
+read -r -a REFINE_ARGS <<< "${REFINE_ARGS:-}"   # extra train-refine flags, e.g. REFINE_ARGS="--coverage-weight 1"
+resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
 $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/last.pt" --data-root "$WORK/urban_s1" --sequence 00 \
-    --poses odometry --steps "${REFINE_STEPS:-600}" --threads 2 --no-progress --run-dir "$WORK/refine-ef2" \
-    "${resume[@]}" >> "$WORK/refine-ef2.log" 2>&1
-echo "F_refine trained in $WORK"
+    --poses odometry --steps "${REFINE_STEPS:-600}" --threads 2 --no-progress --run-dir "$WORK/$REFINE_RUN" \
+    "${REFINE_ARGS[@]}" "${resume[@]}" >> "$WORK/$REFINE_RUN.log" 2>&1
+echo "F_refine trained in $WORK/$REFINE_RUN"
 
 # ship: weights only (no optimizer state), stored as float16
-.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights
+.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$REFINE_RUN"

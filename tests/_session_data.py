@@ -45,10 +45,10 @@ def small_sequence() -> tuple[Path, str]:
     return root, SEQ_ID
 
 
-def laser_only_pipeline(*, laser_source: str = "extracted", refine_ckpt: Path | None = None):
+def laser_only_pipeline(*, laser_source: str = "extracted", refine_ckpt: Path | None = None, stride: int = 4):
     from fusionmapping.pipeline import Pipeline, PipelineConfig
 
-    cfg = PipelineConfig(laser_source=laser_source, pose_source="ground-truth", compute_emd=False)
+    cfg = PipelineConfig(laser_source=laser_source, pose_source="ground-truth", compute_emd=False, stride=stride)
     return Pipeline.laser_only(cfg, refine_ckpt=refine_ckpt)
 
 

@@ -28,8 +28,9 @@ def setup(tmp_path_factory):
     seq = open_sequence(root, seq_id)
     ckpt_dir = tmp_path_factory.mktemp("ckpt")
     ckpt = trained_refine_checkpoint(ckpt_dir / "refine_laser-only.pt", seq)
-    pipes = {A: laser_only_pipeline(laser_source="extracted"),
-             B: laser_only_pipeline(laser_source="native", refine_ckpt=ckpt)}
+    # stride 2, as `fusionmapping figures` draws (denser than the pipeline's default 4)
+    pipes = {A: laser_only_pipeline(laser_source="extracted", stride=2),
+             B: laser_only_pipeline(laser_source="native", refine_ckpt=ckpt, stride=2)}
     results = {(f, v): pipes[v].process(seq, f) for v in (A, B) for f in FRAMES}
     return {"root": root, "seq_id": seq_id, "ckpt_dir": ckpt_dir, "results": results}
 
