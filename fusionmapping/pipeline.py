@@ -15,11 +15,13 @@ One object for the viewer, the recorder, the figures and the evaluation::
 4. F_est at network resolution, disparity upsampled bilinearly to the image size;
    the ``laser-only`` variant (no network) instead fills the image from the 3D-Mask plus a
    ground plane at the platform height (see :func:`laser_only_depth`);
-5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, depth capped
-   at ``max_depth_m``);
-6. F_refine -> tilde PL_t (when a refine checkpoint is loaded);
-7. Map_t from LiDAR-odometry poses (computed once per sequence and kept);
-8. per-point errors and long-tail / misaligned labels (:mod:`fusionmapping.diagnostics`);
+5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, default 4,
+   depth capped at ``max_depth_m``);
+6. F_refine -> tilde PL_t (when a refine checkpoint is loaded; Eq. 7's neighbours from the
+   pixel grid, :func:`fusionmapping.knn.grid_neighbours`);
+7. Map_t from LiDAR-odometry poses (computed once per sequence and kept; scans cached);
+8. per-point errors against the part of Map_t in the camera's view, and long-tail / misaligned
+   labels (:mod:`fusionmapping.diagnostics`);
 9. frame metrics: Eigen metrics against the frame's projected LiDAR (metric depth, all GT
    pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.metrics`).
 
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import threading
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
@@ -211,6 +214,7 @@ class Pipeline:
         self.refine_checkpoint = Path(refine_checkpoint) if refine_checkpoint else None
         self._poses: dict[tuple[str, str], tuple[np.ndarray | None, str, str | None]] = {}
         self._scans: OrderedDict[tuple[str, str, int], np.ndarray] = OrderedDict()
+        self._scans_lock = threading.Lock()
 
     # -- construction ------------------------------------------------------------------------
 
@@ -373,14 +377,16 @@ class Pipeline:
         """``sequence.load_points(index)`` through a small LRU cache: a sweep over a sequence reads
         each scan once instead of ``num_scans`` times."""
         key = (str(getattr(sequence, "root", "")), str(sequence.name), index)
-        pts = self._scans.get(key)
-        if pts is None:
-            pts = sequence.load_points(index)
+        with self._scans_lock:                       # the viewer runs frames in worker threads
+            pts = self._scans.get(key)
+            if pts is not None:
+                self._scans.move_to_end(key)
+                return pts
+        pts = sequence.load_points(index)
+        with self._scans_lock:
             self._scans[key] = pts
             while len(self._scans) > self.config.local_map.num_scans + 1:
                 self._scans.popitem(last=False)
-        else:
-            self._scans.move_to_end(key)
         return pts
 
     # -- the frame ---------------------------------------------------------------------------
