@@ -84,7 +84,8 @@ class OdometryConfig:
     (synthetic: 0.25 m above the ground plane), else keep everything (``-inf`` keeps all)."""
     z_max_m: float | None = None
     """Drop points above this height (LiDAR frame). ``None``: the preset's (indoor synthetic:
-    0.25 m below the ceiling), else keep everything."""
+    as far above the sensor as ``z_min_m`` is below it, and at least 0.25 m below the
+    ceiling), else keep everything."""
     preset: bool = True
     """Fill the ``None`` fields from the sequence's platform preset; off: kiss-icp's defaults."""
 
@@ -221,7 +222,13 @@ def _preset_fields(sequence: Sequence) -> dict:
         fields["z_min_m"] = round(ground_z + HORIZONTAL_PLANE_MARGIN_M, 6)
         ceiling = (meta.get("scene_info") or {}).get("ceiling_m")
         if ceiling is not None:
-            fields["z_max_m"] = round(ground_z + float(ceiling) - HORIZONTAL_PLANE_MARGIN_M, 6)
+            # Indoors the crop is also kept symmetric about the sensor (see odometry_config_for).
+            below = -fields["z_min_m"]
+            above = ground_z + float(ceiling) - HORIZONTAL_PLANE_MARGIN_M
+            if above > below:
+                fields["z_max_m"] = round(below, 6)
+            else:
+                fields["z_min_m"], fields["z_max_m"] = round(-above, 6), round(above, 6)
             fields["max_range_m"] = 30.0
             fields["voxel_size_m"] = 0.2
     return fields
@@ -241,6 +248,15 @@ def odometry_config_for(sequence: Sequence, **overrides) -> OdometryConfig:
       with the ground kept drifted 13-20% (0.3% without it, 40-frame runs). Indoor sequences also
       get a room-scale range (30 m) and 0.2 m voxels (1 m voxels leave about 100 points of a
       corridor scan).
+    - Indoors the vertical crop is also symmetric about the sensor, ``z_max_m = -z_min_m`` (the
+      nearer of the two cuts decides; the VLP-16 at 0.85 m keeps 0.25-1.45 m above the floor).
+      Point-to-point ICP on the rings a multi-beam LiDAR draws on smooth walls is biased in
+      pitch, in opposite directions for the upward and the downward beams; cut at 0.6 m below
+      but 1.8 m above the sensor, the upward beams won: kiss-icp drifted in pitch (about
+      0.1 deg/m) and so in height (1 m after 37 m; along the corridor and sideways it stayed
+      within a few cm): 0.9-1.9% translational error on 400-frame indoor runs (seeds 0-4;
+      0.7-1.45% once the corridors were furnished, synth indoor revision 1), 0.3-0.55% with the
+      symmetric crop.
     """
     return OdometryConfig(**overrides).resolved(sequence)
 

@@ -179,12 +179,12 @@ def test_corrupt_cache_is_detected_and_rebuilt(disk_sequence, damage, caplog):
 # ---- synthetic sequences ----------------------------------------------------------------------
 
 URBAN = ("urban", 24)
-INDOOR = ("indoor", 40)
-MAX_TRANS_ERR_PCT = {"urban": 1.5, "indoor": 6.0}
-"""Urban meets the 1.5% target with margin (0.3-0.4% measured). Indoor does not: the robot starts
-from rest in a straight, uniform corridor seen by a 16-beam LiDAR, which is nearly degenerate
-along the corridor; kiss-icp lags while the robot accelerates (4.4% on this 40-frame run, 1.3-2.1%
-on 100-frame runs). The bound here guards against regressions from that level."""
+INDOOR = ("indoor", 100)
+MAX_TRANS_ERR_PCT = {"urban": 1.5, "indoor": 1.5}
+"""The issue's target for both. Urban: 0.3-0.4% measured. Indoor (100 frames: 10 m of corridor,
+5 m segments): 0.25-0.75% on seeds 0-9 with the symmetric vertical crop of the indoor preset
+(0.5-0.8% with the old crop, 0.7-1.45% on 400 frames; see ``odometry_config_for``); this seed,
+0, measured 0.74%."""
 
 
 @pytest.mark.slow
@@ -202,9 +202,34 @@ def test_synthetic_translational_error(scene, capsys):
     cfg = odometry_config_for(seq)
     assert cfg.z_min_m == pytest.approx(-seq.synth_meta["lidar_height_m"] + 0.25)
     assert out["config"]["z_min_m"] == pytest.approx(cfg.z_min_m)
+    if scene == "indoor":  # the crop is symmetric about the sensor, under the ceiling
+        assert cfg.z_max_m == pytest.approx(-cfg.z_min_m) and out["config"]["z_max_m"] == pytest.approx(cfg.z_max_m)
+        assert cfg.z_max_m < seq.synth_meta["scene_info"]["ceiling_m"] - seq.synth_meta["lidar_height_m"] - 0.25
+        assert out["rot_err_deg_per_m"] < 0.1, out   # no pitch drift (0.13 deg/m with the old crop)
+    else:
+        assert cfg.z_max_m is None
     # the second run comes from the cache
     assert cli.main(["odometry", "--data-root", str(root), "--sequence", sid, "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["cached"] is True
+
+
+def test_indoor_preset_crops_symmetrically_about_the_sensor():
+    from types import SimpleNamespace
+
+    def preset(lidar_height_m, ceiling_m=None, **overrides):
+        meta = {"lidar_height_m": lidar_height_m}
+        if ceiling_m is not None:
+            meta["scene_info"] = {"ceiling_m": ceiling_m}
+        return odometry_config_for(SimpleNamespace(synth_meta=meta), **overrides)
+
+    indoor = preset(0.85, 2.9)     # the VLP-16 robot: floor cut 0.6 m below, so 0.6 m above too
+    assert (indoor.z_min_m, indoor.z_max_m) == pytest.approx((-0.6, 0.6))
+    assert (indoor.max_range_m, indoor.voxel_size_m) == (30.0, 0.2)
+    low = preset(1.5, 2.4)         # the ceiling cut is the nearer one: the floor cut follows it
+    assert (low.z_min_m, low.z_max_m) == pytest.approx((-0.65, 0.65))
+    assert preset(0.85, 2.9, z_max_m=1.5).z_max_m == 1.5   # an explicit setting wins
+    urban = preset(1.73)           # no ceiling: only the ground is cut, kiss-icp's range and voxels
+    assert (urban.z_min_m, urban.z_max_m, urban.max_range_m, urban.voxel_size_m) == (pytest.approx(-1.48), None, 100.0, 1.0)
 
 
 def test_cli_refuses_a_single_frame(tmp_path, capsys):

@@ -1114,10 +1114,101 @@ def _furniture_item(b: MeshBuilder, rng, kind: str, c, yaw: float) -> None:
             z += h
 
 
+_WALL_FIXTURES = ("pilaster", "radiator", "notice_board", "wall_cabinet", "wall_shelf", "bench", "desk",
+                  "lockers", "cabinet", "plant", "boxes", "chair")
+_WALL_FIXTURE_P = (0.24, 0.10, 0.12, 0.11, 0.07, 0.08, 0.07, 0.05, 0.05, 0.04, 0.04, 0.03)
+_FIXTURE_LENGTH_M = {"pilaster": (0.3, 0.5), "radiator": (0.8, 1.8), "notice_board": (0.6, 1.4),
+                     "wall_cabinet": (0.4, 1.0), "wall_shelf": (0.8, 1.6), "bench": (1.2, 2.0), "desk": (1.0, 1.6)}
+"""Length along the wall (m) of each fixture kind; lockers come in 0.45 m units, furniture takes 0.8 m."""
+_CABINET_TINTS = np.array([[1.45, 0.42, 0.38], [0.55, 1.1, 0.65], [1.4, 1.4, 1.36], [1.0, 1.0, 1.0]])
+
+
+def _wall_fixture(b: MeshBuilder, rng, kind: str, a: float, face: float, toward: float, axis: int,
+                  ceiling: float, doors: list[float], a_min: float, a_max: float) -> float:
+    """One fixture against a corridor wall, starting at ``a`` along the wall (``axis`` 0: x,
+    1: y) whose corridor-side face is at ``face``, the corridor lying in direction ``toward``
+    (+-1). Returns its length along the wall, or 0.0 if it would block a door (nothing built).
+
+    Horizontal faces stay clear of the band around the planar laser (1.1-1.3 m), so the laser
+    extracted from the 3D scan sees the same surfaces as the simulated one. Desk and bench tops
+    (below the LiDAR) and cabinet undersides (above it) lie inside the odometry's height crop."""
+    def put(lo_a, hi_a, d0, d1, z0, z1, material, sid, uv=(0.0, 0.0)):
+        e0, e1 = sorted((face + toward * d0, face + toward * d1))
+        if axis == 0:
+            b.aabb((lo_a, e0, z0), (hi_a, e1, z1), material, sid, uv)
+        else:
+            b.aabb((e0, lo_a, z0), (e1, hi_a, z1), material, sid, uv)
+
+    if kind == "lockers":
+        w = 0.45 * int(rng.integers(2, 6))
+    elif kind in _FIXTURE_LENGTH_M:
+        w = float(rng.uniform(*_FIXTURE_LENGTH_M[kind]))
+    else:
+        w = 0.8
+    lo, hi = a, a + w
+    if hi > a_max or lo < a_min or any(lo - 0.15 < d + DOOR_W / 2 and d - DOOR_W / 2 < hi + 0.15 for d in doors):
+        return 0.0
+    if kind in ("cabinet", "plant", "boxes", "chair"):  # free-standing, 35 cm out from the wall
+        mid = 0.5 * (lo + hi)
+        xy = (mid, face + toward * 0.35) if axis == 0 else (face + toward * 0.35, mid)
+        _furniture_item(b, rng, kind, xy, 0.0 if axis == 0 else np.pi / 2)
+        return float(w)
+    grey = rng.uniform(0.85, 1.1) * np.ones(3)
+    if kind in ("pilaster", "radiator", "wall_shelf", "bench", "desk"):  # plain concrete, paint, wood
+        tint = grey * rng.uniform(0.95, 1.05, 3)
+    elif kind == "wall_cabinet":  # a red fire-hose, a green first-aid or a white or grey cabinet
+        tint = _CABINET_TINTS[int(rng.integers(len(_CABINET_TINTS)))] * grey
+    else:
+        tint = rng.uniform(0.7, 1.15, 3)
+    sid = b.surface(kind, tint=tint)
+    if kind == "pilaster":
+        put(lo, hi, 0.0, rng.uniform(0.12, 0.3), 0.0, ceiling, "concrete", sid)
+    elif kind == "radiator":  # seen by the lower beams
+        put(lo, hi, 0.0, rng.uniform(0.08, 0.14), 0.15, rng.uniform(0.6, 0.9), "metal", sid)
+    elif kind == "notice_board":  # a wooden frame with the pinned-up sheets 5 mm proud of it
+        z0 = rng.uniform(0.9, 1.0)
+        hgt = rng.uniform(0.5, 0.9)
+        put(lo, hi, 0.0, 0.03, z0, z0 + hgt, "wood", sid)
+        put(lo + 0.04, hi - 0.04, 0.0, 0.035, z0 + 0.04, z0 + hgt - 0.04, "poster", sid, (rng.uniform(0, 1), -z0))
+    elif kind == "wall_cabinet":  # fire-hose, first-aid or electrical cabinet
+        z0 = rng.uniform(0.9, 1.0)
+        put(lo, hi, 0.0, rng.uniform(0.18, 0.35), z0, min(z0 + rng.uniform(0.4, 0.8), ceiling - 0.3),
+            str(rng.choice(["metal", "wood"])), sid)
+    elif kind == "wall_shelf":  # a board on two brackets with boxes and files on it
+        z = rng.uniform(1.55, 1.9)  # brackets 20 cm below: clear of the laser band
+        dep = rng.uniform(0.25, 0.32)
+        put(lo, hi, 0.0, dep, z, z + 0.03, "wood", sid)
+        for e in (lo + 0.1, hi - 0.13):
+            put(e, e + 0.03, 0.0, dep - 0.03, z - 0.2, z, "metal", sid)
+        x = lo + rng.uniform(0.0, 0.2)
+        while x < hi - 0.25:
+            bw = rng.uniform(0.15, 0.4)
+            put(x, min(x + bw, hi), 0.02, dep - rng.uniform(0.02, 0.08), z + 0.03, z + 0.03 + rng.uniform(0.15, 0.35),
+                "poster", sid, (rng.uniform(0, 1), 0.0))
+            x += bw + rng.uniform(0.05, 0.3)
+    elif kind == "bench":  # a seat on two end supports
+        dep = rng.uniform(0.38, 0.45)
+        put(lo, hi, 0.02, dep, 0.40, 0.46, "wood", sid)
+        for e in (lo + 0.05, hi - 0.1):
+            put(e, e + 0.05, 0.04, dep - 0.02, 0.0, 0.40, "metal", sid)
+    elif kind == "desk":  # a desk top on two side panels, against the wall
+        dep, top = rng.uniform(0.55, 0.7), rng.uniform(0.72, 0.84)
+        put(lo, hi, 0.0, dep, top - 0.04, top, "wood", sid)
+        for e in (lo, hi - 0.04):
+            put(e, e + 0.04, 0.0, dep, 0.0, top - 0.04, "wood", sid)
+    else:  # a bank of lockers on a plinth
+        hgt = rng.uniform(1.7, 1.95)
+        put(lo, hi, 0.0, 0.45, 0.1, hgt, "metal", sid)
+        put(lo + 0.02, hi - 0.02, 0.0, 0.42, 0.0, 0.1, "rubber", sid)
+    return float(w)
+
+
 def build_indoor(rng: np.random.Generator, num_frames: int, dt: float, *, speed_mps: float = 1.0) -> Scene:
     """One floor of a building: a corridor loop around a block of rooms, rooms outside it, a
-    pillared hall on one side; doors (open and closed) with frames, pilasters, furniture,
-    notice boards. The robot drives around the loop (repeating it for long sequences)."""
+    pillared hall on one side; doors (open and closed) with frames, furnished rooms; along the
+    corridors pilasters, radiators, notice boards, wall cabinets and shelves, benches, desks and
+    lockers, downstand beams and service bulkheads under the ceiling. The robot drives around
+    the loop (repeating it for long sequences)."""
     c = rng.uniform(2.4, 3.0)  # corridor width
     Lx = rng.uniform(26.0, 36.0)  # outer corridor boundary [0, Lx] x [0, Ly]
     Ly = rng.uniform(16.0, 22.0)
@@ -1180,62 +1271,51 @@ def build_indoor(rng: np.random.Generator, num_frames: int, dt: float, *, speed_
     # inner spine wall splitting the inner block along x
     b.aabb((ix0, (iy0 + iy1) / 2 - WALL_T / 2, 0), (ix1, (iy0 + iy1) / 2 + WALL_T / 2, ceiling), "wall_paint", b.surface("wall"))
 
-    # pilasters, notice boards and corridor furniture along the corridor walls (not at doors)
+    # Fixtures along the corridor walls, at irregular spacing and never across a door: pilasters,
+    # radiators, notice boards, wall cabinets and shelves, benches, desks, lockers, furniture.
+    # Besides furnishing the corridor, they give LiDAR odometry structure to hold on to: the
+    # walls a 16-beam LiDAR sees (floor and ceiling are cut before registration) do not fix
+    # the height, so the fixtures add horizontal faces (tops, undersides) and faces across
+    # the corridor at irregular places.
     for (a0, a1, cc, axis, into, outer, doors) in door_sets:
-        toward_corridor = -into
-        a = a0 + rng.uniform(1.5, 3.0)
+        toward = -into
+        face = cc + toward * (WALL_T / 2)
+        a = a0 + rng.uniform(1.0, 2.5)
         while a < a1 - 1.5:
-            if all(abs(a - d) > DOOR_W / 2 + 0.5 for d in doors):
-                r = rng.random()
-                if r < 0.5:
-                    w, p = rng.uniform(0.3, 0.5), rng.uniform(0.12, 0.3)
-                    face = cc + toward_corridor * (WALL_T / 2)
-                    e0, e1 = sorted((face, face + toward_corridor * p))
-                    pid = b.surface("pillar")
-                    if axis == 0:
-                        b.aabb((a - w / 2, e0, 0), (a + w / 2, e1, ceiling), "concrete", pid)
-                    else:
-                        b.aabb((e0, a - w / 2, 0), (e1, a + w / 2, ceiling), "concrete", pid)
-                    counts["pillars"] += 1
-                elif r < 0.65:  # a radiator under a window sill height (seen by the lower beams)
-                    w, p = rng.uniform(0.8, 1.8), rng.uniform(0.08, 0.14)
-                    face = cc + toward_corridor * (WALL_T / 2)
-                    e0, e1 = sorted((face, face + toward_corridor * p))
-                    rid = b.surface("radiator")
-                    if axis == 0:
-                        b.aabb((a - w / 2, e0, 0.15), (a + w / 2, e1, 0.75), "metal", rid)
-                    else:
-                        b.aabb((e0, a - w / 2, 0.15), (e1, a + w / 2, 0.75), "metal", rid)
-                    counts["furniture"] += 1
-                elif r < 0.85:
-                    w, hgt, z0 = rng.uniform(0.6, 1.4), rng.uniform(0.5, 1.0), rng.uniform(1.0, 1.5)
-                    face = cc + toward_corridor * (WALL_T / 2)
-                    e0, e1 = sorted((face, face + toward_corridor * 0.02))
-                    pid = b.surface("poster", tint=rng.uniform(0.8, 1.1, 3))
-                    off = (rng.uniform(0, 1), -z0)
-                    if axis == 0:
-                        b.aabb((a - w / 2, e0, z0), (a + w / 2, e1, z0 + hgt), "poster", pid, off)
-                    else:
-                        b.aabb((e0, a - w / 2, z0), (e1, a + w / 2, z0 + hgt), "poster", pid, off)
-                else:
-                    kind = rng.choice(["cabinet", "plant", "boxes", "chair"])
-                    face = cc + toward_corridor * (WALL_T / 2 + 0.3)
-                    xy = (a, face) if axis == 0 else (face, a)
-                    _furniture_item(b, rng, kind, xy, 0.0 if axis == 0 else np.pi / 2)
-                    counts["furniture"] += 1
-            a += rng.uniform(1.2, 3.0)
+            kind = rng.choice(_WALL_FIXTURES, p=_WALL_FIXTURE_P)
+            w = _wall_fixture(b, rng, str(kind), a, face, toward, axis, ceiling, doors, a0 + 1.0, a1 - 1.0)
+            if w > 0:
+                counts["pillars" if kind == "pilaster" else "furniture"] += 1
+            a += w + rng.uniform(0.5, 2.2)
 
-    # ceiling beams across the corridors and lamps along them (structure for the upper beams)
+    # ceiling beams across the corridors (downstand beams, irregularly spaced), service bulkheads
+    # along one wall of each corridor in sections, and lamps along the corridor centre
     corridors = [((0.0, 0.0), (Lx, c), 0), ((0.0, Ly - c), (Lx, Ytop), 0), ((0.0, c), (c, Ly - c), 1), ((Lx - c, c), (Lx, Ly - c), 1)]
     for lo, hi, axis in corridors:
         a0, a1 = (lo[axis], hi[axis])
-        for a in np.arange(a0 + rng.uniform(1.0, 3.0), a1 - 0.5, rng.uniform(3.0, 5.0)):
-            depth = rng.uniform(0.25, 0.4)
+        a = a0 + rng.uniform(1.0, 3.0)
+        while a < a1 - 0.5:
+            depth, bw = rng.uniform(0.45, 0.7), rng.uniform(0.2, 0.4)
             bid = b.surface("beam")
             if axis == 0:
-                b.aabb((a - 0.15, lo[1], ceiling - depth), (a + 0.15, hi[1], ceiling), "concrete", bid)
+                b.aabb((a - bw / 2, lo[1], ceiling - depth), (a + bw / 2, hi[1], ceiling), "concrete", bid)
             else:
-                b.aabb((lo[0], a - 0.15, ceiling - depth), (hi[0], a + 0.15, ceiling), "concrete", bid)
+                b.aabb((lo[0], a - bw / 2, ceiling - depth), (hi[0], a + bw / 2, ceiling), "concrete", bid)
+            a += rng.uniform(2.0, 4.5)
+        side_lo = bool(rng.random() < 0.5)  # bulkheads against the low-coordinate wall or the other
+        wall_c = lo[1 - axis] if side_lo else hi[1 - axis]
+        inward = 1.0 if side_lo else -1.0
+        a = a0 + c + rng.uniform(0.0, 2.0)  # not across the junctions at the corridor ends
+        while a < a1 - c - 1.0:
+            length = min(rng.uniform(2.0, 6.0), a1 - c - a)
+            width, depth = rng.uniform(0.35, 0.6), rng.uniform(0.35, 0.55)
+            e0, e1 = sorted((wall_c + inward * WALL_T / 2, wall_c + inward * (WALL_T / 2 + width)))
+            kid = b.surface("bulkhead")
+            if axis == 0:
+                b.aabb((a, e0, ceiling - depth), (a + length, e1, ceiling), "wall_paint", kid)
+            else:
+                b.aabb((e0, a, ceiling - depth), (e1, a + length, ceiling), "wall_paint", kid)
+            a += length + rng.uniform(1.0, 4.0)
         mid = 0.5 * (lo[1 - axis] + hi[1 - axis])  # lamps along the corridor centre
         for a in np.arange(a0 + rng.uniform(0.5, 2.0), a1 - 0.5, rng.uniform(2.0, 3.0)):
             lid = b.surface("lamp")
