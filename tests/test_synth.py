@@ -10,6 +10,8 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
+import time
 from pathlib import Path
 
 import cv2
@@ -25,9 +27,9 @@ FRAMES = 5
 SMALL = dict(image_width=620, image_height=188, lidar_columns=1042)
 
 
-def _gen(tmp: Path, **kw) -> Path:
+def _gen(tmp: Path, workers: int = 2, **kw) -> Path:
     cfg = synth.SynthConfig(**{"num_frames": FRAMES, **SMALL, **kw})
-    return synth.generate(cfg, tmp)
+    return synth.generate(cfg, tmp, workers=workers)
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +122,7 @@ def test_layout_counts_and_metadata(name, request):
     s = _read(root)
     m = s.meta
     pre = synth.PRESETS[name]
-    assert (m["scene"], m["seed"], m["num_frames"], m["generator_version"]) == (name, 3, FRAMES, synth.GENERATOR_VERSION)
+    assert (m["scene"], m["seed"], m["num_frames"], m["generator_version"]) == (name, 3, FRAMES, synth.generator_version(name))
     assert m["lidar_height_m"] == pre.lidar_height_m and m["laser_height_m"] == 1.2
     assert m["laser_plane_z_velo_m"] == pytest.approx(1.2 - pre.lidar_height_m)
     assert m["laser_fov_deg"] == 360.0 and m["laser_resolution_deg"] == 0.25
@@ -169,6 +171,58 @@ def test_same_seed_same_bytes_different_seed_different_bytes(urban, tmp_path):
     for key in ("sequences/00/image_2/000000.png", "sequences/00/velodyne/000001.bin",
                 "sequences/00/depth_2/000000.png", "sequences/00/laser_2d/000000.bin"):
         assert a[key] != b[key], key
+
+
+@pytest.fixture
+def parallel(monkeypatch):
+    """Worker processes even for tiny sequences, and ready before the first frame."""
+    monkeypatch.setattr(synth, "_PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(synth, "_WAIT_FOR_WORKERS", True)
+
+
+def test_bytes_do_not_depend_on_the_number_of_processes(urban, tmp_path, parallel, monkeypatch):
+    real = synth.Renderer.render
+
+    def slow(self, *a, **k):  # this process only: the worker surely gets frames on a busy machine
+        time.sleep(0.4)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(synth.Renderer, "render", slow)
+    cfg = synth.SynthConfig(**{"num_frames": FRAMES, **SMALL, "scene": "urban", "seed": 3})
+    root, st = synth.generate_with_stats(cfg, tmp_path, workers=2)
+    assert st.processes == 2 and sum(st.frames_per_process) == FRAMES
+    assert min(st.frames_per_process) >= 1, st.frames_per_process  # both rendered frames
+    assert _hash_tree(root) == _hash_tree(urban)  # urban: 5 small frames, one process
+    assert not list((root / "sequences").glob(".*"))  # no claims or temporary folders left
+    assert st.frames_s > 0 and st.total_s >= st.setup_s + st.frames_s
+    assert st.frames_per_s == pytest.approx(FRAMES / st.frames_s)
+
+
+def test_a_failing_worker_has_its_frames_rendered_by_the_parent(urban, tmp_path, parallel, monkeypatch, caplog):
+    # The worker claims the last frame, says it is ready, and dies without writing it.
+    monkeypatch.setattr(synth, "_WORKER_BOOT", (
+        "import pickle, sys; from fusionmapping.data import synth; job = pickle.load(sys.stdin.buffer); "
+        "assert synth._claim(job.claims_dir, job.num_frames - 1); print('ready', flush=True); sys.exit(3)"))
+    cfg = synth.SynthConfig(**{"num_frames": FRAMES, **SMALL, "scene": "urban", "seed": 3})
+    with caplog.at_level("WARNING", logger="fusionmapping.data.synth"):
+        root, st = synth.generate_with_stats(cfg, tmp_path, workers=2)
+    assert st.frames_per_process == (FRAMES, 0)
+    assert "exited with code 3" in caplog.text and "1 unfinished frames" in caplog.text
+    assert _hash_tree(root) == _hash_tree(urban)
+
+
+def test_without_worker_processes_one_process_renders_everything(urban, tmp_path, parallel, monkeypatch, caplog):
+    import subprocess
+
+    def no_processes(*a, **k):
+        raise OSError("process limit reached")
+
+    monkeypatch.setattr(subprocess, "Popen", no_processes)
+    cfg = synth.SynthConfig(**{"num_frames": FRAMES, **SMALL, "scene": "urban", "seed": 3})
+    with caplog.at_level("WARNING", logger="fusionmapping.data.synth"):
+        root, st = synth.generate_with_stats(cfg, tmp_path, workers=2)
+    assert st.frames_per_process == (FRAMES,) and "process limit reached" in caplog.text
+    assert _hash_tree(root) == _hash_tree(urban)
 
 
 def test_adaptive_camera_sampling_matches_one_ray_per_pixel(urban, tmp_path):
@@ -358,21 +412,35 @@ def test_indoor_path_stays_in_the_corridor_and_loops():
 # ---- robustness --------------------------------------------------------------------------------
 
 
-def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatch, workers):
+    if workers > 1:  # a worker process renders too; it is stopped before the folder is removed
+        monkeypatch.setattr(synth, "_PARALLEL_MIN_WORK", 0)
+        monkeypatch.setattr(synth, "_WAIT_FOR_WORKERS", True)
+    pools = []
+    real_init = synth._WorkerPool.__init__
+
+    def recording_init(self, *a, **k):
+        real_init(self, *a, **k)
+        pools.append(self)
+
+    monkeypatch.setattr(synth._WorkerPool, "__init__", recording_init)
     calls = {"n": 0}
     real = synth.Renderer.render
 
-    def flaky(self, *a, **k):
+    def flaky(self, *a, **k):  # in this process only: the worker renders normally
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == (3 if workers == 1 else 1):
             raise KeyboardInterrupt
         return real(self, *a, **k)
 
     monkeypatch.setattr(synth.Renderer, "render", flaky)
     with pytest.raises(KeyboardInterrupt):
-        _gen(tmp_path, scene="indoor", seed=0)
+        _gen(tmp_path, scene="indoor", seed=0, workers=workers)
     assert list((tmp_path / "sequences").iterdir()) == []
     assert list((tmp_path / "poses").iterdir()) == []
+    assert len(pools) == (workers > 1)
+    assert all(proc.poll() is not None for pool in pools for proc in pool.procs)
 
 
 def test_regenerating_replaces_a_synthetic_sequence_but_never_real_data(tmp_path):
@@ -411,10 +479,13 @@ def test_cli(tmp_path, capsys):
     assert rc == 0
     printed = capsys.readouterr().out
     assert str(out.absolute() / "sequences" / "s1") in printed and "--data-root" in printed
+    assert re.search(r"[\d.]+ frames/s written \([\d.]+ s frame loop, 1 process\); [\d.]+ frames/s overall", printed)
     assert len(list((out / "sequences/s1/velodyne").iterdir())) == 2
 
     assert main(["synth", "--frames", "0", "--out", str(out)]) == 2
     assert "at least 1" in capsys.readouterr().err
+    assert main(["synth", "--workers", "0", "--out", str(out)]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
     blocker = tmp_path / "file"
     blocker.write_text("x")
     assert main(["synth", "--frames", "1", "--out", str(blocker / "sub")]) == 2
@@ -433,7 +504,7 @@ def test_default_sequence_is_generated_once_and_reused(tmp_path, monkeypatch):
     monkeypatch.setenv("FM_CACHE_DIR", str(tmp_path / "cache"))
     root, sid = synth.default_sequence("indoor", seed=0, num_frames=2)
     assert sid == "00" and root.parent == tmp_path / "cache" / "synth"
-    assert root.name == f"indoor_s0_n2_v{synth.GENERATOR_VERSION}"
+    assert root.name == f"indoor_s0_n2_v{synth.generator_version('indoor')}"
     stamp = (root / "sequences/00/synth.json").stat().st_mtime_ns
     root2, _ = synth.default_sequence("indoor", seed=0, num_frames=2)
     assert root2 == root and (root / "sequences/00/synth.json").stat().st_mtime_ns == stamp

@@ -20,21 +20,29 @@ horizontal in the LiDAR frame at ``laser_height_m - lidar_height_m`` and "ground
 platform" is exact. Scans are instantaneous (no motion skew); the scene is static.
 
 Same config, same bytes: every random draw comes from generators seeded by ``seed`` (and the
-frame index for per-frame noise), and nothing time- or host-dependent is written.
+frame index for per-frame noise), and nothing time- or host-dependent is written. Frames are
+rendered by two processes (the scene and renderer are built once and sent to the second): frame
+``i`` depends only on the renderer and ``(seed, i)``, so the bytes do not depend on which
+process rendered it (``generate(..., workers=1)`` writes the same files).
 A sequence is written into a hidden temporary folder and renamed into place at the end, so an
 interrupted run never leaves a sequence that looks complete.
 """
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import json
 import logging
 import os
+import pickle
 import re
 import shutil
+import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,8 +57,23 @@ from . import synth_scene as ss
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
-"""Bumped whenever the bytes written for a given config change (cache key of default_sequence)."""
+GENERATOR_VERSION = 3
+"""Bumped whenever the bytes written for a given config change (cache key of default_sequence).
+3 (2 was a development state): image_2 and depth_2 PNGs stored uncompressed (written 9x and
+6x faster; depth_2 at level 1 uses the UP filter), OpenCV's exp for contact darkening and haze, boundary camera rays
+starting at 0.9 x their samples' nearest depth. LiDAR and laser bytes as in 1; about 2 pixels
+in 10^5 of image_2, depth_2 and surface_2 differ from 1 (urban, seed 0)."""
+SCENE_REVISIONS: dict[str, int] = {"urban": 0, "indoor": 1}
+"""Bumped when only one scene's bytes change (indoor 1: corridor fixtures, beams, bulkheads), so
+the other scene's sequences and caches stay valid; see :func:`generator_version`."""
+
+
+def generator_version(scene: str) -> int | str:
+    """What synth.json's ``generator_version`` holds for ``scene``: ``GENERATOR_VERSION``, with
+    the scene's revision appended when it has one (urban: ``2``, indoor: ``"2.1"`` while
+    ``GENERATOR_VERSION`` is 2). Also the version in default_sequence's cache folder name."""
+    rev = SCENE_REVISIONS.get(scene, 0)
+    return GENERATOR_VERSION if rev == 0 else f"{GENERATOR_VERSION}.{rev}"
 
 SceneName = Literal["urban", "indoor"]
 SCENES: tuple[str, ...] = ("urban", "indoor")
@@ -155,7 +178,15 @@ class SynthConfig:
     boundaries, plane intersection in between (about 2x faster; depth stays exact on planes,
     only features narrower than 2 px can be missed)."""
     png_compression: int = 1
-    """zlib level of the PNGs, 0-9 (1: fast, files about 30% larger than 9)."""
+    """zlib level of surface_2, 0-9 (1: fast, files about 30% larger than 9)."""
+    image_png_compression: int = 0
+    """zlib level of image_2, 0-9. 0 (stored): the sensor noise leaves little to compress, and
+    level 1 (Huffman only) halves the files (0.73 instead of 1.40 MB at 1241 x 376) at 9x the
+    time to write (25 instead of 2.8 ms) and 5x the time to read (9.7 instead of 2.0 ms)."""
+    depth_png_compression: int = 0
+    """zlib level of depth_2, 0-9. 0 (stored): 0.93 MB at 1241 x 376, written in 1.3 ms and read
+    in about 1 ms; level 1 makes it 0.15 MB but costs 8 ms more per frame (4% of the generator's
+    time) and 3 ms more to read."""
     frame_rate_hz: float = 10.0
     """Camera and LiDAR rate."""
 
@@ -190,6 +221,10 @@ class SynthConfig:
             raise ConfigError(f"camera_sampling {self.camera_sampling!r} must be 'adaptive' or 'exact'")
         if not 0 <= self.png_compression <= 9:
             raise ConfigError(f"png_compression {self.png_compression} outside 0..9")
+        if not 0 <= self.image_png_compression <= 9:
+            raise ConfigError(f"image_png_compression {self.image_png_compression} outside 0..9")
+        if not 0 <= self.depth_png_compression <= 9:
+            raise ConfigError(f"depth_png_compression {self.depth_png_compression} outside 0..9")
         if not 0.5 <= self.frame_rate_hz <= 100:
             raise ConfigError(f"frame_rate_hz {self.frame_rate_hz} outside [0.5, 100]")
 
@@ -278,27 +313,39 @@ class Renderer:
 
     Built once per sequence: the RaycastingScene (BVH), the per-triangle shading tables, the
     LiDAR beam directions and the texture atlas are reused for every frame. Shading works on
-    flat float32 arrays with 1-D gathers (``np.take``) and OpenCV for the image-sized steps:
-    this is the hot loop of the generator.
+    flat float32 strips with 1-D gathers (``np.take``) and OpenCV for the image-sized steps:
+    this is the hot loop of the generator. Pickles (for worker processes) without its
+    RaycastingScene, which is rebuilt from the mesh on unpickling. ``render`` keeps no state
+    between frames.
     """
 
     def __init__(self, scene: ss.Scene, calib: SynthCalib, config: SynthConfig, rng: np.random.Generator):
-        import open3d as o3d
-
-        self._o3d = o3d
         self.config = config
         self.calib = calib
         mesh = scene.mesh
-        self.rs = o3d.t.geometry.RaycastingScene()
-        self.rs.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles))
+        # Kept to rebuild the RaycastingScene in a worker process (see __getstate__).
+        self._vertices = np.ascontiguousarray(mesh.vertices, np.float32)
+        self._triangles = np.ascontiguousarray(mesh.triangles, np.uint32)
+        self.cast_threads = 0
+        """``nthreads`` of Open3D's cast_rays (0: its default; 1 when frames render in several processes)."""
+        self._build_raycasting_scene()
         self.lighting = scene.lighting
         self.ceiling_m = float(scene.info.get("ceiling_m", 1e9))
         T = ss.TEXTURE_SIZE
         self.T = T
         atlas = ss.build_atlas(rng)
-        # Atlases in BGR (what cv2.imencode wants), 8 bit: remapping uint8 is cheaper.
-        self.tex_sharp = np.ascontiguousarray(np.clip(atlas.sharp[..., ::-1] * 255 + 0.5, 0, 255).astype(np.uint8))
-        self.tex_soft = np.ascontiguousarray(np.clip(atlas.blurred[..., ::-1] * 255 + 0.5, 0, 255).astype(np.uint8))
+        # Atlases in BGR (what cv2.imencode wants), 8 bit: remapping uint8 is cheaper. A fourth,
+        # unused channel (BGRx): OpenCV's bilinear remap of 4-channel uint8 images is about 1.5x
+        # faster than of 3-channel ones, with the same values in the first three.
+        def bgrx(rgb: np.ndarray) -> np.ndarray:
+            import cv2
+
+            u8 = rgb * np.float32(255)
+            u8 += np.float32(0.5)
+            return cv2.cvtColor(np.clip(u8, 0, 255, out=u8).astype(np.uint8), cv2.COLOR_RGB2BGRA)
+
+        self.tex_sharp = bgrx(atlas.sharp)
+        self.tex_soft = bgrx(atlas.blurred)
         self.tex_macro = atlas.macro.astype(np.float32)
 
         # Per-triangle tables (1-D, gathered per pixel). The planar mapping is u = p.a_u + b_u with
@@ -330,7 +377,10 @@ class Renderer:
         # Plane ids: triangles of one surface and material on one oriented plane share an id
         # (adaptive camera sampling interpolates only within one plane).
         key = np.c_[self.tri_surf, mat, np.round(n * 1e4), np.round(self.tri_c * 1e3)].astype(np.int64)
-        self.tri_plane = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int32)
+        order = np.lexsort(key.T[::-1])  # = np.unique(key, axis=0, return_inverse=True)[1], 8x faster
+        first = np.r_[True, np.any(key[order[1:]] != key[order[:-1]], axis=1)]
+        self.tri_plane = np.empty(len(key), np.int32)
+        self.tri_plane[order] = np.cumsum(first) - 1
         surf_refl = rng.uniform(0.85, 1.15, len(mesh.surfaces)).astype(np.float32)
         mat_refl = np.asarray([m.reflectivity for m in ss.MATERIALS], np.float32)
         self.tri_refl = (mat_refl[mat] * surf_refl[self.tri_surf]).astype(np.float32)
@@ -350,7 +400,7 @@ class Renderer:
 
         # Sky: the platform is level, so each pixel's elevation never changes.
         R_base_cam = (calib.T_base_velo @ self.T_velo_cam2)[:3, :3]
-        db = dcam @ R_base_cam.T
+        db = np.einsum("ij,kj->ik", dcam, R_base_cam)  # dcam @ R_base_cam.T, without BLAS's overhead
         elev = np.arctan2(db[:, 2], np.hypot(db[:, 0], db[:, 1]))
         w = (np.clip(elev / np.deg2rad(35.0), 0.0, 1.0) ** 0.7)[:, None]
         horizon = np.array([0.90, 0.88, 0.86])  # BGR
@@ -380,6 +430,7 @@ class Renderer:
         az = np.deg2rad(np.arange(spec.columns) * spec.azimuth_resolution_deg)
         E, A = np.meshgrid(el, az, indexing="ij")
         self.lidar_dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3).astype(np.float32)
+        self.lidar_dirs_cols = [np.ascontiguousarray(self.lidar_dirs[:, k]) for k in range(3)]
         self.lidar_spec = spec
 
         # Planar laser: bin centres in [-pi, pi), CCW from +x, in the plane z_velo = plane_z.
@@ -400,11 +451,30 @@ class Renderer:
             self.noise = (rng.standard_normal((H + self.noise_pad, W + self.noise_pad, 3)) *
                           config.image_noise_std).astype(np.float32)
 
+    # ---- pickling (frames rendered in a worker process) -----------------------------------
+
+    def _build_raycasting_scene(self) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.rs = o3d.t.geometry.RaycastingScene()
+        self.rs.add_triangles(o3d.core.Tensor(self._vertices), o3d.core.Tensor(self._triangles))
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        del state["rs"], state["_o3d"]  # an Embree scene does not pickle: rebuilt from the mesh
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._build_raycasting_scene()
+
     # ---- one ray cast ----------------------------------------------------------------------
 
     def _cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_hit, primitive id (0 where missed), hit mask) for (N, 6) float32 rays."""
-        ans = self.rs.cast_rays(self._o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)))
+        ans = self.rs.cast_rays(self._o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)),
+                                nthreads=self.cast_threads)
         t = ans["t_hit"].numpy().reshape(-1)
         hit = np.isfinite(t)
         prim = ans["primitive_ids"].numpy().reshape(-1).astype(np.int64)
@@ -425,16 +495,21 @@ class Renderer:
         ``exact``: one ray per pixel. ``adaptive``: rays at even (u, v) first; a pixel between
         samples that all hit the same plane of the same surface (or all miss) takes that plane,
         the rest (surface boundaries) get their own ray. Depth is then the exact intersection
-        with the plane, so only features narrower than 2 px can be missed.
+        with the plane, so only features narrower than 2 px can be missed. A boundary pixel's
+        ray starts at 0.9 x the nearest depth its samples hit (rays are 20% cheaper when they do
+        not cross the space in front): a surface nearer than that at the pixel but at none of
+        its samples is such a sub-2-px feature.
         """
         import cv2
 
         H, W = self.calib.height, self.calib.width
 
-        def rays_for(idx: np.ndarray) -> np.ndarray:
+        def rays_for(idx: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
             r = np.empty((len(idx), 6), np.float32)
-            r[:, :3] = M[:3, 3]
             r[:, 3:] = dirs_world[idx]
+            r[:, :3] = M[:3, 3]
+            if start is not None:  # origin moved along the ray (dirs have camera z = 1: t is depth)
+                r[:, :3] += r[:, 3:] * start[:, None]
             return r
 
         if self.config.camera_sampling == "exact":
@@ -442,77 +517,69 @@ class Renderer:
             self.last_cast_fraction = 1.0
             return prim, hit
         Hl, Wl = (H + 1) // 2, (W + 1) // 2
-        _, prim_lr, hit_lr = self._cast(cv2.transform(self.cam_dirs_lr, M).reshape(-1, 6))
-        pid = np.take(self.tri_plane, prim_lr)
+        t_lr, prim_lr, hit_lr = self._cast(cv2.transform(self.cam_dirs_lr, M).reshape(-1, 6))
+        pid = np.take(self.tri_plane, prim_lr, mode="wrap")
         pid[~hit_lr] = -1
         pid = pid.reshape(Hl, Wl)
-        idx = np.arange(Hl * Wl, dtype=np.int32).reshape(Hl, Wl)
-        donor = np.full((H, W), -1, np.int32)
-        donor[0::2, 0::2] = idx
         eq_h = pid[:, :-1] == pid[:, 1:]
         eq_v = pid[:-1, :] == pid[1:, :]
         kc, kr = min(W // 2, Wl - 1), min(H // 2, Hl - 1)
-        donor[0::2, 1::2][:, :kc] = np.where(eq_h[:, :kc], idx[:, :kc], -1)
-        donor[1::2, 0::2][:kr, :] = np.where(eq_v[:kr, :], idx[:kr, :], -1)
         eq4 = eq_h[:-1, :] & eq_h[1:, :] & eq_v[:, :-1]
-        donor[1::2, 1::2][:kr, :kc] = np.where(eq4[:kr, :kc], idx[:kr, :kc], -1)
-        donor = donor.reshape(-1)
-        need = np.flatnonzero(donor < 0)
-        d = np.maximum(donor, 0)
-        prim = np.take(prim_lr, d)
-        hit = np.take(hit_lr, d)
+        # Pixels between samples that agree take the sample above-left of them (each sample's
+        # 2 x 2 block); the others (and those past the last sample) need a ray.
+        need = np.ones((H, W), bool)
+        need[0::2, 0::2] = False
+        need[0::2, 1::2][:, :kc] = ~eq_h[:, :kc]
+        need[1::2, 0::2][:kr, :] = ~eq_v[:kr, :]
+        need[1::2, 1::2][:kr, :kc] = ~eq4[:kr, :kc]
+        need = np.flatnonzero(need)
+
+        def blocks(a: np.ndarray) -> np.ndarray:
+            a = a.reshape(Hl, 1, Wl, 1)
+            return np.broadcast_to(a, (Hl, 2, Wl, 2)).reshape(2 * Hl, 2 * Wl)[:H, :W].reshape(-1)
+
+        prim = blocks(prim_lr)
+        hit = blocks(hit_lr)
         if len(need):
-            _, prim_n, hit_n = self._cast(rays_for(need))
+            # Nearest depth among each boundary pixel's samples (inf: none hit).
+            tl = t_lr.reshape(Hl, Wl)
+            near = np.full((H, W), np.inf, np.float32)
+            near[0::2, 1::2][:, :kc] = np.minimum(tl[:, :kc], tl[:, 1:kc + 1])
+            near[1::2, 0::2][:kr, :] = np.minimum(tl[:kr, :], tl[1:kr + 1, :])
+            near[1::2, 1::2][:kr, :kc] = np.minimum(np.minimum(tl[:kr, :kc], tl[:kr, 1:kc + 1]),
+                                                    np.minimum(tl[1:kr + 1, :kc], tl[1:kr + 1, 1:kc + 1]))
+            start = near.reshape(-1)[need] * np.float32(0.9)
+            start[~np.isfinite(start)] = 0.0
+            _, prim_n, hit_n = self._cast(rays_for(need, start))
             prim[need] = prim_n
             hit[need] = hit_n
         self.last_cast_fraction = (Hl * Wl + len(need)) / (H * W)
         return prim, hit
 
     def _camera(self, T_world_cam: np.ndarray, rng: np.random.Generator):
+        """Camera 2: (BGR uint8 image, z-depth (m, 0 = none), surface id (-1 = sky)).
+
+        Per pixel: exact depth from the hit triangle's plane, world-anchored texture lookups
+        (a sharp and a blurred tile blended by the pixel's footprint, times a large-scale
+        brightness field), flat Lambertian shading, contact darkening, haze, sky and sensor noise.
+        The per-pixel work runs over strips of ``_SHADE_STRIP_PX`` pixels so its temporaries
+        stay in the CPU cache; every step is elementwise, so the result does not depend on the
+        strip size.
+        """
         import cv2
 
         H, W = self.calib.height, self.calib.width
+        N = H * W
         T = self.T
         f32 = np.float32
         M = _ray_matrix(T_world_cam)
         dirs = cv2.transform(self.cam_dirs, M[3:, :3]).reshape(-1, 3)  # K^-1 [u, v, 1] in world
         prim, hit = self._camera_hits(M, dirs)
-        dx, dy, dz = (c.reshape(-1) for c in cv2.split(dirs.reshape(-1, 1, 3)))
-        nx, ny, nz = np.take(self.tri_nx, prim), np.take(self.tri_ny, prim), np.take(self.tri_nz, prim)
-        dn = nx * dx + ny * dy + nz * dz
-        miss = ~hit
-        dn[miss] = 1.0
+        DX, DY, DZ = (c.reshape(-1) for c in cv2.split(dirs.reshape(-1, 1, 3)))
         # Exact z-depth: intersection with the hit triangle's plane (n.p = c), per triangle
         # c - n.o computed in float64 (world coordinates are hundreds of metres).
         o = T_world_cam[:3, 3]
-        h_tri = (self.tri_c - self.tri_n64 @ o).astype(np.float32)
-        depth = np.take(h_tri, prim) / dn
-        miss |= ~(depth > 0)
-        hit = ~miss
-        depth[miss] = 0.0
-        surf = np.take(self.tri_surf, prim)
-        surf[miss] = -1
-
-        # World position of each hit -> world-anchored texture coordinates.
-        ox, oy, oz = (f32(c) for c in o)
-        px = dx * depth + ox
-        py = dy * depth + oy
-        pz = dz * depth + oz
-        u_m = px * np.take(self.tri_ax, prim) + py * np.take(self.tri_ay, prim) + np.take(self.tri_bu, prim)
-        v_m = pz + (py - pz) * np.take(self.tri_vy, prim) + np.take(self.tri_bv, prim)
-        inv_tile = np.take(self.tri_invtile, prim)
-        ut = u_m * inv_tile
-        vt = v_m * inv_tile
-        mapx = ((ut - np.floor(ut)) * f32(T) + f32(0.5)).reshape(H, W)
-        mapy = ((vt - np.floor(vt)) * f32(T) + np.take(self.tri_row, prim)).reshape(H, W)
-        sharp = cv2.remap(self.tex_sharp, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        soft = cv2.remap(self.tex_soft, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        um = u_m * f32(1.0 / ss.MACRO_TILE_M)
-        vm = v_m * f32(1.0 / ss.MACRO_TILE_M)
-        mx = ((um - np.floor(um)) * f32(T) + f32(0.5)).reshape(H, W)
-        my = ((vm - np.floor(vm)) * f32(T) + f32(0.5)).reshape(H, W)
-        macro = cv2.remap(self.tex_macro, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
-
+        h_tri = (self.tri_c - self.tri_n64 @ o).astype(f32)
         # Lambertian shading from fixed world lights. Normals are flat per triangle, so the
         # shade (and the tint) is a per-triangle constant: the side of each triangle's plane the
         # camera is on is the sign of c - n.o.
@@ -520,39 +587,131 @@ class Renderer:
         shade = np.full(len(h_tri), self.ambient, f32)
         for L, k in self.lights:
             shade += k * np.maximum(facing * (self.tri_nx * L[0] + self.tri_ny * L[1] + self.tri_nz * L[2]), f32(0.0))
-        # contact darkening of walls near the floor (and ceiling)
-        ao = f32(1.0) - np.exp(np.maximum(pz, f32(0.0)) * f32(-2.0)) * np.take(self.tri_ao, prim)
-        if self.lighting == "indoor":
-            ao -= np.exp(np.maximum(f32(self.ceiling_m) - pz, f32(0.0)) * f32(-2.0)) * np.take(self.tri_ao_ceil, prim)
-        s = macro * ao
-        if self.haze_m > 0:
-            fog = np.exp(depth * f32(-1.0 / self.haze_m))
-            s *= fog
-            keep = f32(1.0) - fog
-        else:
-            keep = np.zeros(H * W, f32)
-        s[miss] = 0.0
-        miss_idx = np.flatnonzero(miss)
-
-        # Two-level mip map: blend to the blurred tile where a pixel covers several texels.
-        cosv = np.maximum(np.abs(dn) * self.inv_dnorm, f32(0.05))
-        foot = depth * inv_tile * self.foot_scale / cosv
-        wsoft = np.clip((foot - f32(1.0)) * f32(0.4), f32(0.0), f32(1.0)).reshape(H, W)
-        tex = cv2.blendLinear(sharp, soft, f32(1.0) - wsoft, wsoft)  # uint8 (H, W, 3)
-
-        scale, add = [], []
-        for c in range(3):
-            scale.append((np.take(self.tri_tint[c] * shade, prim) * s).reshape(H, W))
-            a = keep * self.horizon255[c] + f32(0.5)  # +0.5: round when truncating to uint8
-            a[miss_idx] = self.sky255[c][miss_idx]
-            add.append(a.reshape(H, W))
-        img = cv2.multiply(tex, cv2.merge(scale), dtype=cv2.CV_32F)
-        img = cv2.add(img, cv2.merge(add))
-        if self.noise is not None:
+        tint_shade = [self.tri_tint[c] * shade for c in range(3)]
+        ox, oy, oz = (f32(c) for c in o)
+        indoor = self.lighting == "indoor"
+        inv_macro = f32(1.0 / ss.MACRO_TILE_M)
+        depth_all = np.empty(N, f32)
+        surf_all = np.empty(N, np.int32)
+        img = np.empty((H, W, 3), np.uint8)
+        noise = None
+        if self.noise is not None:  # a randomly shifted window of the seeded noise field
             oy_, ox_ = rng.integers(0, self.noise_pad, 2)
-            img = cv2.add(img, self.noise[oy_:oy_ + H, ox_:ox_ + W])
-        img = np.clip(img, 0.0, 255.0, out=img).astype(np.uint8)
-        return img, depth.reshape(H, W), surf.reshape(H, W)
+            noise = self.noise[oy_:oy_ + H, ox_:ox_ + W]
+
+        def take(table: np.ndarray, p: np.ndarray) -> np.ndarray:
+            return np.take(table, p, mode="wrap")  # indices are valid: 'wrap' only skips the checks
+
+        rows = max(1, _SHADE_STRIP_PX // W)  # whole image rows per strip (for the noise window)
+        for r0 in range(0, H, rows):
+            r1 = min(H, r0 + rows)
+            s0, s1 = r0 * W, r1 * W
+            n = s1 - s0
+            shape2d = _strip_shape(n)
+            p = prim[s0:s1]
+            dx, dy, dz = DX[s0:s1], DY[s0:s1], DZ[s0:s1]
+            dn = take(self.tri_nx, p) * dx
+            dn += take(self.tri_ny, p) * dy
+            dn += take(self.tri_nz, p) * dz
+            miss = ~hit[s0:s1]
+            dn[miss] = 1.0
+            depth = depth_all[s0:s1]
+            np.divide(take(h_tri, p), dn, out=depth)
+            miss |= ~(depth > 0)
+            depth[miss] = 0.0
+            surf = surf_all[s0:s1]
+            np.take(self.tri_surf, p, out=surf, mode="wrap")
+            surf[miss] = -1
+
+            # World position of each hit -> world-anchored texture coordinates.
+            px = dx * depth
+            px += ox
+            py = dy * depth
+            py += oy
+            pz = dz * depth
+            pz += oz
+            u_m = px * take(self.tri_ax, p)
+            u_m += py * take(self.tri_ay, p)
+            u_m += take(self.tri_bu, p)
+            v_m = py - pz
+            v_m *= take(self.tri_vy, p)
+            v_m += pz
+            v_m += take(self.tri_bv, p)
+            inv_tile = take(self.tri_invtile, p)
+            ut = u_m * inv_tile
+            vt = v_m * inv_tile
+            mapx = ut - np.floor(ut)
+            mapx *= f32(T)
+            mapx += f32(0.5)
+            mapy = vt - np.floor(vt)
+            mapy *= f32(T)
+            mapy += take(self.tri_row, p)
+
+            # Two-level mip map: blend to the blurred tile where a pixel covers several texels.
+            cosv = np.abs(dn)
+            cosv *= self.inv_dnorm[s0:s1]
+            np.maximum(cosv, f32(0.05), out=cosv)
+            foot = depth * inv_tile
+            foot *= self.foot_scale
+            foot /= cosv
+            foot -= f32(1.0)
+            foot *= f32(0.4)
+            wsoft = np.clip(foot, f32(0.0), f32(1.0), out=foot).reshape(shape2d)
+            sharp = _remap_1d(self.tex_sharp, mapx, mapy)
+            soft = _remap_1d(self.tex_soft, mapx, mapy)
+            um = u_m * inv_macro
+            vm = v_m * inv_macro
+            mx = um - np.floor(um)
+            mx *= f32(T)
+            mx += f32(0.5)
+            my = vm - np.floor(vm)
+            my *= f32(T)
+            my += f32(0.5)
+            macro = _remap_1d(self.tex_macro, mx, my).reshape(-1)
+
+            # contact darkening of walls near the floor (and ceiling)
+            e = np.maximum(pz, f32(0.0))
+            e *= f32(-2.0)
+            cv2.exp(e, dst=e)  # OpenCV's float32 exp: 4x numpy's here
+            e *= take(self.tri_ao, p)
+            ao = f32(1.0) - e
+            if indoor:
+                e = f32(self.ceiling_m) - pz
+                np.maximum(e, f32(0.0), out=e)
+                e *= f32(-2.0)
+                cv2.exp(e, dst=e)
+                e *= take(self.tri_ao_ceil, p)
+                ao -= e
+            s = macro * ao
+            if self.haze_m > 0:
+                fog = depth * f32(-1.0 / self.haze_m)
+                cv2.exp(fog, dst=fog)
+                s *= fog
+                keep = f32(1.0) - fog
+            else:
+                keep = np.zeros(n, f32)
+            s[miss] = 0.0
+            miss_idx = np.flatnonzero(miss)
+
+            tex = cv2.cvtColor(cv2.blendLinear(sharp.reshape(shape2d + (4,)), soft.reshape(shape2d + (4,)),
+                                               f32(1.0) - wsoft, wsoft), cv2.COLOR_BGRA2BGR)
+
+            scale, add = [], []
+            for c in range(3):
+                sc = take(tint_shade[c], p)
+                sc *= s
+                scale.append(sc.reshape(shape2d))
+                a = keep * self.horizon255[c]
+                a += f32(0.5)  # +0.5: round when truncating to uint8
+                a[miss_idx] = self.sky255[c][s0:s1][miss_idx]
+                add.append(a.reshape(shape2d))
+            strip = cv2.multiply(tex, cv2.merge(scale), dtype=cv2.CV_32F)
+            cv2.add(strip, cv2.merge(add), dst=strip)
+            strip = strip.reshape(r1 - r0, W, 3)
+            if noise is not None:
+                cv2.add(strip, noise[r0:r1], dst=strip)
+            img[r0:r1] = np.clip(strip, 0.0, 255.0, out=strip).astype(np.uint8)
+        return img, depth_all.reshape(H, W), surf_all.reshape(H, W)
 
     def _lidar(self, T_world_velo: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         import cv2
@@ -564,11 +723,14 @@ class Renderer:
         idx = np.flatnonzero(ok)
         r = t[idx] + (rng.standard_normal(len(idx), dtype=np.float32) * np.float32(self.config.lidar_range_noise_m))
         out = np.empty((len(idx), 4), np.float32)
-        out[:, :3] = self.lidar_dirs[idx] * r[:, None]
+        for k in range(3):  # column by column: 1-D gathers instead of row gathers
+            out[:, k] = np.take(self.lidar_dirs_cols[k], idx, mode="wrap") * r
         pr = prim[idx]
-        d = rays[idx]
-        cos_inc = np.abs(np.take(self.tri_nx, pr) * d[:, 3] + np.take(self.tri_ny, pr) * d[:, 4] + np.take(self.tri_nz, pr) * d[:, 5])
-        refl = np.take(self.tri_refl, pr) * (np.float32(0.35) + np.float32(0.65) * cos_inc)
+        cos_inc = np.take(self.tri_nx, pr, mode="wrap") * np.take(rays[:, 3], idx, mode="wrap")
+        cos_inc += np.take(self.tri_ny, pr, mode="wrap") * np.take(rays[:, 4], idx, mode="wrap")
+        cos_inc += np.take(self.tri_nz, pr, mode="wrap") * np.take(rays[:, 5], idx, mode="wrap")
+        np.abs(cos_inc, out=cos_inc)
+        refl = np.take(self.tri_refl, pr, mode="wrap") * (np.float32(0.35) + np.float32(0.65) * cos_inc)
         refl += rng.standard_normal(len(idx), dtype=np.float32) * np.float32(0.02)
         out[:, 3] = np.clip(refl, 0.0, 1.0)
         return out
@@ -586,6 +748,30 @@ class Renderer:
         return np.stack([self.laser_angles, rng_m, sid], 1).astype(np.float32)
 
 
+def _remap_1d(tex: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
+    """Bilinear lookups of ``tex`` at 1-D float32 maps: (n, channels). cv2.remap wants 2-D maps
+    under 32767 per side; it works per pixel, so the shape given to it does not matter."""
+    import cv2
+
+    n = len(mapx)
+    head = n - n % 1024
+    parts = []
+    for a, b, shape in ((0, head, (head // 1024, 1024)), (head, n, (1, n - head))):
+        if b > a:
+            parts.append(cv2.remap(tex, mapx[a:b].reshape(shape), mapy[a:b].reshape(shape), cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE).reshape(b - a, -1))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+_SHADE_STRIP_PX = 64 * 1024
+"""Pixels shaded at a time: the strip's float32 temporaries stay in the CPU cache."""
+
+
+def _strip_shape(n: int) -> tuple[int, int]:
+    """A 2-D shape of ``n`` pixels for OpenCV's elementwise steps (rows of 1024 when possible)."""
+    return (n // 1024, 1024) if n % 1024 == 0 else (1, n)
+
+
 def _ray_matrix(T_world_sensor: np.ndarray) -> np.ndarray:
     """(6, 4) float32 for cv2.transform: sensor-frame directions -> (world origin, world direction)."""
     M = np.zeros((6, 4), np.float32)
@@ -599,35 +785,43 @@ def _ray_matrix(T_world_sensor: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def _encode_png(img: np.ndarray, level: int, kind: str) -> bytes:
+def _encode_png(img: np.ndarray, level: int, kind: str) -> np.ndarray:
     """PNG bytes. Filter and zlib strategy per kind, measured here for speed at level 1: noisy
-    colour images: SUB + Huffman only; depth: SUB; piecewise-constant surface ids: UP + RLE."""
+    colour images: SUB + Huffman only; depth: UP (8 ms, 0.15 MB at 1241 x 376; SUB: 8.7 ms,
+    0.17 MB); piecewise-constant surface ids: UP + RLE.
+    Level 0 (stored) uses no filter (libpng's default tries all five on every row, 6x slower)."""
     import cv2
 
     flt, strat = {
         "image": (cv2.IMWRITE_PNG_FILTER_SUB, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY),
-        "depth": (cv2.IMWRITE_PNG_FILTER_SUB, cv2.IMWRITE_PNG_STRATEGY_DEFAULT),
+        "depth": (cv2.IMWRITE_PNG_FILTER_UP, cv2.IMWRITE_PNG_STRATEGY_DEFAULT),
         "surface": (cv2.IMWRITE_PNG_FILTER_UP, cv2.IMWRITE_PNG_STRATEGY_RLE),
     }[kind]
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
     if level > 0:
         params += [cv2.IMWRITE_PNG_FILTER, flt, cv2.IMWRITE_PNG_STRATEGY, strat]
+    else:
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
     ok, buf = cv2.imencode(".png", img, params)
     if not ok:  # pragma: no cover - cv2 only fails on unsupported dtypes
         raise DataError(None, "PNG encoding failed")
-    return buf.tobytes()
+    return buf  # a uint8 array: written as it is, without a copy
 
 
-def _write_frame(seq_dir: Path, i: int, fr: RenderedFrame, level: int) -> None:
+def _write_frame(seq_dir: Path, i: int, fr: RenderedFrame, levels: tuple[int, int, int]) -> None:
+    """Write frame ``i``; ``levels``: zlib levels of the image, depth and surface PNGs."""
     name = f"{i:06d}"
-    depth16 = np.where(fr.depth_m * 256.0 < 65535.5, np.round(fr.depth_m * 256.0), 0).astype(np.uint16)
+    d256 = fr.depth_m * np.float32(256.0)
+    depth16 = np.round(d256)
+    depth16[~(d256 < 65535.5)] = 0  # beyond the uint16 range: no depth
+    depth16 = depth16.astype(np.uint16)
     surf16 = (fr.surface_id + 1).astype(np.uint16)
     for folder, ext, data in (
-        ("image_2", "png", _encode_png(fr.image_bgr, level, "image")),
-        ("depth_2", "png", _encode_png(depth16, level, "depth")),
-        ("surface_2", "png", _encode_png(surf16, level, "surface")),
-        ("velodyne", "bin", fr.points.astype("<f4").tobytes()),
-        ("laser_2d", "bin", fr.laser.astype("<f4").tobytes()),
+        ("image_2", "png", _encode_png(fr.image_bgr, levels[0], "image")),
+        ("depth_2", "png", _encode_png(depth16, levels[1], "depth")),
+        ("surface_2", "png", _encode_png(surf16, levels[2], "surface")),
+        ("velodyne", "bin", np.ascontiguousarray(fr.points, "<f4")),
+        ("laser_2d", "bin", np.ascontiguousarray(fr.laser, "<f4")),
     ):
         with open(seq_dir / folder / f"{name}.{ext}", "wb") as f:
             f.write(data)
@@ -644,7 +838,7 @@ def synth_meta(config: SynthConfig, calib: SynthCalib, scene) -> dict:
     laser_max = config.laser_max_range_m or pre.laser_max_range_m
     return {
         "generator": "fusionmapping.data.synth",
-        "generator_version": GENERATOR_VERSION,
+        "generator_version": generator_version(config.scene),
         "scene": config.scene,
         "seed": int(config.seed),
         "num_frames": int(config.num_frames),
@@ -707,11 +901,61 @@ def _check_out_root(out_root: Path) -> Path:
     return out_root
 
 
+@dataclass(frozen=True)
+class GenerateStats:
+    """Where the time of one :func:`generate_with_stats` run went."""
+
+    num_frames: int
+    processes: int
+    """Processes that rendered frames (this one and its workers)."""
+    frames_per_process: tuple[int, ...]
+    """Frames each process rendered, this process first."""
+    setup_s: float
+    """Scene and renderer construction, and sending the renderer to the workers (before the
+    first frame)."""
+    frames_s: float
+    """The frame loop: from the first frame started to the last one written."""
+    total_s: float
+    """The whole call, publishing included."""
+    workers_ready_s: tuple[float, ...] = ()
+    """When each worker process was ready to render, in seconds after the frame loop started
+    (negative: before; inf: never)."""
+
+    @property
+    def frames_per_s(self) -> float:
+        """Frames written per second of the frame loop."""
+        return self.num_frames / max(self.frames_s, 1e-9)
+
+
 def generate(config: SynthConfig, out_root: str | Path, *, workers: int = 2) -> Path:
     """Write one synthetic sequence under ``out_root`` (the data root) and return the data root.
 
     ``out_root/sequences/<id>/`` is replaced if it holds an earlier synthetic sequence (it has a
     synth.json); anything else already there is never overwritten (:class:`DataError`).
+    ``workers``: processes rendering frames (this one included); the bytes written do not
+    depend on it. See :func:`generate_with_stats`.
+    """
+    return generate_with_stats(config, out_root, workers=workers)[0]
+
+
+# Worker processes pay for their start (Python, numpy, OpenCV and Open3D imports: about 1.5 s of
+# CPU) and are used only for sequences with at least this much work: frames x (pixels + LiDAR rays).
+_PARALLEL_MIN_WORK = 8 * (KITTI_WIDTH * KITTI_HEIGHT + 64 * 2083)
+_WAIT_FOR_WORKERS = False
+"""Tests: wait until the workers are ready before rendering, so that they get frames."""
+_WORKER_BOOT = "from fusionmapping.data.synth import _worker_main; _worker_main()"
+
+
+def generate_with_stats(config: SynthConfig, out_root: str | Path, *, workers: int = 2) -> tuple[Path, GenerateStats]:
+    """:func:`generate`, also returning where the time went.
+
+    Frames are rendered by up to ``workers`` processes (this one and ``workers - 1`` started
+    with the running Python; fewer when the sequence is small or there are fewer CPUs). The
+    scene and renderer are built once, here, and sent to the workers, which start while it is
+    being built. Each process claims the next unclaimed frame (an exclusively created file)
+    and writes it. Frame ``i`` is rendered from the same renderer state with a generator seeded
+    by ``(seed, i)``, so the bytes do not depend on which process rendered it, nor on
+    ``workers``. A worker that fails has its unfinished frames rendered here.
     """
     config.validate()
     out_root = _check_out_root(Path(out_root))
@@ -724,9 +968,15 @@ def generate(config: SynthConfig, out_root: str | Path, *, workers: int = 2) -> 
         tmp = Path(tempfile.mkdtemp(prefix=f".{config.sequence_id}.tmp-", dir=out_root / "sequences"))
     except OSError as e:
         raise DataError(out_root, f"cannot write into the output folder: {e.strerror or e}") from None
+    pool: _WorkerPool | None = None
     try:
-        for sub in ("image_2", "velodyne", "depth_2", "surface_2", "laser_2d"):
+        for sub in _FRAME_FOLDERS:
             (tmp / sub).mkdir()
+        n_proc = _process_count(config, workers)
+        if n_proc > 1:
+            pool = _WorkerPool.launch(n_proc - 1)  # they import while the scene is built
+            if pool is not None:
+                (tmp / _CLAIMS).mkdir()
         calib = make_calib(config)
         dt = 1.0 / config.frame_rate_hz
         scene_rng = np.random.default_rng([int(config.seed), 0x5C3E])
@@ -741,16 +991,32 @@ def generate(config: SynthConfig, out_root: str | Path, *, workers: int = 2) -> 
         poses_world_cam0 = poses_world_velo @ T_velo_cam0
         poses_cam0 = invert_T(poses_world_cam0[0]) @ poses_world_cam0
 
-        with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            pending: list[cf.Future] = []
-            for i in range(config.num_frames):
-                frame_rng = np.random.default_rng([int(config.seed), 0xF4A3E, i])
-                fr = renderer.render(poses_world_velo[i], frame_rng)
-                pending.append(pool.submit(_write_frame, tmp, i, fr, config.png_compression))
-                while len(pending) > 2 * max(1, workers):
-                    pending.pop(0).result()
-            for fut in pending:
-                fut.result()
+        job = _FrameJob(renderer, poses_world_velo, int(config.seed), config.num_frames, str(tmp),
+                        (config.image_png_compression, config.depth_png_compression, config.png_compression),
+                        str(tmp / _CLAIMS) if pool else None)
+        if pool is not None:
+            pool.start(job)  # pickles the renderer for the workers (part of the set-up)
+        t_setup = time.perf_counter()
+        counts = [0]
+        if pool is None:
+            counts[0] = len(_render_frames(job, encode_threads=2))
+        else:
+            if _WAIT_FOR_WORKERS:
+                pool.wait_ready()
+            with _single_threaded(renderer):
+                mine = _render_frames(job, encode_threads=1)
+                theirs = sorted(set(range(config.num_frames)) - set(mine))
+                done = pool.finish(expect=len(theirs))
+                missing = [i for i in theirs if i not in done]
+                if missing:
+                    log.warning("a frame worker failed; rendering its %d unfinished frames here", len(missing))
+                    _render_frames(dataclasses.replace(job, claims_dir=None), encode_threads=1, only=missing)
+            counts = [len(mine) + len(missing)] + pool.counts()
+            shutil.rmtree(tmp / _CLAIMS)
+        t_frames = time.perf_counter()
+        for sub in _FRAME_FOLDERS:  # never publish a sequence with a frame missing
+            if len(os.listdir(tmp / sub)) != config.num_frames:
+                raise AssertionError(f"{sub}: {len(os.listdir(tmp / sub))} files for {config.num_frames} frames")
 
         (tmp / "calib.txt").write_text(calib_text(calib))
         (tmp / "times.txt").write_text("".join(f"{i * dt:.6e}\n" for i in range(config.num_frames)))
@@ -769,13 +1035,263 @@ def generate(config: SynthConfig, out_root: str | Path, *, workers: int = 2) -> 
         if trash is not None:
             shutil.rmtree(trash, ignore_errors=True)
     except OSError as e:
+        _close_pool(pool)
         shutil.rmtree(tmp, ignore_errors=True)
         raise DataError(getattr(e, "filename", None) or out_root, f"writing the sequence failed: {e.strerror or e}") from None
     except BaseException:
+        _close_pool(pool)  # before removing tmp: a worker must not write into it afterwards
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    log.info("wrote %s (%d frames) in %.2f s", target, config.num_frames, time.perf_counter() - t0)
-    return out_root
+    _close_pool(pool)
+    stats = GenerateStats(num_frames=config.num_frames, processes=len(counts), frames_per_process=tuple(counts),
+                          setup_s=t_setup - t0, frames_s=t_frames - t_setup, total_s=time.perf_counter() - t0,
+                          workers_ready_s=tuple(t - t_setup for t in pool.ready_at) if pool else ())
+    log.info("wrote %s (%d frames) in %.2f s: setup %.2f s, frames %.2f s (%.1f frames/s; frames per process %s, "
+             "workers ready at %s s)", target, config.num_frames, stats.total_s, stats.setup_s, stats.frames_s,
+             stats.frames_per_s, counts, [round(t, 2) for t in stats.workers_ready_s])
+    return out_root, stats
+
+
+_FRAME_FOLDERS = ("image_2", "velodyne", "depth_2", "surface_2", "laser_2d")
+_CLAIMS = ".claims"
+
+
+def _process_count(config: SynthConfig, workers: int) -> int:
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    n = max(1, min(int(workers), cpus, config.num_frames))
+    spec = config.lidar
+    work = config.num_frames * (config.image_width * config.image_height + len(spec.elevations_deg) * spec.columns)
+    if n > 1 and (work < _PARALLEL_MIN_WORK or not sys.executable):
+        n = 1
+    return n
+
+
+@dataclass(frozen=True)
+class _FrameJob:
+    """What a process needs to render and write frames (pickled to the workers)."""
+
+    renderer: Renderer
+    poses_world_velo: np.ndarray
+    seed: int
+    num_frames: int
+    seq_dir: str
+    png_levels: tuple[int, int, int]
+    """zlib levels of the image, depth and surface PNGs."""
+    claims_dir: str | None
+    """Frames are claimed by creating ``<claims_dir>/<i>`` exclusively; None: render them all."""
+
+
+def _claim(claims_dir: str | None, i: int) -> bool:
+    if claims_dir is None:
+        return True
+    try:
+        os.close(os.open(os.path.join(claims_dir, str(i)), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+    except FileExistsError:
+        return False
+    return True
+
+
+def _render_frames(job: _FrameJob, *, encode_threads: int, only: list[int] | None = None,
+                   on_written=None, stop=None) -> list[int]:
+    """Render and write the frames this process claims (or ``only`` these); return them.
+
+    PNG encoding and file writes (OpenCV and file I/O release the GIL) overlap the rendering
+    of the next frame in ``encode_threads`` threads. ``stop()`` true: claim no more frames.
+    """
+    seq_dir = Path(job.seq_dir)
+    mine: list[int] = []
+    with cf.ThreadPoolExecutor(max_workers=max(1, encode_threads)) as pool:
+        pending: collections.deque = collections.deque()
+
+        def retire_one() -> None:
+            i, fut = pending.popleft()
+            fut.result()
+            if on_written is not None:
+                on_written(i)
+
+        for i in (range(job.num_frames) if only is None else only):
+            if stop is not None and stop():
+                break
+            if only is None and not _claim(job.claims_dir, i):
+                continue
+            mine.append(i)
+            frame_rng = np.random.default_rng([job.seed, 0xF4A3E, i])
+            fr = job.renderer.render(job.poses_world_velo[i], frame_rng)
+            pending.append((i, pool.submit(_write_frame, seq_dir, i, fr, job.png_levels)))
+            while len(pending) > max(1, encode_threads):
+                retire_one()
+        while pending:
+            retire_one()
+    return mine
+
+
+@contextlib.contextmanager
+def _single_threaded(renderer: Renderer):
+    """One thread each for OpenCV and Open3D while frames render in several processes."""
+    import cv2
+
+    cv2_threads, cast_threads = cv2.getNumThreads(), renderer.cast_threads
+    cv2.setNumThreads(1)
+    renderer.cast_threads = 1
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(cv2_threads)
+        renderer.cast_threads = cast_threads
+
+
+class _WorkerPool:
+    """Worker processes rendering frames of one sequence (``python -c _WORKER_BOOT``).
+
+    Protocol: the job is pickled to a worker's stdin; it answers ``ready`` once it has it,
+    ``done <i>`` for each frame written, and exits when no frame is left to claim (or when
+    this process is gone). A worker imports only what rendering needs (no Open3D GUI).
+    """
+
+    def __init__(self, n: int):
+        import subprocess
+
+        root = str(Path(__file__).resolve().parents[2])  # the folder holding fusionmapping/
+        env = dict(os.environ)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.done: list[list[int]] = [[] for _ in range(n)]
+        self.ready = [threading.Event() for _ in range(n)]
+        self.ready_at = [float("inf")] * n
+        """time.perf_counter() of each worker's ``ready``."""
+        self.threads: list[threading.Thread] = []
+        self.procs: list = []
+        try:
+            for _ in range(n):
+                # Own session: Ctrl-C reaches this process only, which stops the workers itself
+                # (and a worker whose parent died stops claiming frames).
+                self.procs.append(subprocess.Popen([sys.executable, "-c", _WORKER_BOOT], stdin=subprocess.PIPE,
+                                                   stdout=subprocess.PIPE, env=env, start_new_session=True))
+        except BaseException:
+            self.close()
+            raise
+
+    @classmethod
+    def launch(cls, n: int) -> "_WorkerPool | None":
+        """Start ``n`` workers; None (and a warning) where processes cannot be started."""
+        try:
+            return cls(n)
+        except OSError as e:
+            log.warning("cannot start frame worker processes (%s); rendering in this one", e)
+            return None
+
+    def start(self, job: _FrameJob) -> None:
+        payload = pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL)
+        for k, proc in enumerate(self.procs):
+            for target, args in ((self._send, (proc, payload)), (self._listen, (k, proc))):
+                th = threading.Thread(target=target, args=args, daemon=True)
+                th.start()
+                self.threads.append(th)
+
+    @staticmethod
+    def _send(proc, payload: bytes) -> None:
+        try:
+            proc.stdin.write(payload)
+            proc.stdin.close()
+        except (OSError, ValueError):
+            pass  # the worker died: its frames are rendered by the parent
+
+    def _listen(self, k: int, proc) -> None:
+        try:
+            for line in proc.stdout:
+                word, _, arg = line.decode("ascii", "replace").partition(" ")
+                if word.strip() == "ready":
+                    self.ready_at[k] = time.perf_counter()
+                    self.ready[k].set()
+                elif word == "done":
+                    self.done[k].append(int(arg))
+        except (OSError, ValueError):
+            pass
+        finally:
+            self.ready[k].set()
+
+    def wait_ready(self) -> None:
+        for ev in self.ready:
+            ev.wait()
+
+    def finish(self, expect: int) -> set[int]:
+        """Wait for the workers; return the frames they wrote. ``expect``: frames they claimed
+        (0: every frame was claimed here, so they are stopped at once: they can write nothing)."""
+        if expect == 0:
+            self.close()
+        for proc in self.procs:
+            proc.wait()
+        for th in self.threads:
+            th.join()
+        for k, proc in enumerate(self.procs):
+            if proc.returncode != 0 and expect:
+                log.warning("frame worker %d exited with code %s", k + 1, proc.returncode)
+        return {i for d in self.done for i in d}
+
+    def counts(self) -> list[int]:
+        """Frames each worker wrote."""
+        return [len(d) for d in self.done]
+
+    def close(self) -> None:
+        """Stop the workers that still run (idempotent)."""
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+        for proc in self.procs:
+            proc.wait()
+        for th in self.threads:  # their pipes are at end of file now
+            th.join(timeout=10)
+        for proc in self.procs:
+            for f in (proc.stdin, proc.stdout):
+                try:
+                    f.close()
+                except (OSError, ValueError):
+                    pass
+
+
+def _close_pool(pool: _WorkerPool | None) -> None:
+    if pool is not None:
+        pool.close()
+
+
+def _import_open3d_for_ray_casting() -> None:
+    """Import Open3D without its visualisation package. Open3D's ``__init__`` imports
+    ``open3d.visualization`` and with it dash and plotly (0.8 s of its 1.5 s); a frame worker
+    only ray-casts, so it gets an empty placeholder for that one module."""
+    if "open3d" in sys.modules:
+        return
+    import types
+
+    sys.modules.setdefault("open3d.visualization", types.ModuleType("open3d.visualization"))
+    import open3d  # noqa: F401
+
+
+def _worker_main() -> None:
+    """Entry point of a frame worker process (see :class:`_WorkerPool`)."""
+    parent = os.getppid()
+    try:
+        # Load the heavy modules while the parent is still building the scene.
+        _import_open3d_for_ray_casting()
+        import cv2
+
+        job: _FrameJob = pickle.load(sys.stdin.buffer)
+        cv2.setNumThreads(1)
+        job.renderer.cast_threads = 1
+        out = sys.stdout.buffer
+        out.write(b"ready\n")
+        out.flush()
+
+        def written(i: int) -> None:
+            out.write(f"done {i}\n".encode())
+            out.flush()
+
+        _render_frames(job, encode_threads=1, on_written=written, stop=lambda: os.getppid() != parent)
+    except KeyboardInterrupt:  # the parent reports interruptions
+        os._exit(130)
+    except BrokenPipeError:  # the parent went away
+        os._exit(1)
 
 
 def _json_default(o):
@@ -807,7 +1323,7 @@ def default_sequence(scene: SceneName = DEFAULT_SCENE, *, seed: int = DEFAULT_SE
     config.validate()
     base = cache_dir() / "synth"
     base.mkdir(parents=True, exist_ok=True)
-    name = f"{scene}_s{seed}_n{num_frames}_v{GENERATOR_VERSION}"
+    name = f"{scene}_s{seed}_n{num_frames}_v{generator_version(scene)}"
     root = base / name
     if _is_complete(root, config):
         return root, config.sequence_id
@@ -840,7 +1356,8 @@ def _is_complete(root: Path, config: SynthConfig) -> bool:
         meta = json.loads((seq / "synth.json").read_text())
     except (OSError, ValueError):
         return False
-    return (meta.get("num_frames") == config.num_frames and meta.get("generator_version") == GENERATOR_VERSION
+    return (meta.get("num_frames") == config.num_frames
+            and meta.get("generator_version") == generator_version(config.scene)
             and (root / "poses" / f"{config.sequence_id}.txt").is_file())
 
 
@@ -886,6 +1403,9 @@ class SynthArgs:
     camera_sampling: Literal["adaptive", "exact"] = "adaptive"
     """``adaptive``: rays at even pixels and surface boundaries, exact plane depth in between
     (features under 2 px may be missed); ``exact``: one ray per pixel (slower)."""
+    workers: int = 2
+    """Processes rendering frames, this one included (the output does not depend on it; small
+    sequences use one)."""
 
 
 def main(argv: list[str] | None = None, prog: str = "fusionmapping synth") -> int:
@@ -895,12 +1415,19 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping synth") -> in
     config = SynthConfig(scene=args.scene, num_frames=args.frames, seed=args.seed, sequence_id=args.sequence_id,
                          image_width=args.width, image_height=args.height, lidar_columns=args.lidar_columns,
                          camera_sampling=args.camera_sampling)
-    t0 = time.perf_counter()
-    root = generate(config, args.out)
-    dt = time.perf_counter() - t0
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be at least 1 (got {args.workers})")
+    if Path(sys.argv[0] if sys.argv else "").name in ("fusionmapping", "cli.py"):
+        # The `fusionmapping synth` process itself (not a caller of main() in its own process,
+        # such as a test): it only ray-casts, so Open3D loads without its GUI (0.8 s sooner).
+        _import_open3d_for_ray_casting()
+    root, st = generate_with_stats(config, args.out, workers=args.workers)
     seq = root / "sequences" / config.sequence_id
     print(f"wrote synthetic {config.scene} sequence {config.sequence_id}: {config.num_frames} frames "
-          f"(seed {config.seed}) in {dt:.1f} s ({config.num_frames / dt:.1f} frames/s)")
+          f"(seed {config.seed}) in {st.total_s:.1f} s")
+    print(f"  speed:     {st.frames_per_s:.1f} frames/s written ({st.frames_s:.2f} s frame loop, "
+          f"{st.processes} process{'es' if st.processes > 1 else ''}); "
+          f"{st.num_frames / st.total_s:.1f} frames/s overall ({st.setup_s:.2f} s scene and renderer set-up)")
     print(f"  sequence:  {seq}")
     print(f"  poses:     {root / 'poses' / (config.sequence_id + '.txt')}")
     print(f"  open with: --data-root {root} --sequence {config.sequence_id}")
