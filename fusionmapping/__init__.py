@@ -48,6 +48,7 @@ _EXPORTS: dict[str, str] = {
     "SynthConfig": "fusionmapping.data.synth",
     "generate": "fusionmapping.data.synth",
     "default_sequence": "fusionmapping.data.synth",
+    "generate_with_stats": "fusionmapping.data.synth",
     # sensors (paper III-A/B inputs)
     "LaserConfig": "fusionmapping.data.laser",
     "extract_laser_scan": "fusionmapping.data.laser",
@@ -70,6 +71,9 @@ _EXPORTS: dict[str, str] = {
     "DiagnosticsConfig": "fusionmapping.diagnostics",
     "band_score": "fusionmapping.diagnostics",
     "discontinuity_band": "fusionmapping.diagnostics",
+    "crop_map_to_view": "fusionmapping.diagnostics",
+    "KnnIndex": "fusionmapping.knn",
+    "grid_neighbours": "fusionmapping.knn",
     "project_lidar_depth": "fusionmapping.metrics",
 }
 
