@@ -1,0 +1,49 @@
+"""EMD / EFS of hat vs tilde PL_t for one F_refine checkpoint on a validation sequence (how the
+F_refine training options in fusionmapping/weights/README.md were compared).
+
+    python scripts/refine_probe.py REFINE_CKPT DATA_ROOT [--sequence 00] [--stride 4]
+
+Shipped ef2 depth weights, kiss-icp Map_t, frames 8, 12, 16, ... of the sequence, EMD averaged
+over 3 draws per frame. Prints one line: mean EMD hat / tilde and their ratio, mean EFS, and the
+mean absolute offset F_refine applies per axis (m).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from fusionmapping.data import open_sequence
+from fusionmapping.metrics import CloudEvalConfig
+from fusionmapping.pipeline import Pipeline, PipelineConfig
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("refine_ckpt")
+    ap.add_argument("data_root")
+    ap.add_argument("--sequence", default="00")
+    ap.add_argument("--stride", type=int, default=4)
+    args = ap.parse_args()
+    seq = open_sequence(args.data_root, args.sequence)
+    cfg = PipelineConfig(stride=args.stride, cloud_eval=CloudEvalConfig(emd_draws=3))
+    pipe = Pipeline.from_checkpoints(depth_ckpt="shipped", refine_ckpt=args.refine_ckpt, config=cfg)
+    eh, et, fh, ft, off = [], [], [], [], []
+    for i in range(8, len(seq), 4):
+        r = pipe.process(seq, i)
+        m = r.metrics
+        if m.emd_hat is None or m.emd_tilde is None:
+            continue
+        eh.append(m.emd_hat)
+        et.append(m.emd_tilde)
+        fh.append(m.efs_hat)
+        ft.append(m.efs_tilde)
+        off.append(np.abs(r.pl_tilde_velo - r.pl_hat_velo).mean(0))
+    print(f"{len(eh)} frames | EMD hat {np.mean(eh):.3f} tilde {np.mean(et):.3f} ratio {np.mean(et) / np.mean(eh):.3f} "
+          f"| EFS hat {np.mean(fh):.3f} tilde {np.mean(ft):.3f} | mean |offset| {np.mean(off, 0).round(3)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
