@@ -110,19 +110,19 @@ def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
                      max_depth_m: float = 80.0) -> np.ndarray:
     """(M', 3) float32 rows of Map_t ``map_velo`` (M, >=3) inside camera 2's frustum widened by
     ``margin_px`` pixels, with camera depth in (0, ``max_depth_m`` + the same margin in metres]."""
-    from .data.localmap import rigid_f32
+    import torch  # multi-threaded element-wise work: ~1.4x faster than numpy on 600k points
 
-    m = np.ascontiguousarray(np.asarray(map_velo, dtype=np.float32)[:, :3])
-    cam = rigid_f32(calib.T_cam2_velo, m)
+    m = torch.from_numpy(np.ascontiguousarray(np.asarray(map_velo, dtype=np.float32)[:, :3]))
+    T = torch.from_numpy(np.asarray(calib.T_cam2_velo, dtype=np.float32))
+    cam = m @ T[:3, :3].T + T[:3, 3]
     K = calib.K
     x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
     # u = fx x / z + cx in [-margin, W + margin]  <=>  x in z * [lo, hi] for z > 0 (no division)
     u_lo, u_hi = (-margin_px - K[0, 2]) / K[0, 0], (calib.width + margin_px - K[0, 2]) / K[0, 0]
     v_lo, v_hi = (-margin_px - K[1, 2]) / K[1, 1], (calib.height + margin_px - K[1, 2]) / K[1, 1]
     far = max_depth_m * (1.0 + margin_px / K[0, 0])
-    keep = ((z > 0) & (z <= far) & (x >= np.float32(u_lo) * z) & (x <= np.float32(u_hi) * z)
-            & (y >= np.float32(v_lo) * z) & (y <= np.float32(v_hi) * z))
-    return m[keep]
+    keep = (z > 0) & (z <= far) & (x >= u_lo * z) & (x <= u_hi * z) & (y >= v_lo * z) & (y <= v_hi * z)
+    return m[keep].numpy()
 
 
 def plane_residual(depth_m: np.ndarray, window_px: int) -> np.ndarray:
