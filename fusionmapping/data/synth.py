@@ -638,14 +638,8 @@ class Renderer:
             v_m += pz
             v_m += take(self.tri_bv, p)
             inv_tile = take(self.tri_invtile, p)
-            ut = u_m * inv_tile
-            vt = v_m * inv_tile
-            mapx = ut - np.floor(ut)
-            mapx *= f32(T)
-            mapx += f32(0.5)
-            mapy = vt - np.floor(vt)
-            mapy *= f32(T)
-            mapy += take(self.tri_row, p)
+            mapx = _texel(u_m * inv_tile, T, f32(0.5))
+            mapy = _texel(v_m * inv_tile, T, take(self.tri_row, p))
 
             # Two-level mip map: blend to the blurred tile where a pixel covers several texels.
             cosv = np.abs(dn)
@@ -659,14 +653,8 @@ class Renderer:
             wsoft = np.clip(foot, f32(0.0), f32(1.0), out=foot).reshape(shape2d)
             sharp = _remap_1d(self.tex_sharp, mapx, mapy)
             soft = _remap_1d(self.tex_soft, mapx, mapy)
-            um = u_m * inv_macro
-            vm = v_m * inv_macro
-            mx = um - np.floor(um)
-            mx *= f32(T)
-            mx += f32(0.5)
-            my = vm - np.floor(vm)
-            my *= f32(T)
-            my += f32(0.5)
+            mx = _texel(u_m * inv_macro, T, f32(0.5))
+            my = _texel(v_m * inv_macro, T, f32(0.5))
             macro = _remap_1d(self.tex_macro, mx, my).reshape(-1)
 
             # contact darkening of walls near the floor (and ceiling)
@@ -746,6 +734,15 @@ class Renderer:
         rng_m = np.where(ok, t, np.float32(np.inf)).astype(np.float32)
         sid = np.where(ok, np.take(self.tri_surf, prim), -1).astype(np.float32)
         return np.stack([self.laser_angles, rng_m, sid], 1).astype(np.float32)
+
+
+def _texel(t: np.ndarray, size: int, offset) -> np.ndarray:
+    """Atlas pixel coordinate of tile coordinate ``t`` (float32, wrapped to one tile of ``size``
+    texels) plus ``offset`` (the tile's row in the atlas, or 0.5 for a texel centre)."""
+    out = t - np.floor(t)
+    out *= np.float32(size)
+    out += offset
+    return out
 
 
 def _remap_1d(tex: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
