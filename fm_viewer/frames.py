@@ -376,7 +376,8 @@ class FrameSource:
         uu = np.clip(uv[:, 0], 0, W - 1)
         vv = np.clip(uv[:, 1], 0, H - 1)
         pt_depth = depth[vv, uu]
-        score = band_scores(depth, self._diag_config)[vv, uu]
+        full = result.band_score if result.band_score is not None else band_scores(depth, self._diag_config)
+        score = full[vv, uu]
         gt = result.frame.gt_depth_m
         gt_pts = gt[vv, uu].astype(np.float32) if gt is not None and gt.shape == depth.shape else None
 

@@ -4,7 +4,8 @@ Per-point error (:func:`point_errors`)
     For every pseudo-LiDAR point p, ``error = |p - m|`` with m the nearest Map_t point (3D,
     kd-tree), split into ``bev = |(p - m).xy|`` and signed ``height = p.z - m.z``. The pipeline
     searches the part of Map_t in the camera's view (:func:`crop_map_to_view`, margin
-    ``map_margin_px``).
+    ``map_margin_px``), and only for points within Map_t's crop radius of the sensor: farther
+    points have no reference (error NaN, never labelled), as Map_t holds no point out there.
 
 Erroneous point
     ``error > max(error_abs_m, error_rel * range(p))`` with ``range`` the distance from the
@@ -87,23 +88,32 @@ class DiagnosticsConfig:
 
 
 def point_errors(points_velo: np.ndarray, map_velo: np.ndarray | None,
-                 map_index: KnnIndex | None = None) -> PointErrors:
+                 map_index: KnnIndex | None = None, *, max_range_m: float | None = None) -> PointErrors:
     """Nearest-Map_t error of each point; NaN everywhere when there is no map.
 
     ``map_index``: a :class:`~fusionmapping.knn.KnnIndex` over ``map_velo`` to reuse (the
     pipeline builds one per frame for both hat and tilde PL_t).
+    ``max_range_m``: points farther than this from the Velodyne origin get NaN (no reference):
+    the pipeline passes Map_t's crop radius, since beyond it the map has no points and the
+    distance to its edge says nothing about the point.
     """
     p = np.asarray(points_velo, dtype=np.float32).reshape(-1, 3)
     n = len(p)
+    nan = np.full(n, np.nan, np.float32)
     if map_velo is None or len(map_velo) == 0 or n == 0:
-        nan = np.full(n, np.nan, np.float32)
         return PointErrors(error_m=nan, bev_m=nan.copy(), height_m=nan.copy())
     index = map_index if map_index is not None else KnnIndex(np.asarray(map_velo)[:, :3])
-    d, j = index.query(p, 1)
-    off = p - index.points[j[:, 0]]
-    return PointErrors(error_m=d[:, 0],
-                       bev_m=np.hypot(off[:, 0], off[:, 1]).astype(np.float32),
-                       height_m=off[:, 2].astype(np.float32))
+    rows = slice(None)
+    if max_range_m is not None:
+        rows = np.flatnonzero(np.einsum("ij,ij->i", p, p) <= np.float32(max_range_m) ** 2)
+    q = p[rows]
+    d, j = index.query(q, 1)
+    off = q - index.points[j[:, 0]]
+    err, bev, height = nan, nan.copy(), nan.copy()
+    err[rows] = d[:, 0]
+    bev[rows] = np.hypot(off[:, 0], off[:, 1])
+    height[rows] = off[:, 2]
+    return PointErrors(error_m=err, bev_m=bev, height_m=height)
 
 
 def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
@@ -169,12 +179,14 @@ def band_score(depth_m: np.ndarray, config: DiagnosticsConfig = DiagnosticsConfi
     The larger plane-fit residual of the two windows, grey-dilated ``band_dilate_px`` times with
     a cross: thresholding commutes with both, so one score image serves any threshold (the
     viewer's live slider) and ``band_score(d, c) > c.band_rel_residual == discontinuity_band(d, c)``.
+    The pipeline computes it once per frame (``FusionResult.band_score``) for the labels, the
+    viewer and the evaluation.
     """
     wins, dilate = config.scaled(np.shape(depth_m)[1])
     score = np.maximum.reduce([plane_residual(depth_m, w) for w in wins])
     if dilate > 0:
         score = cv2.dilate(score, _CROSS, iterations=dilate, borderType=cv2.BORDER_REPLICATE)
-    return score.astype(np.float32)
+    return score.astype(np.float32, copy=False)
 
 
 def discontinuity_band(depth_m: np.ndarray, config: DiagnosticsConfig = DiagnosticsConfig()) -> np.ndarray:

@@ -263,9 +263,11 @@ def _evaluate(cfg: EvalConfig) -> dict:
                                    compute_emd=not cfg.no_emd)
                 acc["emd_hat"].append(ch.emd_m)
                 acc["efs_hat"].append(ch.efs_m2)
-                errs = res.errors_tilde if res.errors_tilde is not None else point_errors(cloud, lm.points_velo)
-                lt, ma = label_points(errs, cloud, res.pl_uv, discontinuity_band(res.depth_m, pcfg.diagnostics),
-                                      pcfg.diagnostics)
+                errs = (res.errors_tilde if res.errors_tilde is not None
+                        else point_errors(cloud, lm.points_velo, max_range_m=lm.crop_radius_m))
+                band = (res.band_score > pcfg.diagnostics.band_rel_residual if res.band_score is not None
+                        else discontinuity_band(res.depth_m, pcfg.diagnostics))
+                lt, ma = label_points(errs, cloud, res.pl_uv, band, pcfg.diagnostics)
             else:
                 lt, ma = res.long_tail, res.misaligned
             if len(cloud):

@@ -20,8 +20,9 @@ One object for the viewer, the recorder, the figures and the evaluation::
 6. F_refine -> tilde PL_t (when a refine checkpoint is loaded; Eq. 7's neighbours from the
    pixel grid, :func:`fusionmapping.knn.grid_neighbours`);
 7. Map_t from LiDAR-odometry poses (computed once per sequence and kept; scans cached);
-8. per-point errors against the part of Map_t in the camera's view, and long-tail / misaligned
-   labels (:mod:`fusionmapping.diagnostics`);
+8. per-point errors against the part of Map_t in the camera's view (for points within its crop
+   radius), the discontinuity band of the prediction and the long-tail / misaligned labels
+   (:mod:`fusionmapping.diagnostics`);
 9. frame metrics: Eigen metrics against the frame's projected LiDAR (metric depth, all GT
    pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.metrics`).
 
@@ -51,7 +52,7 @@ from .data.laser import LaserConfig, extract_laser_scan
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
-from .diagnostics import DiagnosticsConfig, crop_map_to_view, diagnose, point_errors
+from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError
 from .geometry import backproject_pixels, transform_points
 from .io import atomic_write
@@ -373,16 +374,17 @@ class Pipeline:
                          "(frame near the start of the sequence)")
         return lm
 
-    def _load_scan(self, sequence: Sequence, index: int) -> np.ndarray:
+    def _load_scan(self, sequence: Sequence, index: int, points: np.ndarray | None = None) -> np.ndarray:
         """``sequence.load_points(index)`` through a small LRU cache: a sweep over a sequence reads
-        each scan once instead of ``num_scans`` times."""
+        each scan once instead of ``num_scans`` times. ``points``: the scan, already read (the
+        frame being processed), to remember instead of reading it."""
         key = (str(getattr(sequence, "root", "")), str(sequence.name), index)
         with self._scans_lock:                       # the viewer runs frames in worker threads
             pts = self._scans.get(key)
             if pts is not None:
                 self._scans.move_to_end(key)
                 return pts
-        pts = sequence.load_points(index)
+        pts = sequence.load_points(index) if points is None else points
         with self._scans_lock:
             self._scans[key] = pts
             while len(self._scans) > self.config.local_map.num_scans + 1:
@@ -406,6 +408,8 @@ class Pipeline:
         with timer("load"):
             if frame is None:
                 frame = sequence[index]
+            if local_map == "auto":
+                self._load_scan(sequence, index, frame.points_velo)   # Map_t's newest scan: read once
         with timer("laser"):
             laser = self.laser_scan(frame, sequence, notes)
         with timer("mask"):
@@ -435,15 +439,18 @@ class Pipeline:
         with timer("local_map"):
             lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
         with timer("diagnostics"):
+            score = band_score(depth, cfg.diagnostics)      # kept in the result: the viewer's live slider
             near = None
             if lm is not None:
                 near = crop_map_to_view(lm.points_velo, frame.calib, margin_px=cfg.diagnostics.map_margin_px,
                                         max_depth_m=cfg.max_depth_m)
             if near is not None and len(near):
                 index = KnnIndex(near)
-                diag = diagnose(pl_hat, uv, depth, near, cfg.diagnostics, map_index=index)
-                errors_hat, long_tail, misaligned = diag.errors, diag.long_tail, diag.misaligned
-                errors_tilde = point_errors(pl_tilde, near, index) if pl_tilde is not None else None
+                reach = lm.crop_radius_m                     # beyond it Map_t has no points: no reference
+                errors_hat = point_errors(pl_hat, near, index, max_range_m=reach)
+                long_tail, misaligned = label_points(errors_hat, pl_hat, uv, score > cfg.diagnostics.band_rel_residual,
+                                                     cfg.diagnostics)
+                errors_tilde = point_errors(pl_tilde, near, index, max_range_m=reach) if pl_tilde is not None else None
             else:
                 if lm is not None:
                     notes.append("Map_t has no points in the camera's view: no per-point errors or labels")
@@ -457,7 +464,8 @@ class Pipeline:
         return FusionResult(frame=frame, laser=laser, mask=mask, depth_m=depth, pl_hat_velo=pl_hat, pl_uv=uv,
                             pl_tilde_velo=pl_tilde, local_map=lm, errors_hat=errors_hat,
                             errors_tilde=errors_tilde, long_tail=long_tail, misaligned=misaligned,
-                            metrics=metrics, variant=self.variant, notes=notes, timings_ms=timer.ms)
+                            metrics=metrics, variant=self.variant, band_score=score, notes=notes,
+                            timings_ms=timer.ms)
 
     def _frame_metrics(self, m: FrameMetrics, frame: Frame, depth: np.ndarray, pl_hat: np.ndarray,
                        pl_tilde: np.ndarray | None, lm: LocalMap | None) -> None:
@@ -540,24 +548,27 @@ def read_bin(path: str | Path) -> np.ndarray:
 # -- benchmark rows (registered by fusionmapping.bench) --------------------------------------------
 
 def _bench_nets(ctx, size: tuple[int, int] | None = None):
-    """(depth net, refine net, description) for the bench: the shipped ef2 weights, or, when
-    ``size`` differs from theirs, the shipped architecture (encoder, width) at ``size`` with
-    fresh weights (the cost is the same); a ResNet-18 ef2 when nothing is shipped."""
+    """(depth net, refine net, description) for the bench: the shipped ef2 weights at their own
+    resolution, or, when ``size`` differs, the same weights run at ``size`` (F_est is fully
+    convolutional: the cost is that of a network trained at ``size``, and its predictions, unlike
+    fresh weights', have the error distribution of a trained network, which the map searches'
+    cost depends on); a fresh ResNet-18 ef2 when nothing is shipped."""
     from .checkpoint import load_checkpoint
-    from .models.depth import DepthNetConfig, FusionDepthNet, load_depth_checkpoint
+    from .models.depth import DepthNetConfig, FusionDepthNet
     from .models.refine import load_refine_checkpoint
 
     def make():
         d_path, r_path = default_depth_checkpoint("ef2"), default_refine_checkpoint("ef2")
-        if d_path.is_file() and (size is None or size == _ckpt_size(d_path)):
-            depth, what = load_depth_checkpoint(d_path)[0], f"shipped {d_path.name}"
+        ckpt = load_checkpoint(d_path) if d_path.is_file() else None
+        h, w = size or ((ckpt.model_config["height"], ckpt.model_config["width"]) if ckpt else (192, 640))
+        cfg = DepthNetConfig.from_dict({**(ckpt.model_config if ckpt else {"fusion": "ef2"}), "height": h, "width": w})
+        depth = FusionDepthNet(cfg)
+        if ckpt is not None:
+            depth.load_state_dict(ckpt.model_state)
+            what = f"shipped {d_path.name}" + (f" run at {h}x{w}" if size else "")
         else:
-            base = load_checkpoint(d_path).model_config if d_path.is_file() else {"fusion": "ef2"}
-            h, w = size or (192, 640)
-            cfg = DepthNetConfig.from_dict({**base, "height": h, "width": w})
-            depth = FusionDepthNet(cfg).eval().to(memory_format=torch.channels_last)
-            what = (f"{cfg.fusion} {cfg.encoder} x{cfg.width_mult:g} at {h}x{w}, fresh weights"
-                    + (f" (the architecture of {d_path.name})" if d_path.is_file() else ""))
+            what = f"{cfg.fusion} {cfg.encoder} x{cfg.width_mult:g} at {h}x{w}, fresh weights"
+        depth = depth.eval().to(memory_format=torch.channels_last)
         if r_path.is_file():
             refine = load_refine_checkpoint(r_path)[0]
             what += f" + shipped {r_path.name}"
@@ -569,13 +580,6 @@ def _bench_nets(ctx, size: tuple[int, int] | None = None):
         return depth, refine, what
 
     return ctx.memo(f"fm_nets_{size}", make)
-
-
-def _ckpt_size(path: Path) -> tuple[int, int]:
-    from .checkpoint import load_checkpoint
-
-    c = load_checkpoint(path).model_config
-    return int(c.get("height", 0)), int(c.get("width", 0))
 
 
 def _bench_hat(ctx) -> tuple[np.ndarray, np.ndarray, LaserScan]:
@@ -658,7 +662,7 @@ def bench_stages() -> list[dict]:
         dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
              description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
         dict(name="pipeline_192x640", setup=_bench_pipeline((192, 640)), unit="frame",
-             description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 architecture): "
+             description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 weights run there): "
                          "load, laser, mask, F_est, back-projection (stride 4), F_refine, Map_t, diagnostics "
                          "(no metrics)"),
         dict(name="pipeline_shipped", setup=_bench_pipeline(None), unit="frame",

@@ -68,6 +68,7 @@ class FusionResult:
     local_map: LocalMap | None
     """Map_t, or None where it cannot be built (first frame, no odometry)."""
     errors_hat: PointErrors | None
+    """Errors of hat PL_t against Map_t; NaN for points beyond Map_t's crop radius (no reference)."""
     errors_tilde: PointErrors | None
     long_tail: np.ndarray
     """(N,) bool long-tail label of hat PL_t points (definition: fusionmapping.diagnostics)."""
@@ -76,6 +77,10 @@ class FusionResult:
     metrics: FrameMetrics
     variant: str
     """Fusion variant of F_est: ``none``, ``ef1``, ``ef2``, ``ef3`` or ``laser-only``."""
+    band_score: np.ndarray | None = None
+    """(H, W) float32 depth-discontinuity score of the prediction at image resolution; the band
+    the labels use is ``band_score > DiagnosticsConfig.band_rel_residual``
+    (:func:`fusionmapping.diagnostics.band_score`)."""
     notes: list[str] = field(default_factory=list)
     """Fallbacks used and other diagnostics, in words (shown by the viewer)."""
     timings_ms: dict[str, float] = field(default_factory=dict)

@@ -92,6 +92,11 @@ def test_point_errors_and_labels():
     lt, ma = label_points(e, pts, np.array([[2, 1], [2, 1], [0, 0]]), band, cfg)
     np.testing.assert_array_equal(lt, [False, True, False])
     np.testing.assert_array_equal(ma, [False, False, True])
+    # beyond max_range_m (the pipeline passes Map_t's crop radius) there is no reference: NaN, never labelled
+    near = point_errors(pts, m, max_range_m=20.0)
+    np.testing.assert_allclose(near.error_m[:2], [0.5, 2.0], atol=1e-6)
+    assert np.isnan(near.error_m[2]) and np.isnan(near.bev_m[2]) and np.isnan(near.height_m[2])
+    np.testing.assert_array_equal(erroneous(near, pts, cfg), [False, True, False])
     none = point_errors(pts, None)
     assert np.isnan(none.error_m).all()
     lt, ma = label_points(none, pts, np.zeros((3, 2), int), band, cfg)

@@ -69,12 +69,23 @@ def test_process_network_variant(seq, ckpts):
     near = crop_map_to_view(r.local_map.points_velo, seq.calib, margin_px=pipe.config.diagnostics.map_margin_px)
     assert 0 < len(near) < len(r.local_map.points_velo)
     for cloud, e in ((r.pl_hat_velo, r.errors_hat), (r.pl_tilde_velo, r.errors_tilde)):
-        assert e.error_m.shape == (n,) and np.isfinite(e.error_m).all()
-        assert (e.bev_m <= e.error_m + 1e-5).all()
-        some = np.random.default_rng(0).choice(n, 200, replace=False)
+        # errors exist exactly for the points within Map_t's crop radius
+        reach = np.linalg.norm(cloud, axis=1) <= r.local_map.crop_radius_m
+        assert e.error_m.shape == (n,) and reach.mean() > 0.5
+        np.testing.assert_array_equal(np.isfinite(e.error_m), reach)
+        assert (e.bev_m[reach] <= e.error_m[reach] + 1e-5).all()
+        some = np.random.default_rng(0).choice(np.flatnonzero(reach), 200, replace=False)
         brute = np.linalg.norm(cloud[some, None, :] - near[None, :, :], axis=2).min(axis=1)
         np.testing.assert_allclose(e.error_m[some], brute, atol=1e-4)
     assert r.long_tail.shape == (n,) and r.misaligned.dtype == bool and not (r.long_tail & r.misaligned).any()
+    # one band score image: the labels' band, and what the viewer's live slider thresholds
+    from fusionmapping.diagnostics import band_score, label_points
+
+    np.testing.assert_array_equal(r.band_score, band_score(r.depth_m, pipe.config.diagnostics))
+    lt, ma = label_points(r.errors_hat, r.pl_hat_velo, r.pl_uv, r.band_score > pipe.config.diagnostics.band_rel_residual,
+                          pipe.config.diagnostics)
+    np.testing.assert_array_equal(lt, r.long_tail)
+    np.testing.assert_array_equal(ma, r.misaligned)
     m = r.metrics
     assert m.abs_rel is not None and 0 <= m.delta1 <= 1 and m.emd_hat is not None and m.efs_tilde is not None
     assert m.num_long_tail == int(r.long_tail.sum())

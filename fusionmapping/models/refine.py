@@ -241,7 +241,6 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
     if len(laser_xy) < k_xy:
         notes.append(f"only {len(laser_xy)} laser points (< k_xy={k_xy}): neighbours padded")
     dist_l, idx_l = KnnIndex(laser_xy).query(p32[:, :2], k_xy)                 # (N, k)
-    lxy32 = laser_xy.astype(np.float32)
     conf = _kernel(dist_l, config)                                             # (N,)
     # --- F_z (Eq. 7): height differences to the k nearest hat points and their confidences.
     k_z = config.k_z
@@ -250,24 +249,22 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
     idx_p, how = hat_neighbours(p32, config, pixel_uv=pixel_uv, stride=stride)
     if how != config.neighbours:
         notes.append("no pixel grid given: hat PL_t neighbours from the exact kd-tree")
-    # --- assemble (float32, in place): [F_xy | own], [F_z dz | F_z bev | own]
-    inv_s = np.float32(1.0 / s)
-    f_xy = np.empty((n, config.in_xy), np.float32)
-    off = f_xy[:, :2 * k_xy].reshape(n, k_xy, 2)
-    np.subtract(lxy32[idx_l], p32[:, None, :2], out=off)                       # (N, k, 2) Eq. 6
-    np.clip(off, -c, c, out=off)
-    off *= inv_s
-    f_z = np.empty((n, config.in_z), np.float32)
-    dz = f_z[:, :k_z]
-    np.subtract(p32[idx_p, 2], p32[:, None, 2], out=dz)                        # (N, k) Eq. 7
-    np.clip(dz, -c, c, out=dz)
-    dz *= inv_s
-    f_z[:, k_z:2 * k_z] = conf[idx_p]
+    # --- assemble [F_xy | own], [F_z dz | F_z bev | own]; offsets and heights are clipped to
+    # +-feature_clip_m and divided by feature_scale_m, confidences are used as they are. In torch,
+    # one coordinate at a time: multi-threaded gathers, ~3x faster than numpy's (N, k, 2) indexing.
+    x, y, z = torch.from_numpy(np.ascontiguousarray(p32.T))                    # (N,) each
+    lx, ly = torch.from_numpy(np.ascontiguousarray(laser_xy.T, dtype=np.float32))
+    il, ip = torch.from_numpy(idx_l), torch.from_numpy(idx_p)
+    conf_t = torch.from_numpy(conf)
+    inv_s = 1.0 / s
+    off = torch.stack([lx[il] - x[:, None], ly[il] - y[:, None]], dim=2)       # (N, k, 2) Eq. 6
+    parts_xy = [off.view(n, 2 * k_xy).clamp_(-c, c).mul_(inv_s)]
+    parts_z = [(z[ip] - z[:, None]).clamp_(-c, c).mul_(inv_s), conf_t[ip]]     # (N, k) x 2, Eq. 7
     if config.self_features:
-        h = np.clip(p32[:, 2] - np.float32(laser_plane_z_m), -c, c) * inv_s
-        for f in (f_xy, f_z):
-            f[:, -2] = conf
-            f[:, -1] = h
+        own = torch.stack([conf_t, (z - float(laser_plane_z_m)).clamp_(-c, c).mul_(inv_s)], dim=1)
+        parts_xy.append(own)
+        parts_z.append(own)
+    f_xy, f_z = torch.cat(parts_xy, dim=1).numpy(), torch.cat(parts_z, dim=1).numpy()
     return RefineFeatures(f_xy, f_z, conf, notes=notes)
 
 
