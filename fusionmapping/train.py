@@ -346,8 +346,14 @@ def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, repo
     losses = _run_steps(config, dist, model, optimizer, dataset, schedule, start, save)
     elapsed = time.perf_counter() - t0
     step = start + len(losses)
-    last_loss = losses[-1] if losses else None
-    save(step, last_loss)
+    if losses or ckpt is None:
+        last_loss = losses[-1] if losses else None
+        save(step, last_loss)
+    else:
+        # nothing left to train (resuming a finished run): the checkpoint stays as it is, and the
+        # loss reported is the one it recorded
+        last_loss = ckpt.extra.get("loss")
+        say(f"nothing to train: the run is already at step {step} of {config.steps}")
     in_sync = replicas_in_sync(model, dist)
     if dist.is_main:
         atomic_write_json(run_dir / "run.json", jsonable({

@@ -163,6 +163,13 @@ def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_p
     assert main([*common, "--run-dir", str(run), "--resume"]) == 0
     resumed = load_checkpoint(ckpt_path)
     assert resumed.step == steps
+    # resuming a finished run trains nothing and keeps the checkpoint (and its loss) as it was
+    loss = resumed.extra["loss"]
+    assert loss is not None and np.isfinite(loss)
+    mtime = ckpt_path.stat().st_mtime_ns
+    assert main([*common, "--run-dir", str(run), "--resume"]) == 0
+    assert ckpt_path.stat().st_mtime_ns == mtime
+    assert json.loads((run / "run.json").read_text())["final_loss"] == loss
 
     # the same run without interruption ends with the same weights (deterministic, same batches)
     straight = tmp_path / "straight"
