@@ -327,7 +327,7 @@ class Pipeline:
         if self.depth_net.uses_mask:
             m = build_mask(laser, frame.calib.scaled(c.width, c.height), self.config.mask).depth_m
             mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
-        depth = self.depth_net(img, mask).depth_full_m                              # (1, 1, h, w)
+        depth = self.depth_net(img, mask, scales=1).depth_full_m                    # (1, 1, h, w)
         H, W = frame.calib.height, frame.calib.width
         if (c.height, c.width) != (H, W):
             disp = F.interpolate(1.0 / depth, size=(H, W), mode="bilinear", align_corners=False)

@@ -38,6 +38,12 @@ def test_output_shapes_and_depth_range(fusion, batch, height, width):
         assert float(disp.min()) >= 0 and float(disp.max()) <= 1
         assert float(depth.min()) >= 0.1 - 1e-5 and float(depth.max()) <= 100.0 + 1e-3
     assert out.depth_full_m.shape == (batch, 1, height, width)
+    with torch.no_grad():                # inference asks for the finest scale only: the same values
+        torch.manual_seed(1)
+        img, mask = torch.rand(batch, 3, height, width), torch.rand(batch, 1, height, width) * 40
+        one = net(img, mask, scales=1)
+        assert len(one.depth_m) == 1
+        torch.testing.assert_close(one.depth_full_m, net(img, mask).depth_full_m)
     with pytest.raises(ValueError, match="at least|>= 64"):
         net(torch.rand(1, 3, 32, 96), torch.rand(1, 1, 32, 96))
 

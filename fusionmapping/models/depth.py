@@ -218,8 +218,11 @@ class DepthDecoder(nn.Module):
             nn.Conv2d(dec_channels[s], 1, 3, padding=1, padding_mode="reflect") for s in range(num_scales)
         )
 
-    def forward(self, feats: list[Tensor], image_size: tuple[int, int]) -> list[Tensor]:
-        disps: list[Tensor] = [None] * self.num_scales  # type: ignore[list-item]
+    def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None) -> list[Tensor]:
+        """Disparities of scales ``0 .. scales - 1`` (default: all ``num_scales``); inference needs
+        only scale 0, and skipping the coarser heads saves ~3 % of F_est."""
+        scales = self.num_scales if scales is None else min(int(scales), self.num_scales)
+        disps: list[Tensor] = [None] * scales  # type: ignore[list-item]
         x = feats[4]  # (B, c5, H/32, W/32)
         for i in range(4, -1, -1):
             x = self.upconv_a[i](x)
@@ -228,7 +231,7 @@ class DepthDecoder(nn.Module):
             if i > 0:
                 x = torch.cat([x, feats[i - 1]], dim=1)
             x = self.upconv_b[i](x)
-            if i < self.num_scales:
+            if i < scales:
                 disps[i] = torch.sigmoid(self.disp_heads[i](x))  # (B, 1, H/2**i, W/2**i)
         return disps
 
@@ -258,13 +261,15 @@ class FusionDepthNet(nn.Module):
     def uses_mask(self) -> bool:
         return self.config.fusion_stages > 0
 
-    def forward(self, image: Tensor, mask_depth_m: Tensor | None = None) -> DepthOutput:
+    def forward(self, image: Tensor, mask_depth_m: Tensor | None = None, *, scales: int | None = None) -> DepthOutput:
         """Predict depth.
 
         Args:
             image: (B, 3, H, W) RGB in [0, 1].
             mask_depth_m: (B, 1, H, W) 3D-Mask depth in metres, 0 where unmasked. Required by
                 the fused variants, ignored by ``none``.
+            scales: predict scales ``0 .. scales - 1`` only (default all ``config.num_scales``:
+                training's multi-scale loss); ``1`` for inference.
         """
         if image.ndim != 4 or image.shape[1] != 3 or min(image.shape[-2:]) < MIN_INPUT_SIZE:
             raise ValueError(f"image must be (B, 3, H, W) with H, W >= {MIN_INPUT_SIZE}, got {tuple(image.shape)}")
@@ -284,7 +289,7 @@ class FusionDepthNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
             mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
         feats = self.encoder(x, mask)
-        disps = self.decoder(feats, image.shape[-2:])
+        disps = self.decoder(feats, image.shape[-2:], scales)
         c = self.config
         return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps])
 
