@@ -146,10 +146,14 @@ class StageTiming:
     description: str = ""
     error: str | None = None
     """Set when the stage could not run (its setup or call raised); timings are then NaN."""
+    breakdown_ms: dict[str, float] | None = None
+    """Median ms per sub-stage, for stages whose call returns an object with a ``timings_ms``
+    dict (a :class:`~fusionmapping.result.FusionResult`): where the stage's time goes."""
 
 
 def time_stage(st: Stage, ctx: BenchContext, repeats: int, warmup: int = 1) -> StageTiming:
     """Time one stage: setup (untimed), ``warmup`` untimed calls, ``repeats`` timed calls."""
+    parts: dict[str, list[float]] = {}
     try:
         fn = st.setup(ctx)
         for _ in range(warmup):
@@ -157,8 +161,10 @@ def time_stage(st: Stage, ctx: BenchContext, repeats: int, warmup: int = 1) -> S
         samples = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fn()
+            out = fn()
             samples.append(time.perf_counter() - t0)
+            for k, v in (getattr(out, "timings_ms", None) or {}).items():
+                parts.setdefault(k, []).append(float(v))
     except Exception as e:  # a broken stage must not hide the others' numbers
         logger.warning("bench stage %s failed: %s: %s", st.name, type(e).__name__, e)
         nan = float("nan")
@@ -166,7 +172,8 @@ def time_stage(st: Stage, ctx: BenchContext, repeats: int, warmup: int = 1) -> S
     ms = np.array(samples) * 1e3
     med = float(statistics.median(ms))
     return StageTiming(st.name, st.unit, repeats, med, float(ms.min()), float(np.percentile(ms, 90)),
-                       1e3 / med if med > 0 else float("inf"), st.description)
+                       1e3 / med if med > 0 else float("inf"), st.description,
+                       breakdown_ms={k: float(statistics.median(v)) for k, v in parts.items()} or None)
 
 
 def run_benchmarks(ctx: BenchContext, names: tuple[str, ...] | list[str] = (), *, repeats: int | None = None,
@@ -192,6 +199,14 @@ def format_table(rows: list[StageTiming]) -> str:
         else:
             lines.append(f"| {r.name} | {r.unit} | {r.median_ms:.2f} | {r.min_ms:.2f} | {r.p90_ms:.2f} | "
                          f"{r.per_s:.1f} | {r.repeats} |")
+    split = [r for r in rows if r.breakdown_ms and not r.error]
+    if split:
+        keys = list(dict.fromkeys(k for r in split for k in r.breakdown_ms))
+        lines += ["", "Where the time goes (median ms per sub-stage; they need not add up to the median total):", "",
+                  "| stage | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+        for r in split:
+            lines.append(f"| {r.name} | " + " | ".join(f"{r.breakdown_ms[k]:.1f}" if k in r.breakdown_ms else ""
+                                                       for k in keys) + " |")
     return "\n".join(lines)
 
 

@@ -76,7 +76,7 @@ def grid_neighbours(points: np.ndarray, pixel_uv: np.ndarray, stride: int, k: in
     n = len(p)
     if n == 0:
         return np.zeros((0, k), np.int64)
-    # torch for the gathers and the top-k: multi-threaded; ~4x faster than numpy here
+    # torch for the gathers and the top-k (multi-threaded)
     g = torch.from_numpy(np.asarray(pixel_uv, dtype=np.int64).reshape(-1, 2)) // int(stride)
     r = int(radius)
     width = int(g[:, 0].max()) + 1 + 2 * r
@@ -88,8 +88,8 @@ def grid_neighbours(points: np.ndarray, pixel_uv: np.ndarray, stride: int, k: in
     cand = lut[centre[:, None] + steps[None, :]]                                 # (N, C), -1 = empty cell
     empty = cand < 0
     cand = torch.where(empty, self_idx[:, None], cand)
-    # squared 3D distance, one axis at a time: (N, C, 3) intermediates and a sum over a
-    # length-3 axis cost 3x more than three (N, C) gathers
+    # squared 3D distance, one axis at a time: the (N, C, 3) form with a sum over its length-3
+    # axis took 15 ms against 5 ms for these three (N, C) gathers (29k points, 2 threads)
     pt = torch.from_numpy(np.ascontiguousarray(p.T))                            # (3, N)
     d2 = torch.zeros(cand.shape)
     for axis in pt:

@@ -265,16 +265,23 @@ def test_bench_rows_registration_and_json(capsys, monkeypatch):
     calls = []
     bench.register_stage("test_counter", lambda ctx: (lambda: calls.append(ctx.frame_index)), unit="thing")
     bench.register_stage("test_broken", lambda ctx: 1 / 0)
+    # a call returning an object with timings_ms (as Pipeline.process does) gets its sub-stages reported
+    split = iter([{"a": 1.0, "b": 10.0}, {"a": 3.0, "b": 20.0}, {"a": 2.0, "b": 30.0}, {"a": 5.0, "b": 40.0},
+                  {"a": 4.0, "b": 50.0}])
+    bench.register_stage("test_split", lambda ctx: (lambda: type("R", (), {"timings_ms": next(split)})()))
     try:
         root, sid = synth_sequence(*URBAN)
         ctx = bench.BenchContext(open_sequence(root, sid), 3, repeats=4)
-        rows = {r.name: r for r in bench.run_benchmarks(ctx, ["test_counter", "test_broken", "mask_3d"])}
+        rows = {r.name: r for r in bench.run_benchmarks(ctx, ["test_counter", "test_broken", "mask_3d", "test_split"])}
         assert calls == [3] * 5                       # one warm-up + 4 timed calls
         assert rows["test_counter"].repeats == 4 and rows["test_counter"].median_ms >= 0
         assert rows["test_broken"].error.startswith("ZeroDivisionError")
         assert rows["mask_3d"].error is None and rows["mask_3d"].median_ms > 0
+        assert rows["test_counter"].breakdown_ms is None
+        assert rows["test_split"].breakdown_ms == {"a": 3.5, "b": 35.0}   # medians of the 4 timed calls
         table = bench.format_table(list(rows.values()))
         assert "| test_counter | thing |" in table and "failed: ZeroDivisionError" in table
+        assert "| stage | a | b |" in table and "| test_split | 3.5 | 35.0 |" in table
     finally:
         bench.STAGES[:] = [s for s in bench.STAGES if not s.name.startswith("test_")]
     assert cli.main(["bench", "--data-root", str(root), "--sequence", sid, "--repeats", "3", "--json",

@@ -89,7 +89,8 @@ def test_process_network_variant(seq, ckpts):
     m = r.metrics
     assert m.abs_rel is not None and 0 <= m.delta1 <= 1 and m.emd_hat is not None and m.efs_tilde is not None
     assert m.num_long_tail == int(r.long_tail.sum())
-    assert {"load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "diagnostics"} <= set(r.timings_ms)
+    assert {"load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view", "errors",
+            "labels", "metrics"} == set(r.timings_ms)
 
 
 def test_laser_only_is_exact_on_the_flat_synthetic_road(seq):
