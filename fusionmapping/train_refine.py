@@ -93,9 +93,21 @@ class TrainRefineConfig:
     """Pixel stride of hat PL_t for training (4: ~29k points per KITTI-sized frame)."""
     max_depth_m: float = 80.0
     """Pseudo-LiDAR depth cap."""
-    loss: Literal["point", "plane"] = "plane"
+    loss: Literal["point", "plane", "ray"] = "plane"
     """``point``: Eq. 10 as written (squared distance to the nearest Map_t point); ``plane``: its
-    component along that point's normal (see the module docstring)."""
+    component along that point's normal (see the module docstring); ``ray``: squared distance to
+    the Map_t point *along the point's camera ray* (Map_t projected into image 2, nearest return per
+    pixel, the nearest projected pixel within ``ray_radius_px``), the correspondence a depth error
+    calls for; points without such a map pixel get the identity target."""
+    ray_radius_px: float = 4.0
+    """``ray`` loss: a hat point takes the Map_t depth of the nearest pixel with a projected Map_t
+    return within this many pixels of its own (else it has no ray target)."""
+    ray_min_height_m: float | None = None
+    """``ray`` loss: ray targets, or hat points, less than this above the ground (the platform's
+    ground height, else laser plane - 1.2 m) are dropped and those points get the point-to-plane
+    loss instead (the
+    road seen at grazing angles: LiDAR rings are several pixels apart there, so the nearest
+    projected ring is a poor depth); None: ray targets everywhere."""
     tangential_weight: float = 0.0
     """``plane`` loss: weight of the tangential rest of the squared distance."""
     offset_weight: float = 0.1
@@ -115,6 +127,16 @@ class TrainRefineConfig:
     alone only asks every refined point to lie near *some* map surface, which it can satisfy by
     collapsing onto the nearest one; with this term the pair is a Chamfer distance, which also
     asks every map surface to be covered (0: the paper's one-sided loss)."""
+    assign_weight: float = 0.0
+    """Weight of the transport term: per frame and step, ``assign_points`` refined points inside
+    the 3D-metric crop (drawn with probability inversely proportional to their 0.2 m voxel's
+    occupancy, as the EMD sample sees them) are matched one-to-one to as many 0.2 m voxels of
+    Map_t in the crop (exact assignment, scipy), and their mean matched distance is added. It is
+    Eq. 10 with ``W_ij`` taken from an optimal one-to-one matching instead of each point's
+    nearest map point (still ``sum_j W_ij = 1``): the nearest-point W lets many points collapse
+    onto one map surface, a matching does not. 0: off."""
+    assign_points: int = 256
+    """Points per frame and step of the transport term."""
     unsupervised_weight: float = 1.0
     """Weight of the identity target of unsupervised points (0: leave them out of the loss)."""
     checkpoint_every: int = 250
@@ -137,7 +159,8 @@ class TrainRefineConfig:
 
 _RESUME_MUST_MATCH = ("model", "data", "local_map", "frames_per_step", "points_per_frame", "lr", "stride",
                       "max_depth_m", "map_margin_px", "loss_max_dist_m", "fov_margin_deg",
-                      "unsupervised_weight", "coverage_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed")
+                      "unsupervised_weight", "coverage_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed",
+                      "ray_radius_px", "ray_min_height_m", "assign_weight", "assign_points")
 
 
 @dataclass
@@ -158,6 +181,14 @@ class RefineFrame:
     """(M, 3) float32 unit normals of Map_t (``plane`` loss)."""
     map_in_reach: np.ndarray | None = None
     """Indices of the Map_t points within the crop radius (the ``coverage_weight`` term)."""
+    ray_target: torch.Tensor | None = None
+    """(N, 3) float32 ``ray`` loss target of each point: its pixel lifted at the Map_t depth."""
+    has_ray_target: torch.Tensor | None = None
+    """(N,) bool: the point has a ray target (a projected Map_t return near its pixel)."""
+    assign_map: np.ndarray | None = None
+    """(V, 3) float32 Map_t in the 3D-metric crop, one point per 0.2 m voxel (transport term)."""
+    assign_w: np.ndarray | None = None
+    """(N,) float64 sampling weight of each hat point in the transport term (0 outside the crop)."""
 
 
 @dataclass
@@ -218,16 +249,89 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
         if len(m) <= config.model.k_z:
             report(f"frame {i}: skipped (only {len(m)} Map_t points in the camera's view)")
             continue
-        normals = (torch.from_numpy(map_normals(m, radius_m=config.normal_radius_m))
-                   if config.loss == "plane" else None)
+        need_normals = config.loss == "plane" or (config.loss == "ray" and config.ray_min_height_m is not None)
+        normals = torch.from_numpy(map_normals(m, radius_m=config.normal_radius_m)) if need_normals else None
+        ray_t = ray_ok = None
+        if config.loss == "ray":
+            t, ok = ray_targets(uv[inside], m, frame.calib, config.ray_radius_px)
+            if config.ray_min_height_m is not None:
+                g = pipe.ground_z_velo(sequence, laser) + config.ray_min_height_m
+                ok &= (t[:, 2] >= g) & (pl[inside][:, 2] >= g)
+            ray_t, ray_ok = torch.from_numpy(t), torch.from_numpy(ok)
+        a_map = a_w = None
+        if config.assign_weight > 0:
+            a_map, a_w = assign_data(pl[inside], lm.points_velo, frame.calib)
         frames.append(RefineFrame(i, torch.from_numpy(pl[inside]), torch.from_numpy(sup),
                                   torch.from_numpy(feats.f_xy[inside]), torch.from_numpy(feats.f_z[inside]),
                                   torch.from_numpy(m), cKDTree(m, balanced_tree=False, compact_nodes=False),
-                                  normals, np.flatnonzero(np.linalg.norm(m, axis=1) <= config.local_map.crop_radius_m)))
+                                  normals, np.flatnonzero(np.linalg.norm(m, axis=1) <= config.local_map.crop_radius_m),
+                                  ray_t, ray_ok, a_map, a_w))
     if not frames:
         raise DataError(getattr(sequence, "root", None), "no usable training frame (all had an empty Map_t, "
                                                          "an empty laser scan or no supervised points)")
     return frames
+
+
+def ray_targets(pl_uv: np.ndarray, map_velo: np.ndarray, calib, radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(targets (N, 3) float32, ok (N,) bool)``: each pixel ``pl_uv`` (N, 2) lifted at the depth
+    of the nearest pixel of the projected Map_t (nearest return per pixel) within ``radius_px``."""
+    from scipy.ndimage import distance_transform_edt
+
+    from .geometry import backproject_pixels, transform_points
+    from .metrics import project_lidar_depth
+
+    md = project_lidar_depth(map_velo, calib)
+    if not (md > 0).any():
+        return np.zeros((len(pl_uv), 3), np.float32), np.zeros(len(pl_uv), bool)
+    dist, (iy, ix) = distance_transform_edt(md <= 0, return_indices=True)
+    u, v = pl_uv[:, 0], pl_uv[:, 1]
+    d = md[iy[v, u], ix[v, u]]
+    ok = (dist[v, u] <= radius_px) & (d > 0)
+    cam = backproject_pixels(calib.K, pl_uv.astype(np.float64), np.where(ok, d, 1.0).astype(np.float64))
+    return transform_points(calib.T_velo_cam2, cam).astype(np.float32), ok
+
+
+def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib, voxel_m: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Transport-term data of one frame: Map_t cut to the 3D-metric crop and voxelised (V, 3), and
+    each hat point's sampling weight (N,): 1 / (hat points in its voxel) inside the crop (the
+    lidar-FOV cut included), else 0, so weighted draws follow the voxelised cloud the EMD samples."""
+    from .data.localmap import voxel_downsample
+    from .metrics import CloudEvalConfig, crop_cloud, elevation_deg, fov_top_deg
+
+    cfg = CloudEvalConfig()
+    tgt = crop_cloud(map_velo, cfg, calib)
+    w = np.zeros(len(pl))
+    if len(tgt) < cfg.min_points:
+        return np.zeros((0, 3), np.float32), w
+    p = np.asarray(pl, np.float64)
+    keep = ((p[:, 0] >= cfg.x_min_m) & (p[:, 0] <= cfg.x_max_m) & (np.abs(p[:, 1]) <= cfg.y_abs_max_m)
+            & (p[:, 2] >= cfg.z_min_m) & (p[:, 2] <= cfg.z_max_m) & (elevation_deg(p) <= fov_top_deg(tgt)))
+    idx = np.flatnonzero(keep)
+    if len(idx):
+        key = np.floor(p[idx] / voxel_m).astype(np.int64)
+        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        w[idx] = 1.0 / cnt[inv.ravel()]
+    return voxel_downsample(tgt, voxel_m), w
+
+
+def assign_loss(refined: torch.Tensor, w: np.ndarray, map_vox: np.ndarray, n: int,
+                rng: np.random.Generator) -> torch.Tensor:
+    """Mean matched distance of up to ``n`` refined points (drawn with weights ``w``) and as many
+    map voxels, under the exact one-to-one assignment (the EMD of the 3D metrics, differentiable
+    in the refined points for a fixed matching)."""
+    from scipy.optimize import linear_sum_assignment
+
+    ok = np.flatnonzero(w > 0)
+    m = min(n, len(ok), len(map_vox))
+    if m < 16:
+        return refined.sum() * 0.0
+    pick = rng.choice(ok, size=m, replace=False, p=w[ok] / w[ok].sum())
+    tgt = map_vox[rng.choice(len(map_vox), size=m, replace=False)]
+    src = refined[torch.from_numpy(pick)]
+    cost = torch.cdist(src.detach(), torch.from_numpy(tgt)).numpy()
+    r, c = linear_sum_assignment(cost)
+    d = src[torch.from_numpy(r)] - torch.from_numpy(tgt[c])
+    return torch.sqrt((d ** 2).sum(-1) + 1e-6).mean()
 
 
 def _sample(frame: RefineFrame, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -246,13 +350,27 @@ def coverage_loss(refined: torch.Tensor, frame: RefineFrame, rng: np.random.Gene
 
 
 def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, frame: RefineFrame,
-               config: TrainRefineConfig, rng: np.random.Generator | None = None) -> torch.Tensor:
+               config: TrainRefineConfig, rng: np.random.Generator | None = None, *,
+               idx: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 10 (point or point-to-plane form) over the supervised points, the identity target of the
-    others, the offset penalty and (``coverage_weight``) the reverse Chamfer term, per point."""
+    others, the offset penalty and (``coverage_weight``) the reverse Chamfer term, per point.
+    The ``ray`` loss needs ``idx``, the rows of ``frame`` that ``refined`` / ``hat`` are."""
     n = len(refined)
     total = config.offset_weight * ((refined - hat) ** 2).sum(-1).mean() if config.offset_weight > 0 else \
         refined.sum() * 0.0
-    if bool(sup.any()):
+    if config.loss == "ray":
+        if frame.ray_target is None or idx is None:
+            raise ValueError("the ray loss needs a frame prepared with loss='ray' and the sample's indices")
+        ray = frame.has_ray_target[idx]
+        if bool(ray.any()):
+            total = total + ((refined[ray] - frame.ray_target[idx][ray]) ** 2).sum(-1).mean() * (float(ray.sum()) / n)
+        rest = sup & ~ray if frame.map_normals is not None else torch.zeros_like(ray)
+        if bool(rest.any()):                       # ray_min_height_m: point-to-plane where no ray target
+            total = total + refine_loss(refined[rest], frame.map_tree, frame.map_points, config.loss_max_dist_m,
+                                        map_normals=frame.map_normals,
+                                        tangential_weight=config.tangential_weight) * (float(rest.sum()) / n)
+        sup = ray | rest
+    elif bool(sup.any()):
         total = total + refine_loss(refined[sup], frame.map_tree, frame.map_points, config.loss_max_dist_m,
                                     map_normals=frame.map_normals,
                                     tangential_weight=config.tangential_weight) * (float(sup.sum()) / n)
@@ -260,6 +378,9 @@ def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, fram
     if config.unsupervised_weight > 0 and bool(free.any()):
         total = total + config.unsupervised_weight * ((refined[free] - hat[free]) ** 2).sum(-1).mean() * (
             float(free.sum()) / n)
+    if config.assign_weight > 0 and rng is not None and frame.assign_w is not None and idx is not None:
+        total = total + config.assign_weight * assign_loss(refined, frame.assign_w[idx.numpy()], frame.assign_map,
+                                                           config.assign_points, rng)
     if config.coverage_weight > 0 and rng is not None:
         total = total + config.coverage_weight * coverage_loss(refined[sup], frame, rng)
     return total
@@ -398,7 +519,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
         refined = p + net(torch.cat([fr.f_xy[i] for fr, i in zip(picks, idxs)]),
                           torch.cat([fr.f_z[i] for fr, i in zip(picks, idxs)]))  # (n, 3) tilde PL_t
         sizes = [len(i) for i in idxs]
-        total = sum(frame_loss(r, h, fr.supervised[i], fr, config, rng) for r, h, fr, i in
+        total = sum(frame_loss(r, h, fr.supervised[i], fr, config, rng, idx=i) for r, h, fr, i in
                     zip(torch.split(refined, sizes), torch.split(p, sizes), picks, idxs)) / len(picks)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
