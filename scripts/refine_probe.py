@@ -5,7 +5,8 @@ F_refine training options in fusionmapping/weights/README.md were compared).
 
 Shipped ef2 depth weights, kiss-icp Map_t, frames 8, 12, 16, ... of the sequence, EMD averaged
 over 3 draws per frame. Prints one line: mean EMD hat / tilde and their ratio, mean EFS, and the
-mean absolute offset F_refine applies per axis (m).
+mean absolute offset F_refine applies per axis (m) and, on synthetic sequences, the mean distance of
+hat and tilde points to their true positions (their pixels at the ground-truth depth).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import argparse
 import numpy as np
 
 from fusionmapping.data import open_sequence
+from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.metrics import CloudEvalConfig
 from fusionmapping.pipeline import Pipeline, PipelineConfig
 
@@ -29,7 +31,7 @@ def main() -> int:
     seq = open_sequence(args.data_root, args.sequence)
     cfg = PipelineConfig(stride=args.stride, cloud_eval=CloudEvalConfig(emd_draws=3))
     pipe = Pipeline.from_checkpoints(depth_ckpt="shipped", refine_ckpt=args.refine_ckpt, config=cfg)
-    eh, et, fh, ft, off = [], [], [], [], []
+    eh, et, fh, ft, off, dh, dt = [], [], [], [], [], [], []
     for i in range(8, len(seq), 4):
         r = pipe.process(seq, i)
         m = r.metrics
@@ -40,8 +42,17 @@ def main() -> int:
         fh.append(m.efs_hat)
         ft.append(m.efs_tilde)
         off.append(np.abs(r.pl_tilde_velo - r.pl_hat_velo).mean(0))
+        if r.frame.gt_depth_m is not None:
+            # distance of each point to its true position: its pixel at the ground-truth depth
+            g = r.frame.gt_depth_m[r.pl_uv[:, 1], r.pl_uv[:, 0]]
+            ok = (g > 0.5) & (g <= 80.0)
+            cam = backproject_pixels(r.frame.calib.K, r.pl_uv[ok].astype(np.float64), g[ok].astype(np.float64))
+            true = transform_points(r.frame.calib.T_velo_cam2, cam)
+            dh.append(np.linalg.norm(r.pl_hat_velo[ok] - true, axis=1).mean())
+            dt.append(np.linalg.norm(r.pl_tilde_velo[ok] - true, axis=1).mean())
+    truth = f" | distance to the true position hat {np.mean(dh):.3f} tilde {np.mean(dt):.3f} m" if dh else ""
     print(f"{len(eh)} frames | EMD hat {np.mean(eh):.3f} tilde {np.mean(et):.3f} ratio {np.mean(et) / np.mean(eh):.3f} "
-          f"| EFS hat {np.mean(fh):.3f} tilde {np.mean(ft):.3f} | mean |offset| {np.mean(off, 0).round(3)}")
+          f"| EFS hat {np.mean(fh):.3f} tilde {np.mean(ft):.3f} | mean |offset| {np.mean(off, 0).round(3)}{truth}")
     return 0
 
 
