@@ -441,20 +441,20 @@ class Pipeline:
         # diagnostics: band, Map_t in view, errors, labels
         with timer("band"):
             score = band_score(depth, cfg.diagnostics)      # kept in the result: the viewer's live slider
-        near = index = None
+        near = map_index = None
         with timer("map_view"):
             if lm is not None:
                 near = crop_map_to_view(lm.points_velo, frame.calib, margin_px=cfg.diagnostics.map_margin_px,
                                         max_depth_m=cfg.max_depth_m)
-                index = KnnIndex(near) if len(near) else None
+                map_index = KnnIndex(near) if len(near) else None
         errors_hat = errors_tilde = None
         long_tail = np.zeros(len(pl_hat), bool)
         misaligned = np.zeros(len(pl_hat), bool)
-        if index is not None:
+        if map_index is not None:
             with timer("errors"):
                 reach = lm.crop_radius_m                     # beyond it Map_t has no points: no reference
-                errors_hat = point_errors(pl_hat, near, index, max_range_m=reach)
-                errors_tilde = point_errors(pl_tilde, near, index, max_range_m=reach) if pl_tilde is not None else None
+                errors_hat = point_errors(pl_hat, near, map_index, max_range_m=reach)
+                errors_tilde = point_errors(pl_tilde, near, map_index, max_range_m=reach) if pl_tilde is not None else None
             with timer("labels"):
                 long_tail, misaligned = label_points(errors_hat, pl_hat, uv, score > cfg.diagnostics.band_rel_residual,
                                                      cfg.diagnostics)
