@@ -18,6 +18,7 @@ _SOURCES: dict[str, str] = {
     "CheckpointError": "fusionmapping.errors",
     "FusionResult": "fusionmapping.result",
     "FrameMetrics": "fusionmapping.result",
+    "PSEUDO_LIDAR_STRIDE": "fusionmapping.defaults",   # record.py
     "Sequence": "fusionmapping.data.types",
     "Frame": "fusionmapping.data.types",
     "LaserScan": "fusionmapping.data.types",

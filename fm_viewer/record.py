@@ -338,8 +338,8 @@ class RecordConfig:
     """2D laser: sliced out of the Velodyne scan, or the synthetic planar scanner's own scan."""
     pose_source: Literal["odometry", "ground-truth"] = "odometry"
     """Poses for Map_t and the trajectory: kiss-icp LiDAR odometry or the sequence's ground truth."""
-    stride: int = 4
-    """Back-project every stride-th pixel into pseudo-LiDAR (4: the pipeline's default, the
+    stride: int = _api.PSEUDO_LIDAR_STRIDE
+    """Back-project every stride-th pixel into pseudo-LiDAR (default: the pipeline's, the
     stride F_refine is trained at)."""
     compute_emd: bool = True
     """Compute EMD per frame (the slowest metric, ~0.4 s per cloud)."""

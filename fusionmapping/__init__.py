@@ -25,6 +25,7 @@ _EXPORTS: dict[str, str] = {
     "CheckpointError": "fusionmapping.errors",
     "FusionResult": "fusionmapping.result",
     "FrameMetrics": "fusionmapping.result",
+    "PSEUDO_LIDAR_STRIDE": "fusionmapping.defaults",
     "PointErrors": "fusionmapping.result",
     "Sequence": "fusionmapping.data.types",
     "Frame": "fusionmapping.data.types",

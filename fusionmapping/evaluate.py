@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
+from .defaults import PSEUDO_LIDAR_STRIDE
 from .errors import ConfigError
 from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
     project_lidar_depth
@@ -79,8 +80,8 @@ class EvalConfig:
     """Laser scan: sliced from the Velodyne scan, or the native planar scan (synthetic)."""
     pose_source: Literal["odometry", "ground-truth"] = "odometry"
     """Poses of Map_t: kiss-icp odometry or the sequence's ground truth."""
-    stride: int = 4
-    """Pseudo-LiDAR pixel stride (4: the pipeline's and train-refine's default)."""
+    stride: int = PSEUDO_LIDAR_STRIDE
+    """Pseudo-LiDAR pixel stride (default: the pipeline's and train-refine's)."""
     emd_points: int = 1024
     """EMD subsample size per cloud (see fusionmapping.metrics)."""
     emd_draws: int = 3

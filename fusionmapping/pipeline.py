@@ -52,6 +52,7 @@ from .data.laser import LaserConfig, extract_laser_scan
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
+from .defaults import PSEUDO_LIDAR_STRIDE
 from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError
 from .geometry import backproject_pixels, transform_points
@@ -90,10 +91,9 @@ class PipelineConfig:
     """Laser extraction; None = the defaults with the heights of synth.json on synthetic data."""
     mask: MaskConfig = MaskConfig()
     """3D-Mask band and segment joining."""
-    stride: int = 4
-    """Back-project every ``stride``-th pixel in u and v (1 = every pixel). 4 gives ~29k points
-    on a KITTI-sized image (about what an HDL-64E returns inside the camera's view) and is the
-    stride ``train-refine`` trains F_refine at, so F_refine sees the point spacing it learnt."""
+    stride: int = PSEUDO_LIDAR_STRIDE
+    """Back-project every ``stride``-th pixel in u and v (1 = every pixel); the default, 4, is
+    :data:`fusionmapping.defaults.PSEUDO_LIDAR_STRIDE` (why 4: see there)."""
     max_depth_m: float = 80.0
     """Pseudo-LiDAR points deeper than this are dropped (KITTI's evaluation cap)."""
     min_depth_m: float = 0.5

@@ -56,6 +56,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .data.localmap import LocalMapConfig, build_local_map
+from .defaults import PSEUDO_LIDAR_STRIDE
 from .errors import ConfigError, DataError, FusionMappingError
 from .diagnostics import crop_map_to_view
 from .io import atomic_write_json
@@ -89,8 +90,8 @@ class TrainRefineConfig:
     """Random hat PL_t points per frame and step."""
     lr: float = 1e-3
     """Adam learning rate (decayed x0.1 after 75 % of the steps)."""
-    stride: int = 4
-    """Pixel stride of hat PL_t for training (4: ~29k points per KITTI-sized frame)."""
+    stride: int = PSEUDO_LIDAR_STRIDE
+    """Pixel stride of hat PL_t for training (default 4: ~29k points per KITTI-sized frame)."""
     max_depth_m: float = 80.0
     """Pseudo-LiDAR depth cap."""
     loss: Literal["point", "plane", "ray"] = "plane"
