@@ -173,3 +173,22 @@ def test_shipped_default_names_the_missing_file(monkeypatch, tmp_path):
     monkeypatch.setattr(pl, "WEIGHTS_DIR", tmp_path)
     with pytest.raises(CheckpointError, match=r"depth_ef1\.pt.*laser-only"):
         Pipeline.from_checkpoints(config=PipelineConfig(expected_variant="ef1"))
+
+
+def test_bench_pipeline_rows_run_and_report_where_the_time_goes(seq):
+    """The pipeline rows of `fusionmapping bench` (shipped weights, at their size and at 192x640)
+    sweep real frames and break the time down by stage."""
+    from fusionmapping import bench
+    from fusionmapping.pipeline import bench_stages
+
+    for kw in bench_stages():
+        bench.register_stage(**kw)
+    ctx = bench.BenchContext(seq, 2, repeats=2)
+    rows = {r.name: r for r in bench.run_benchmarks(ctx, ["pipeline_shipped", "pipeline_192x640"], warmup=0)}
+    stages = {"load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view", "errors",
+              "labels"}
+    for r in rows.values():
+        assert r.error is None and r.repeats == 2 and r.median_ms > 0
+        assert set(r.breakdown_ms) == stages
+        assert sum(r.breakdown_ms.values()) <= r.median_ms * 1.5     # medians of parts ~ the total
+    assert "| pipeline_shipped |" in bench.format_table(list(rows.values()))
