@@ -41,9 +41,11 @@ logger = logging.getLogger(__name__)
 
 ROWS: tuple[str, ...] = ("laser-only", "none", "ef1", "ef2", "ef3", "ef2+refine")
 PROTOCOLS_2D: tuple[tuple[str, str, str], ...] = tuple(
-    (gt, region, scaling) for gt in ("lidar", "dense") for region in ("all", "outside_mask")
+    (gt, region, scaling) for gt in ("lidar", "dense") for region in ("all", "outside_mask", "inside_mask")
     for scaling in ("metric", "median"))
-"""(ground truth, pixel set, scaling) combinations, keyed ``gt/region/scaling``."""
+"""(ground truth, pixel set, scaling) combinations, keyed ``gt/region/scaling``. ``inside_mask``: the
+pixels where the 3D-Mask gives F_est the laser's depth (laser-only copies it there), which shows how
+much of that input a network keeps."""
 
 
 @dataclass
@@ -251,7 +253,8 @@ def _evaluate(cfg: EvalConfig) -> dict:
                     key = f"{gt_name}/{region}/{scaling}"
                     if gt is None:
                         continue
-                    acc["2d"][key].append(depth_metrics(res.depth_m, gt, outside if region == "outside_mask" else None,
+                    pixels = {"all": None, "outside_mask": outside, "inside_mask": ~outside}[region]
+                    acc["2d"][key].append(depth_metrics(res.depth_m, gt, pixels,
                                                         median_scaling=scaling == "median"))
             if lm is None:
                 continue
@@ -348,7 +351,10 @@ def markdown(result: dict) -> str:
               "dense/all/metric": "metric depth vs dense ground-truth depth (all pixels)",
               "dense/all/median": "median-scaled vs dense ground-truth depth (all pixels)",
               "dense/outside_mask/metric": "metric depth vs dense ground-truth depth, outside the 3D-Mask",
-              "dense/outside_mask/median": "median-scaled vs dense ground-truth depth, outside the 3D-Mask"}
+              "dense/outside_mask/median": "median-scaled vs dense ground-truth depth, outside the 3D-Mask",
+              "lidar/inside_mask/metric": "metric depth vs projected LiDAR, inside the 3D-Mask (where F_est is given "
+                                          "the laser's depth)",
+              "dense/inside_mask/metric": "metric depth vs dense ground-truth depth, inside the 3D-Mask"}
     for key, title in titles.items():
         if key.startswith("dense") and not result["synthetic"]:
             continue

@@ -78,11 +78,15 @@ def test_train_refine_then_eval(data, weights, tmp_path, capsys):
             m = r["metrics_2d"][key]
             assert 0 <= m["delta1"] <= m["delta2"] <= m["delta3"] <= 1 and m["abs_rel"] >= 0
         assert r["metrics_2d"]["lidar/all/median"]["scale"] != 1.0
+    # inside the 3D-Mask laser-only copies the mask depth (the laser's): its best region
+    lo = rows["laser-only"]["metrics_2d"]
+    assert lo["dense/inside_mask/metric"]["abs_rel"] < lo["dense/all/metric"]["abs_rel"], lo
     ref = rows["ef2+refine"]
     assert ref["metrics_2d"]["lidar/all/metric"] is None          # NA, as in the paper
     assert ref["emd_hat_m"] == pytest.approx(rows["ef2"]["emd_m"]) and ref["efs_m2"] is not None
     md = markdown(res)
     assert "| ef2+refine |" in md and "depth_ef3.pt" in md and "dense ground-truth" in md
+    assert "inside the 3D-Mask" in md
 
     # the CLI: JSON on stdout; a missing default checkpoint skips its row; a missing explicit one fails
     (weights / "depth_ef3.pt").rename(weights / "moved.pt")
