@@ -1,8 +1,8 @@
 """Defaults that several configs share, in a module that imports nothing heavy.
 
 ``PipelineConfig`` (torch) and the configs of ``fusionmapping eval``, ``train-refine`` and
-``fm-viewer record`` all default to the same pseudo-LiDAR stride; they read it from here so that
-importing the light ones does not import torch.
+``fm-viewer record`` all default to the same pseudo-LiDAR stride; they read it from here, which
+lets the recorder's config (imported by ``fm-viewer --help``) do so without importing torch.
 """
 
 PSEUDO_LIDAR_STRIDE = 4
