@@ -2,7 +2,7 @@
 
 ``PipelineConfig`` (torch) and the configs of ``fusionmapping eval``, ``train-refine`` and
 ``fm-viewer record`` all default to the same pseudo-LiDAR stride; they read it from here, which
-lets the recorder's config (imported by ``fm-viewer --help``) do so without importing torch.
+lets ``fm_viewer.record`` (which imports no torch) do so too.
 """
 
 PSEUDO_LIDAR_STRIDE = 4
