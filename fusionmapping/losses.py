@@ -39,13 +39,17 @@ class DepthLossConfig:
     """Drop pixels whose identity (unwarped) reprojection error is lower than the warped one."""
     lidar_weight: float = 0.0
     """Weight of the optional sparse-LiDAR L1 depth term (0 = purely self-supervised, the paper)."""
+    mask_weight: float = 0.0
+    """Weight of an optional 3D-Mask consistency term: mean relative error ``|d - m| / m`` of the
+    prediction on the pixels where the 3D-Mask gives F_est the laser's depth m (0 = off, the
+    paper). It uses nothing beyond F_est's own input; fused variants only."""
 
     def __post_init__(self) -> None:
         from .errors import ConfigError
 
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ConfigError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
-        if self.smoothness_weight < 0 or self.lidar_weight < 0:
+        if self.smoothness_weight < 0 or self.lidar_weight < 0 or self.mask_weight < 0:
             raise ConfigError("loss weights must be non-negative")
 
 
@@ -57,12 +61,14 @@ class LossTerms:
     photometric: Tensor
     smoothness: Tensor
     lidar: Tensor
+    mask: Tensor
+    """The 3D-Mask consistency term (0 when ``mask_weight`` is 0)."""
     automask_fraction: Tensor
     """Share of pixels kept by auto-masking (1.0 when auto-masking is off)."""
 
     def as_floats(self) -> dict[str, float]:
         return {k: float(getattr(self, k).detach()) for k in
-                ("total", "photometric", "smoothness", "lidar", "automask_fraction")}
+                ("total", "photometric", "smoothness", "lidar", "mask", "automask_fraction")}
 
 
 # -- geometry -------------------------------------------------------------------------------
@@ -200,7 +206,7 @@ def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
 
 def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor, K: Tensor,
                          T_source_target: Tensor, config: DepthLossConfig,
-                         lidar_depth_m: Tensor | None = None) -> LossTerms:
+                         lidar_depth_m: Tensor | None = None, mask_depth_m: Tensor | None = None) -> LossTerms:
     """Monodepth2's loss with external poses.
 
     Args:
@@ -211,6 +217,7 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
         T_source_target: (B, S, 4, 4) target camera -> source camera.
         config: weights.
         lidar_depth_m: (B, 1, H, W) sparse LiDAR depth (0 = no point); used if lidar_weight > 0.
+        mask_depth_m: (B, 1, H, W) 3D-Mask depth (0 = unmasked); used if mask_weight > 0.
     """
     S = sources.shape[1]
     H, W = target.shape[-2:]
@@ -254,5 +261,14 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
         if bool(valid.any()):
             lidar = (output.depth_full_m - lidar_depth_m).abs()[valid].mean()
         total = total + config.lidar_weight * lidar
-    return LossTerms(total=total, photometric=photometric, smoothness=smooth, lidar=lidar,
+    mask = target.new_zeros(())
+    if config.mask_weight > 0:
+        if mask_depth_m is None:
+            raise ValueError("mask_weight > 0 needs the 3D-Mask in the batch (a fused variant)")
+        valid = mask_depth_m > 0
+        if bool(valid.any()):
+            m = mask_depth_m[valid]
+            mask = ((output.depth_full_m[valid] - m).abs() / m).mean()
+        total = total + config.mask_weight * mask
+    return LossTerms(total=total, photometric=photometric, smoothness=smooth, lidar=lidar, mask=mask,
                      automask_fraction=kept)

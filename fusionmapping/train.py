@@ -103,6 +103,9 @@ class TrainDepthConfig:
     float rounding)."""
     encoder_weights: Path | None = None
     """A torchvision ResNet state dict (.pth) to start the image branch from (width_mult 1 only)."""
+    init_from: Path | None = None
+    """A depth checkpoint of the same architecture to start from (weights only: a new run, step 0,
+    fresh optimiser), e.g. to fine-tune shipped weights with another loss."""
     cost_probe: bool = True
     """Measure and print ms/step and GFLOPs/step before training."""
     progress: bool = True
@@ -113,6 +116,9 @@ class TrainDepthConfig:
             raise ConfigError("steps, batch_size and checkpoint_every must be positive")
         if self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
+        if self.loss.mask_weight > 0 and self.model.fusion_stages == 0:
+            raise ConfigError(f"--mask-weight needs a fused variant (ef1/ef2/ef3); {self.model.fusion!r} "
+                              "has no 3D-Mask input")
 
 
 # fields a resumed run must share with the run it continues (steps may grow)
@@ -253,7 +259,7 @@ def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig) ->
     out = model(batch.image, batch.mask_depth_m)
     return self_supervised_loss(out, target=batch.image, sources=batch.sources, K=batch.K,
                                 T_source_target=batch.T_source_target, config=config,
-                                lidar_depth_m=batch.lidar_depth_m)
+                                lidar_depth_m=batch.lidar_depth_m, mask_depth_m=batch.mask_depth_m)
 
 
 def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: DepthLossConfig,
@@ -413,6 +419,14 @@ def _build_model(config: TrainDepthConfig, dist: _Dist, ckpt):
     model = FusionDepthNet(config.model)
     if config.encoder_weights is not None and ckpt is None:
         load_torchvision_state_dict(model.encoder.image, config.encoder_weights)
+    if config.init_from is not None and ckpt is None:
+        from .models.depth import load_depth_checkpoint
+
+        start, _ = load_depth_checkpoint(config.init_from, channels_last=False)
+        if start.config.to_dict() != config.model.to_dict():
+            raise ConfigError(f"{config.init_from}: holds a depth network of another configuration than this run "
+                              "asks for (variant, encoder, resolution or width)")
+        model.load_state_dict(start.state_dict())
     model.to(dist.device)
     if config.channels_last:
         model.to(memory_format=torch.channels_last)

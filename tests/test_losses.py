@@ -151,3 +151,15 @@ def test_loss_is_lowest_for_true_depth_and_automask_drops_static_pixels():
                                       lidar_depth_m=lidar)
     valid = lidar > 0
     assert float(with_lidar.lidar) == pytest.approx(float((0.1 * gt[valid]).mean()), rel=1e-4)
+    # the optional 3D-Mask consistency term: mean relative error on the masked pixels only
+    assert float(true.mask) == 0.0
+    mask = torch.where(torch.rand_like(gt) < 0.1, gt, torch.zeros_like(gt))
+    far = torch.where(mask > 0, gt * 1.25, gt * 3.0)                      # unmasked pixels do not count
+    with_mask = self_supervised_loss(_gt_output(far), target=target, sources=sources, K=K, T_source_target=T,
+                                     config=DepthLossConfig(mask_weight=2.0), mask_depth_m=mask)
+    assert float(with_mask.mask) == pytest.approx(0.25, rel=1e-4)
+    base = self_supervised_loss(_gt_output(far), target=target, sources=sources, K=K, T_source_target=T, config=cfg)
+    assert float(with_mask.total) == pytest.approx(float(base.total) + 2.0 * 0.25, rel=1e-4)
+    with pytest.raises(ValueError, match="3D-Mask"):
+        self_supervised_loss(_gt_output(gt), target=target, sources=sources, K=K, T_source_target=T,
+                             config=DepthLossConfig(mask_weight=1.0))

@@ -262,3 +262,24 @@ def test_user_errors_are_one_line_messages(tmp_path, capsys):
     assert "nothing to resume" in capsys.readouterr().err
     assert cli.main(["train-depth", "--steps", "0"]) == 2
     assert "must be positive" in capsys.readouterr().err
+
+
+def test_init_from_starts_a_new_run_from_a_checkpoints_weights(synth_root, tmp_path):
+    common = [*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef2", "--no-cost-probe"]
+    assert main([*common, "--steps", "2", "--run-dir", str(tmp_path / "first")]) == 0
+    start = load_checkpoint(tmp_path / "first" / "checkpoints" / "last.pt")
+    # one step at a negligible learning rate: the new run's weights are the checkpoint's, its step count its own
+    assert main([*common, "--steps", "1", "--lr", "1e-12", "--mask-weight", "1.0", "--run-dir", str(tmp_path / "ft"),
+                 "--init-from", str(tmp_path / "first" / "checkpoints" / "last.pt")]) == 0
+    ft = load_checkpoint(tmp_path / "ft" / "checkpoints" / "last.pt")
+    assert ft.step == 1
+    params = dict(FusionDepthNet(DepthNetConfig.from_dict(start.model_config)).named_parameters())
+    for k in params:
+        assert torch.allclose(ft.model_state[k].float(), start.model_state[k].float(), atol=1e-6), k
+    # another architecture is refused, and the mask term needs a fused variant
+    with pytest.raises(ConfigError, match="another configuration"):
+        main([*_data_args(synth_root), "--poses", "gt", *TINY[:4], "--width-mult", "0.5", *TINY[6:], "--fusion", "ef2",
+              "--no-cost-probe", "--steps", "1", "--run-dir", str(tmp_path / "bad"),
+              "--init-from", str(tmp_path / "first" / "checkpoints" / "last.pt")])
+    with pytest.raises(ConfigError, match="fused variant"):
+        TrainDepthConfig(model=DepthNetConfig(fusion="none"), loss=DepthLossConfig(mask_weight=1.0))
