@@ -204,6 +204,17 @@ def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
 # -- the loss -------------------------------------------------------------------------------
 
 
+def _sparse_depth_error(depth_m: Tensor, reference_m: Tensor, *, relative: bool = False) -> Tensor:
+    """Mean ``|d - r|`` (``relative``: ``|d - r| / r``) over the pixels where the reference depth
+    ``reference_m`` (B, 1, H, W) is > 0; 0 where it has none."""
+    valid = reference_m > 0
+    if not bool(valid.any()):
+        return depth_m.new_zeros(())
+    r = reference_m[valid]
+    err = (depth_m[valid] - r).abs()
+    return (err / r if relative else err).mean()
+
+
 def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor, K: Tensor,
                          T_source_target: Tensor, config: DepthLossConfig,
                          lidar_depth_m: Tensor | None = None, mask_depth_m: Tensor | None = None) -> LossTerms:
@@ -253,22 +264,16 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
     n = len(output.disp)
     photometric, smooth = photometric / n, smooth / n
     total = photometric + config.smoothness_weight * smooth
-    lidar = target.new_zeros(())
+    lidar = mask = target.new_zeros(())
     if config.lidar_weight > 0:
         if lidar_depth_m is None:
             raise ValueError("lidar_weight > 0 needs lidar_depth_m in the batch")
-        valid = lidar_depth_m > 0
-        if bool(valid.any()):
-            lidar = (output.depth_full_m - lidar_depth_m).abs()[valid].mean()
+        lidar = _sparse_depth_error(output.depth_full_m, lidar_depth_m)
         total = total + config.lidar_weight * lidar
-    mask = target.new_zeros(())
     if config.mask_weight > 0:
         if mask_depth_m is None:
             raise ValueError("mask_weight > 0 needs the 3D-Mask in the batch (a fused variant)")
-        valid = mask_depth_m > 0
-        if bool(valid.any()):
-            m = mask_depth_m[valid]
-            mask = ((output.depth_full_m[valid] - m).abs() / m).mean()
+        mask = _sparse_depth_error(output.depth_full_m, mask_depth_m, relative=True)
         total = total + config.mask_weight * mask
     return LossTerms(total=total, photometric=photometric, smoothness=smooth, lidar=lidar, mask=mask,
                      automask_fraction=kept)
