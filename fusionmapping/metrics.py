@@ -194,8 +194,20 @@ class CloudEvalConfig:
 def crop_cloud(points_velo: np.ndarray, config: CloudEvalConfig = CloudEvalConfig(),
                calib: Calibration | None = None) -> np.ndarray:
     """The rows of ``points_velo`` (N, >=3) inside the evaluation crop, as (M, 3) float64."""
-    a = np.asarray(points_velo, dtype=np.float64)
-    p = a.reshape(-1, a.shape[-1])[:, :3] if a.size else np.zeros((0, 3))
+    p = _xyz64(points_velo)
+    return p[crop_mask(p, config, calib)]
+
+
+def _xyz64(points: np.ndarray) -> np.ndarray:
+    a = np.asarray(points, dtype=np.float64)
+    return a.reshape(-1, a.shape[-1])[:, :3] if a.size else np.zeros((0, 3))
+
+
+def crop_mask(points_velo: np.ndarray, config: CloudEvalConfig = CloudEvalConfig(),
+              calib: Calibration | None = None) -> np.ndarray:
+    """(N,) bool: which rows of ``points_velo`` (N, >=3) lie inside the evaluation crop (box, and
+    camera 2's image when ``config.frustum`` and ``calib`` are given)."""
+    p = _xyz64(points_velo)
     keep = ((p[:, 0] >= config.x_min_m) & (p[:, 0] <= config.x_max_m) & (np.abs(p[:, 1]) <= config.y_abs_max_m)
             & (p[:, 2] >= config.z_min_m) & (p[:, 2] <= config.z_max_m))
     if config.frustum and calib is not None and keep.any():
@@ -205,7 +217,7 @@ def crop_cloud(points_velo: np.ndarray, config: CloudEvalConfig = CloudEvalConfi
             uv[:, 1] < calib.height - 0.5)
         idx = np.flatnonzero(keep)
         keep[idx[~inside]] = False
-    return p[keep]
+    return keep
 
 
 def elevation_deg(points: np.ndarray) -> np.ndarray:

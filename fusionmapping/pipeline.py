@@ -169,6 +169,12 @@ def laser_only_depth(mask: Mask3D, calib: Calibration, ground_z_velo_m: float, *
     return depth.astype(np.float32)
 
 
+def lift_pixels(uv: np.ndarray, depth_m: np.ndarray, calib: Calibration) -> np.ndarray:
+    """(N, 3) float64 Velodyne-frame points of camera-2 pixels ``uv`` (N, 2) at z-depths ``depth_m`` (N,)."""
+    cam = backproject_pixels(calib.K, np.asarray(uv, dtype=np.float64), np.asarray(depth_m, dtype=np.float64))
+    return transform_points(calib.T_velo_cam2, cam)
+
+
 def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 1, min_depth_m: float = 0.5,
                       max_depth_m: float = 80.0) -> tuple[np.ndarray, np.ndarray]:
     """hat PL_t from a depth image: ``(points_velo (N, 3) float32, uv (N, 2) int32)``.
@@ -181,9 +187,7 @@ def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 
     d = depth_m[vv, uu]
     keep = (d > min_depth_m) & (d <= max_depth_m) & np.isfinite(d)
     uv = np.stack([uu[keep], vv[keep]], axis=1).astype(np.int32)
-    cam = backproject_pixels(calib.K, uv.astype(np.float64), d[keep].astype(np.float64))
-    velo = transform_points(calib.T_velo_cam2, cam).astype(np.float32)
-    return velo, uv
+    return lift_pixels(uv, d[keep], calib).astype(np.float32), uv
 
 
 class _Timer:
@@ -682,6 +686,6 @@ def bench_stages() -> list[dict]:
     ]
 
 
-__all__ = ["LASER_ONLY", "WEIGHTS_DIR", "Pipeline", "PipelineConfig", "backproject_depth", "bench_stages",
+__all__ = ["LASER_ONLY", "WEIGHTS_DIR", "Pipeline", "PipelineConfig", "backproject_depth", "bench_stages", "lift_pixels",
            "default_depth_checkpoint", "default_refine_checkpoint", "laser_only_depth", "read_bin",
            "save_bin", "save_ply"]

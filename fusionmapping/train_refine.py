@@ -278,8 +278,8 @@ def ray_targets(pl_uv: np.ndarray, map_velo: np.ndarray, calib, radius_px: float
     of the nearest pixel of the projected Map_t (nearest return per pixel) within ``radius_px``."""
     from scipy.ndimage import distance_transform_edt
 
-    from .geometry import backproject_pixels, transform_points
     from .metrics import project_lidar_depth
+    from .pipeline import lift_pixels
 
     md = project_lidar_depth(map_velo, calib)
     if not (md > 0).any():
@@ -288,8 +288,7 @@ def ray_targets(pl_uv: np.ndarray, map_velo: np.ndarray, calib, radius_px: float
     u, v = pl_uv[:, 0], pl_uv[:, 1]
     d = md[iy[v, u], ix[v, u]]
     ok = (dist[v, u] <= radius_px) & (d > 0)
-    cam = backproject_pixels(calib.K, pl_uv.astype(np.float64), np.where(ok, d, 1.0).astype(np.float64))
-    return transform_points(calib.T_velo_cam2, cam).astype(np.float32), ok
+    return lift_pixels(pl_uv, np.where(ok, d, 1.0), calib).astype(np.float32), ok
 
 
 def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib, voxel_m: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
@@ -297,7 +296,7 @@ def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib, voxel_m: float = 0.
     each hat point's sampling weight (N,): 1 / (hat points in its voxel) inside the crop (the
     lidar-FOV cut included), else 0, so weighted draws follow the voxelised cloud the EMD samples."""
     from .data.localmap import voxel_downsample
-    from .metrics import CloudEvalConfig, crop_cloud, elevation_deg, fov_top_deg
+    from .metrics import CloudEvalConfig, crop_cloud, crop_mask, elevation_deg, fov_top_deg
 
     cfg = CloudEvalConfig()
     tgt = crop_cloud(map_velo, cfg, calib)
@@ -305,8 +304,7 @@ def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib, voxel_m: float = 0.
     if len(tgt) < cfg.min_points:
         return np.zeros((0, 3), np.float32), w
     p = np.asarray(pl, np.float64)
-    keep = ((p[:, 0] >= cfg.x_min_m) & (p[:, 0] <= cfg.x_max_m) & (np.abs(p[:, 1]) <= cfg.y_abs_max_m)
-            & (p[:, 2] >= cfg.z_min_m) & (p[:, 2] <= cfg.z_max_m) & (elevation_deg(p) <= fov_top_deg(tgt)))
+    keep = crop_mask(p, cfg, calib) & (elevation_deg(p) <= fov_top_deg(tgt))
     idx = np.flatnonzero(keep)
     if len(idx):
         key = np.floor(p[idx] / voxel_m).astype(np.int64)

@@ -24,9 +24,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fusionmapping.data import open_sequence
-from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.metrics import CloudEvalConfig, cloud_metrics
-from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth
+from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth, lift_pixels
 
 GROUND_KINDS = {"road", "lane_marking", "sidewalk", "kerb", "terrain"}
 
@@ -71,8 +70,7 @@ def main() -> int:
         # the true position of each hat point: its pixel at the ground-truth depth
         g = gt[r.pl_uv[:, 1], r.pl_uv[:, 0]]
         ok = (g > 0.5) & (g <= 80.0)
-        cam = backproject_pixels(calib.K, r.pl_uv.astype(np.float64), np.where(ok, g, 1.0).astype(np.float64))
-        true_pts = transform_points(calib.T_velo_cam2, cam)
+        true_pts = lift_pixels(r.pl_uv, np.where(ok, g, 1.0), calib)
         delta = np.where(ok[:, None], true_pts - r.pl_hat_velo, 0.0)
         for c in (0.5, 1.0, 2.0, 5.0):
             score(f"oracle, clip {c:g} m per axis", r.pl_hat_velo + np.clip(delta, -c, c), m, calib)

@@ -16,9 +16,8 @@ import argparse
 import numpy as np
 
 from fusionmapping.data import open_sequence
-from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.metrics import CloudEvalConfig
-from fusionmapping.pipeline import Pipeline, PipelineConfig
+from fusionmapping.pipeline import Pipeline, PipelineConfig, lift_pixels
 
 
 def main() -> int:
@@ -46,8 +45,7 @@ def main() -> int:
             # distance of each point to its true position: its pixel at the ground-truth depth
             g = r.frame.gt_depth_m[r.pl_uv[:, 1], r.pl_uv[:, 0]]
             ok = (g > 0.5) & (g <= 80.0)
-            cam = backproject_pixels(r.frame.calib.K, r.pl_uv[ok].astype(np.float64), g[ok].astype(np.float64))
-            true = transform_points(r.frame.calib.T_velo_cam2, cam)
+            true = lift_pixels(r.pl_uv[ok], g[ok], r.frame.calib)
             dh.append(np.linalg.norm(r.pl_hat_velo[ok] - true, axis=1).mean())
             dt.append(np.linalg.norm(r.pl_tilde_velo[ok] - true, axis=1).mean())
     truth = f" | distance to the true position hat {np.mean(dh):.3f} tilde {np.mean(dt):.3f} m" if dh else ""
