@@ -536,7 +536,13 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
             save(step, loss)
     bar.close()
     elapsed = time.perf_counter() - t_start
-    save(step, last)
+    if step > start or ckpt is None:
+        save(step, last)
+    else:
+        # nothing left to train (resuming a finished run): the checkpoint stays as it is, and the
+        # loss reported is the one it recorded (as train-depth does)
+        last = ckpt.extra.get("loss")
+        say(f"nothing to train: the run is already at step {step} of {config.steps}")
     trained_loss = _eval_loss(model.eval(), frames, config.eval_points, config.seed)
     in_sync = replicas_in_sync(model, dist)
     if dist.is_main:

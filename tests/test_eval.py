@@ -59,6 +59,11 @@ def test_train_refine_then_eval(data, weights, tmp_path, capsys):
     ck = load_checkpoint(run / "checkpoints" / "last.pt", kind="fusionmapping.refine")
     assert ck.step == 5 and ck.extra["depth_variant"] == "ef2" and ck.extra["depth_resolution"] == [64, 208]
     assert (run / "config.json").is_file() and json.loads((run / "run.json").read_text())["final_step"] == 5
+    # resuming the finished run trains nothing and keeps the checkpoint and its loss
+    mtime = (run / "checkpoints" / "last.pt").stat().st_mtime_ns
+    assert cli_main(args + ["--steps", "5", "--resume"]) == 0
+    assert (run / "checkpoints" / "last.pt").stat().st_mtime_ns == mtime
+    assert json.loads((run / "run.json").read_text())["final_loss"] == ck.extra["loss"] is not None
     assert cli_main(args + ["--steps", "6", "--resume", "--lr", "0.5"]) == 2
     assert "cannot resume" in capsys.readouterr().err
     (weights / "refine_ef2.pt").write_bytes((run / "checkpoints" / "last.pt").read_bytes())
