@@ -192,7 +192,7 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 def _evaluate(cfg: EvalConfig) -> dict:
     from .data import available_sequences, open_sequence
-    from .diagnostics import discontinuity_band, label_points, point_errors
+    from .diagnostics import label_points, point_errors
     from .pipeline import Pipeline, PipelineConfig
 
     root, seq_id = cfg.data_root, cfg.sequence
@@ -269,9 +269,8 @@ def _evaluate(cfg: EvalConfig) -> dict:
                 acc["efs_hat"].append(ch.efs_m2)
                 errs = (res.errors_tilde if res.errors_tilde is not None
                         else point_errors(cloud, lm.points_velo, max_range_m=lm.crop_radius_m))
-                band = (res.band_score > pcfg.diagnostics.band_rel_residual if res.band_score is not None
-                        else discontinuity_band(res.depth_m, pcfg.diagnostics))
-                lt, ma = label_points(errs, cloud, res.pl_uv, band, pcfg.diagnostics)
+                lt, ma = label_points(errs, cloud, res.pl_uv, res.band_score > pcfg.diagnostics.band_rel_residual,
+                                      pcfg.diagnostics)
             else:
                 lt, ma = res.long_tail, res.misaligned
             if len(cloud):
