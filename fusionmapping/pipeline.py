@@ -320,9 +320,14 @@ class Pipeline:
             return float(laser.plane_z_velo_m - cfg.laser_height_m)
         return -1.73
 
-    @torch.no_grad()
     def predict_depth(self, frame: Frame, laser: LaserScan) -> np.ndarray:
         """F_est at network resolution, upsampled (bilinear in disparity) to the image: (H, W) metres."""
+        return self.predict_depths(frame, laser)[0]
+
+    @torch.no_grad()
+    def predict_depths(self, frame: Frame, laser: LaserScan) -> tuple[np.ndarray, np.ndarray]:
+        """F_est's depth ``(at the image size (H, W), at network resolution (h, w))``, metres,
+        float32; the first is the second upsampled bilinearly in disparity."""
         from .datasets import image_to_tensor
 
         c = self.depth_net.config
@@ -331,12 +336,13 @@ class Pipeline:
         if self.depth_net.uses_mask:
             m = build_mask(laser, frame.calib.scaled(c.width, c.height), self.config.mask).depth_m
             mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
-        depth = self.depth_net(img, mask, scales=1).depth_full_m                    # (1, 1, h, w)
+        net = self.depth_net(img, mask, scales=1).depth_full_m                      # (1, 1, h, w)
+        depth = net
         H, W = frame.calib.height, frame.calib.width
         if (c.height, c.width) != (H, W):
-            disp = F.interpolate(1.0 / depth, size=(H, W), mode="bilinear", align_corners=False)
+            disp = F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)
             depth = 1.0 / disp
-        return depth[0, 0].numpy().astype(np.float32)
+        return depth[0, 0].numpy().astype(np.float32), net[0, 0].numpy().astype(np.float32)
 
     def poses_world_velo(self, sequence: Sequence) -> tuple[np.ndarray | None, str, str | None]:
         """(poses or None, source name, note) for ``sequence``; computed once and kept."""
@@ -423,10 +429,10 @@ class Pipeline:
                 notes.append("empty 3D-Mask: F_est sees no laser constraint")
         with timer("f_est"):
             if self.depth_net is None:
-                depth = laser_only_depth(mask, frame.calib, self.ground_z_velo(sequence, laser),
-                                         max_depth_m=cfg.max_depth_m)
+                depth = depth_net = laser_only_depth(mask, frame.calib, self.ground_z_velo(sequence, laser),
+                                                     max_depth_m=cfg.max_depth_m)
             else:
-                depth = self.predict_depth(frame, laser)
+                depth, depth_net = self.predict_depths(frame, laser)
         with timer("backproject"):
             pl_hat, uv = backproject_depth(depth, frame.calib, stride=cfg.stride, min_depth_m=cfg.min_depth_m,
                                            max_depth_m=cfg.max_depth_m)
@@ -444,7 +450,9 @@ class Pipeline:
             lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
         # diagnostics: band, Map_t in view, errors, labels
         with timer("band"):
-            score = band_score(depth, cfg.diagnostics)      # kept in the result: the viewer's live slider
+            # on F_est's own output, resized to the image (see fusionmapping.diagnostics); kept in
+            # the result for the viewer's live slider and the evaluation
+            score = band_score(depth_net, cfg.diagnostics, image_size=depth.shape)
         near = map_index = None
         with timer("map_view"):
             if lm is not None:

@@ -78,10 +78,17 @@ def test_process_network_variant(seq, ckpts):
         brute = np.linalg.norm(cloud[some, None, :] - near[None, :, :], axis=2).min(axis=1)
         np.testing.assert_allclose(e.error_m[some], brute, atol=1e-4)
     assert r.long_tail.shape == (n,) and r.misaligned.dtype == bool and not (r.long_tail & r.misaligned).any()
-    # one band score image: the labels' band, and what the viewer's live slider thresholds
-    from fusionmapping.diagnostics import band_score, label_points
+    # one band score image: the labels' band, and what the viewer's live slider thresholds; it is
+    # computed on F_est's network-resolution output and is close to the band of the upsampled depth
+    from fusionmapping.diagnostics import band_score, discontinuity_band, label_points
 
-    np.testing.assert_array_equal(r.band_score, band_score(r.depth_m, pipe.config.diagnostics))
+    full, net = pipe.predict_depths(r.frame, r.laser)
+    np.testing.assert_array_equal(full, r.depth_m)
+    assert net.shape == pipe.network_size
+    np.testing.assert_array_equal(r.band_score, band_score(net, pipe.config.diagnostics, image_size=(H, W)))
+    band = r.band_score > pipe.config.diagnostics.band_rel_residual
+    assert band.shape == (H, W)
+    assert (band == discontinuity_band(r.depth_m, pipe.config.diagnostics)).mean() > 0.95
     lt, ma = label_points(r.errors_hat, r.pl_hat_velo, r.pl_uv, r.band_score > pipe.config.diagnostics.band_rel_residual,
                           pipe.config.diagnostics)
     np.testing.assert_array_equal(lt, r.long_tail)
