@@ -126,15 +126,25 @@ def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
     import torch  # multi-threaded element-wise work: ~1.4x faster than numpy on 600k points
 
     m = torch.from_numpy(np.ascontiguousarray(np.asarray(map_velo, dtype=np.float32)[:, :3]))
-    T = torch.from_numpy(np.asarray(calib.T_cam2_velo, dtype=np.float32))
-    cam = m @ T[:3, :3].T + T[:3, 3]
+    T = np.asarray(calib.T_cam2_velo, dtype=np.float64)
+    X, Y, Z = m[:, 0], m[:, 1], m[:, 2]
+
+    def cam(r: int) -> torch.Tensor:
+        # camera coordinate r, as three multiply-adds per point: on (M, 3) points this is 2x
+        # faster than the (M, 3) @ (3, 3) matmul, whose inner dimension is too small for BLAS
+        return X * float(T[r, 0]) + Y * float(T[r, 1]) + Z * float(T[r, 2]) + float(T[r, 3])
+
     K = calib.K
-    x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
     # u = fx x / z + cx in [-margin, W + margin]  <=>  x in z * [lo, hi] for z > 0 (no division)
     u_lo, u_hi = (-margin_px - K[0, 2]) / K[0, 0], (calib.width + margin_px - K[0, 2]) / K[0, 0]
     v_lo, v_hi = (-margin_px - K[1, 2]) / K[1, 1], (calib.height + margin_px - K[1, 2]) / K[1, 1]
     far = max_depth_m * (1.0 + margin_px / K[0, 0])
-    keep = (z > 0) & (z <= far) & (x >= u_lo * z) & (x <= u_hi * z) & (y >= v_lo * z) & (y <= v_hi * z)
+    z = cam(2)
+    keep = (z > 0) & (z <= far)
+    x = cam(0)
+    keep &= (x >= u_lo * z) & (x <= u_hi * z)
+    y = cam(1)
+    keep &= (y >= v_lo * z) & (y <= v_hi * z)
     return m[keep].numpy()
 
 
