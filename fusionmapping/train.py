@@ -284,15 +284,40 @@ def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: Dep
     return min(times) * 1000.0, counter.get_total_flops() / 1e9
 
 
-def _check_resumable(saved: dict[str, Any] | None, config: TrainDepthConfig, path: Path) -> None:
+def check_resumable(saved: dict[str, Any] | None, config: Any, keys: tuple[str, ...], path: Path) -> None:
+    """Refuse to resume the run whose saved config is ``saved`` with a ``config`` that differs in
+    one of ``keys``. A sub-config option the saved run lacks (one added to the code after the run
+    was written) counts as its default, so a run stays resumable when an option is added whose
+    default is the old behaviour."""
     if not saved:
         return
     now = jsonable(dataclasses.asdict(config))
-    diffs = [f"{k}: checkpoint {saved.get(k)!r} != now {now[k]!r}" for k in _RESUME_MUST_MATCH
-             if k in saved and saved.get(k) != now[k]]
+    diffs = []
+    for k in keys:
+        if k not in saved:
+            continue
+        old, value = saved[k], getattr(config, k)
+        if isinstance(old, dict) and dataclasses.is_dataclass(value):
+            old = {**_field_defaults(value), **old}
+        if old != now[k]:
+            diffs.append(f"{k}: checkpoint {saved[k]!r} != now {now[k]!r}")
     if diffs:
-        raise ConfigError(f"{path}: cannot resume with a different configuration ("
-                          + "; ".join(diffs) + "); pass the same options, or use another --run-dir")
+        raise ConfigError(f"{path}: cannot resume with a different configuration (" + "; ".join(diffs)
+                          + "); pass the same options, or use another --run-dir")
+
+
+def _field_defaults(obj: Any) -> dict[str, Any]:
+    """JSON form of the declared defaults of a dataclass's fields (fields without one left out)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        if f.default is not dataclasses.MISSING:
+            v = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            v = f.default_factory()
+        else:
+            continue
+        out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+    return jsonable(out)
 
 
 def jsonable(obj: Any) -> Any:
@@ -390,7 +415,7 @@ def _open_run(config: TrainDepthConfig):
     if not ckpt_path.is_file():
         raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
     ckpt = load_checkpoint(ckpt_path, kind=DEPTH_CHECKPOINT_KIND)
-    _check_resumable(ckpt.extra.get("train_config"), config, ckpt_path)
+    check_resumable(ckpt.extra.get("train_config"), config, _RESUME_MUST_MATCH, ckpt_path)
     return run_dir, ckpt_path, ckpt
 
 

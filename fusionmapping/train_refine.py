@@ -62,8 +62,8 @@ from .diagnostics import crop_map_to_view
 from .io import atomic_write_json
 from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
     refine_loss, save_refine_checkpoint
-from .train import DataConfig, barrier, init_distributed, jsonable, replicas_in_sync, seed_everything, \
-    batch_indices, open_training_data
+from .train import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
+    seed_everything, batch_indices, open_training_data
 
 logger = logging.getLogger(__name__)
 
@@ -404,17 +404,6 @@ def _eval_loss(model: RefineNet | None, frames: list[RefineFrame], n_total: int,
     return total / max(count, 1)
 
 
-def _check_resumable(saved: dict[str, Any] | None, config: TrainRefineConfig, path: Path) -> None:
-    if not saved:
-        return
-    now = jsonable(dataclasses.asdict(config))
-    diffs = [f"{k}: checkpoint {saved.get(k)!r} != now {now[k]!r}" for k in _RESUME_MUST_MATCH
-             if k in saved and saved.get(k) != now[k]]
-    if diffs:
-        raise ConfigError(f"{path}: cannot resume with a different configuration (" + "; ".join(diffs)
-                          + "); pass the same options, or use another --run-dir")
-
-
 def train_refine(config: TrainRefineConfig, *, sequence=None, poses_world_velo: np.ndarray | None = None,
                  report: Callable[[str], None] = logger.info) -> TrainRefineResult:
     """Run (or resume) F_refine training; ``sequence``/``poses_world_velo`` override the data config."""
@@ -448,7 +437,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
         ckpt = load_checkpoint(ckpt_path, kind=REFINE_CHECKPOINT_KIND)
-        _check_resumable(ckpt.extra.get("train_config"), config, ckpt_path)
+        check_resumable(ckpt.extra.get("train_config"), config, _RESUME_MUST_MATCH, ckpt_path)
     elif ckpt_path.exists():
         raise ConfigError(f"{ckpt_path}: the run folder already has a checkpoint; pass --resume to "
                           "continue it or choose another --run-dir")

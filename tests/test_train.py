@@ -22,7 +22,7 @@ from fusionmapping.datasets import DepthDataset, collate_depth
 from fusionmapping.errors import ConfigError
 from fusionmapping.losses import DepthLossConfig, self_supervised_loss
 from fusionmapping.models.depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet, load_depth_checkpoint
-from fusionmapping.train import DataConfig, TrainDepthConfig, batch_indices, main, train
+from fusionmapping.train import DataConfig, TrainDepthConfig, batch_indices, check_resumable, jsonable, main, train
 
 TINY = ["--height", "64", "--width", "192", "--width-mult", "0.25", "--batch-size", "2", "--threads", "1",
         "--no-progress"]
@@ -119,6 +119,21 @@ def test_sample_order_is_a_pure_function_of_seed_step_and_rank():
     assert sorted(flat[:5]) == list(range(5)) and sorted(flat[5:10]) == list(range(5))  # epochs
     two = [batch_indices(0, r, world_size=2, **kw) for r in range(2)]
     assert len(set(two[0]) | set(two[1])) == 4  # ranks never share a sample within a step
+
+
+def test_a_run_saved_before_an_option_existed_resumes_while_the_option_keeps_its_default(tmp_path):
+    import dataclasses
+
+    keys = ("model", "loss", "lr")
+    now = TrainDepthConfig(loss=DepthLossConfig())
+    saved = jsonable(dataclasses.asdict(now))
+    del saved["loss"]["mask_weight"]                     # a run written before --mask-weight existed
+    check_resumable(saved, now, keys, tmp_path / "last.pt")
+    with pytest.raises(ConfigError, match=r"last\.pt: cannot resume.*loss"):
+        check_resumable(saved, dataclasses.replace(now, loss=DepthLossConfig(mask_weight=0.1)), keys,
+                        tmp_path / "last.pt")
+    with pytest.raises(ConfigError, match="lr: checkpoint"):
+        check_resumable(saved, dataclasses.replace(now, lr=now.lr * 2), keys, tmp_path / "last.pt")
 
 
 def _cli(*args: str) -> list[str]:
