@@ -78,9 +78,9 @@ class FusionResult:
     variant: str
     """Fusion variant of F_est: ``none``, ``ef1``, ``ef2``, ``ef3`` or ``laser-only``."""
     band_score: np.ndarray | None = None
-    """(H, W) float32 depth-discontinuity score of the prediction at image resolution; the band
-    the labels use is ``band_score > DiagnosticsConfig.band_rel_residual``
-    (:func:`fusionmapping.diagnostics.band_score`)."""
+    """(H, W) float32 depth-discontinuity score of the prediction, at image resolution (computed
+    on F_est's network-resolution output and resized); the band the labels use is
+    ``band_score > DiagnosticsConfig.band_rel_residual`` (:func:`fusionmapping.diagnostics.band_score`)."""
     notes: list[str] = field(default_factory=list)
     """Fallbacks used and other diagnostics, in words (shown by the viewer)."""
     timings_ms: dict[str, float] = field(default_factory=dict)
