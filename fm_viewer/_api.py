@@ -32,7 +32,6 @@ _SOURCES: dict[str, str] = {
     "atomic_write_json": "fusionmapping.io",
     "project_lidar_depth": "fusionmapping.metrics",
     "DiagnosticsConfig": "fusionmapping.diagnostics",
-    "band_score": "fusionmapping.diagnostics",
     "cache_dir": "fusionmapping.io",
     # data
     "open_sequence": "fusionmapping.data",

@@ -197,15 +197,6 @@ def boundary_segments(points: np.ndarray, segment_id: np.ndarray) -> np.ndarray:
     return np.stack([pts[idx], pts[idx + 1]], axis=1).astype(np.float32)
 
 
-def band_scores(depth_m: np.ndarray, config: Any) -> np.ndarray:
-    """(H, W) score whose threshold ``> band_rel_residual`` is fusionmapping's discontinuity band
-    (``fusionmapping.band_score``): one score image serves every threshold the user picks live.
-    The viewer checks this against the pipeline's own labels for every frame
-    (:meth:`FrameSource._model_frame`) and falls back to those labels if they ever disagree.
-    """
-    return _api.band_score(depth_m, config)
-
-
 def fov_y(calib: Any) -> float:
     return float(2.0 * math.atan2(calib.height / 2.0, calib.K[1, 1]))
 
@@ -376,8 +367,7 @@ class FrameSource:
         uu = np.clip(uv[:, 0], 0, W - 1)
         vv = np.clip(uv[:, 1], 0, H - 1)
         pt_depth = depth[vv, uu]
-        full = result.band_score if result.band_score is not None else band_scores(depth, self._diag_config)
-        score = full[vv, uu]
+        score = result.band_score[vv, uu]          # the pipeline's score image (always set)
         gt = result.frame.gt_depth_m
         gt_pts = gt[vv, uu].astype(np.float32) if gt is not None and gt.shape == depth.shape else None
 

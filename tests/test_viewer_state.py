@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fm_viewer import panels as P
-from fm_viewer.frames import Cloud, band_scores, boundary_segments, shuffled_order
+from fm_viewer.frames import Cloud, boundary_segments, shuffled_order
 from fm_viewer.scene import cloud_colors, colors_for, live_labels
 from fm_viewer.state import (
     BookmarkStore, FrameKey, MetricsHistory, Playback, Thresholds, ViewerState, frames_ahead, label_points,
@@ -112,19 +112,19 @@ def _depth_with_edge(h: int = 40, w: int = 60) -> np.ndarray:
 @pytest.mark.parametrize("dilate", [0, 1, 2])
 @pytest.mark.parametrize("windows", [(5,), (5, 9)])
 def test_band_score_threshold_equals_fusionmapping_band(thr, dilate, windows):
-    from fusionmapping.diagnostics import DiagnosticsConfig, discontinuity_band
+    from fusionmapping.diagnostics import DiagnosticsConfig, band_score, discontinuity_band
 
     depth = _depth_with_edge()
     cfg = DiagnosticsConfig(windows_px=windows, band_rel_residual=thr, band_dilate_px=dilate,
                             reference_width_px=depth.shape[1])
     ref = discontinuity_band(depth, cfg)
-    mine = band_scores(depth, cfg) > thr
+    mine = band_score(depth, cfg) > thr
     assert ref.any() and not ref.all()
     np.testing.assert_array_equal(mine, ref)
 
 
 def test_live_labels_match_fusionmapping_at_its_thresholds():
-    from fusionmapping.diagnostics import DiagnosticsConfig, discontinuity_band
+    from fusionmapping.diagnostics import DiagnosticsConfig, band_score, discontinuity_band
     from fusionmapping.diagnostics import label_points as fm_label_points
     from fusionmapping.result import PointErrors
 
@@ -138,7 +138,7 @@ def test_live_labels_match_fusionmapping_at_its_thresholds():
     err[:5] = np.nan
     errors = PointErrors(error_m=err, bev_m=err, height_m=err)
     ref_lt, ref_mis = fm_label_points(errors, pts, uv, discontinuity_band(depth, cfg), cfg)
-    score = band_scores(depth, cfg)[uv[:, 1], uv[:, 0]]
+    score = band_score(depth, cfg)[uv[:, 1], uv[:, 0]]
     lt, mis = label_points(err, np.linalg.norm(pts, axis=1), score, Thresholds.from_config(cfg))
     assert ref_lt.sum() > 10 and ref_mis.sum() > 10
     np.testing.assert_array_equal(lt, ref_lt)
