@@ -1,6 +1,6 @@
 """How far could *any* F_refine move EMD on a validation sequence? Oracle and hybrid clouds.
 
-    python scripts/emd_oracle.py DATA_ROOT [--sequence 00] [--frames 8:40:2]
+    python scripts/emd_oracle.py DATA_ROOT [--sequence 00] [--frames 8:40:2] [--emd-voxel-m 0.2|none]
 
 For each frame the shipped ef2 network gives hat PL_t (stride 4) and the shipped F_refine tilde
 PL_t; both are scored against Map_t (kiss-icp poses) with the 3D protocol of ``fusionmapping eval``
@@ -10,8 +10,11 @@ PL_t; both are scored against Map_t (kiss-icp poses) with the 3D protocol of ``f
   pixels is the protocol's floor: a perfect depth network);
 * ``oracle, clip c``: every hat point moved toward its true position (same pixel, GT depth) by at
   most c metres per axis: the best a refinement bounded like F_refine (2 m) could do;
-* ``Eq. 10 optimum``: every hat point moved to its nearest Map_t point (clipped at 2 m), what the
-  paper's loss rewards.
+* ``Eq. 10 optimum``: every hat point moved to its nearest Map_t point (clipped at 2 or 5 m per
+  axis, or not at all: EFS 0), what the paper's loss rewards.
+
+``--emd-voxel-m none`` scores EMD on raw points (a random subsample of each cropped cloud, the
+usual point-cloud EMD) instead of the eval's 0.2 m voxel centroids.
 
 Prints a markdown table of mean EMD / EFS and the EMD ratio to ef2. Synthetic sequences only.
 """
@@ -35,13 +38,15 @@ def main() -> int:
     ap.add_argument("data_root")
     ap.add_argument("--sequence", default="00")
     ap.add_argument("--frames", default="8:40:2", help="start:stop:step")
+    ap.add_argument("--emd-voxel-m", default="0.2", help="EMD voxel size in metres, or 'none' for raw points")
     args = ap.parse_args()
     seq = open_sequence(args.data_root, args.sequence)
     if not seq.is_synthetic:
         raise SystemExit(f"{args.data_root}: not a synthetic sequence (the oracles need its ground truth)")
     kinds = np.array(seq.synth_meta["surface_kinds"])
     stride = 4
-    cfg = CloudEvalConfig(emd_draws=3)
+    voxel = None if args.emd_voxel_m.lower() == "none" else float(args.emd_voxel_m)
+    cfg = CloudEvalConfig(emd_draws=3, emd_voxel_m=voxel)
     pipe = Pipeline.from_checkpoints(depth_ckpt="shipped", refine_ckpt="shipped",
                                      config=PipelineConfig(stride=stride, compute_metrics=False))
     scores: dict[str, list[tuple[float, float]]] = {}
@@ -77,13 +82,14 @@ def main() -> int:
         score("oracle, clip 2 m, x and y only", r.pl_hat_velo + np.clip(delta * [1, 1, 0], -2, 2), m, calib)
         score("oracle, clip 2 m, z only", r.pl_hat_velo + np.clip(delta * [0, 0, 1], -2, 2), m, calib)
         _, j = cKDTree(m).query(r.pl_hat_velo)
-        score("Eq. 10 optimum (nearest Map_t point), clip 2 m",
-              r.pl_hat_velo + np.clip(m[j] - r.pl_hat_velo, -2, 2), m, calib)
+        for c in (2.0, 5.0, np.inf):
+            score(f"Eq. 10 optimum (nearest Map_t point), clip {c:g} m",
+                  r.pl_hat_velo + np.clip(m[j] - r.pl_hat_velo, -c, c), m, calib)
         print(f"frame {i} done", flush=True)
 
     base = np.mean([e for e, _ in scores["ef2 (hat PL_t)"]])
     print(f"\n{args.data_root} sequence {args.sequence}, frames {args.frames}, stride {stride}, "
-          f"EMD mean of {cfg.emd_draws} draws\n")
+          f"EMD mean of {cfg.emd_draws} draws, voxels {voxel} m\n")
     print("| cloud | EMD (m) | EMD / ef2 | EFS (m^2) |\n|---|---:|---:|---:|")
     for name, v in scores.items():
         e, f2 = np.mean([a for a, _ in v]), np.mean([b for _, b in v])

@@ -1,10 +1,11 @@
 """EMD / EFS of hat vs tilde PL_t for one F_refine checkpoint on a validation sequence (how the
 F_refine training options in fusionmapping/weights/README.md were compared).
 
-    python scripts/refine_probe.py REFINE_CKPT DATA_ROOT [--sequence 00] [--stride 4]
+    python scripts/refine_probe.py REFINE_CKPT DATA_ROOT [--sequence 00] [--stride 4] [--emd-voxel-m 0.2|none]
 
 Shipped ef2 depth weights, kiss-icp Map_t, frames 8, 12, 16, ... of the sequence, EMD averaged
-over 3 draws per frame. Prints one line: mean EMD hat / tilde and their ratio, mean EFS, and the
+over 3 draws per frame (``--emd-voxel-m none``: on raw points instead of 0.2 m voxels). Prints one
+line: mean EMD hat / tilde and their ratio, mean EFS, and the
 mean absolute offset F_refine applies per axis (m) and, on synthetic sequences, the mean distance of
 hat and tilde points to their true positions (their pixels at the ground-truth depth).
 """
@@ -26,9 +27,11 @@ def main() -> int:
     ap.add_argument("data_root")
     ap.add_argument("--sequence", default="00")
     ap.add_argument("--stride", type=int, default=4)
+    ap.add_argument("--emd-voxel-m", default="0.2", help="EMD voxel size in metres, or 'none' for raw points")
     args = ap.parse_args()
+    voxel = None if args.emd_voxel_m.lower() == "none" else float(args.emd_voxel_m)
     seq = open_sequence(args.data_root, args.sequence)
-    cfg = PipelineConfig(stride=args.stride, cloud_eval=CloudEvalConfig(emd_draws=3))
+    cfg = PipelineConfig(stride=args.stride, cloud_eval=CloudEvalConfig(emd_draws=3, emd_voxel_m=voxel))
     pipe = Pipeline.from_checkpoints(depth_ckpt="shipped", refine_ckpt=args.refine_ckpt, config=cfg)
     eh, et, fh, ft, off, dh, dt = [], [], [], [], [], [], []
     for i in range(8, len(seq), 4):
