@@ -2,8 +2,10 @@
 # Trains the shipped checkpoints in fusionmapping/weights/ with the project's own commands.
 # CPU run (no GPU was lent): reduced resolution 96x320, ResNet-18 at width 0.5, short schedules.
 #   bash scripts/train_weights.sh            # everything: data, 4 depth variants, F_refine, export
-# Existing runs resume, so the shipped weights (session 4) are two passes: 300 steps, then continued:
-#   bash scripts/train_weights.sh && STEPS=2400 REFINE_RUN=refine-ef2-2400 REFINE_STEPS=3000 bash scripts/train_weights.sh
+# Existing runs resume, so the shipped weights (session 5) are three passes: 300 steps, then continued
+# to 2400 and to 3600, F_refine trained anew behind each pass's ef2:
+#   bash scripts/train_weights.sh && STEPS=2400 REFINE_RUN=refine-ef2-2400 REFINE_STEPS=3000 bash scripts/train_weights.sh \
+#     && STEPS=3600 REFINE_RUN=refine-ef2-3600 REFINE_STEPS=3000 bash scripts/train_weights.sh
 # Data: synthetic urban, seed 1 (200 frames) for training; seed 2 (60 frames) is held out for eval.
 set -euo pipefail
 cd "$(dirname "$0")/.."
