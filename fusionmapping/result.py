@@ -77,7 +77,7 @@ class FusionResult:
     metrics: FrameMetrics
     variant: str
     """Fusion variant of F_est: ``none``, ``ef1``, ``ef2``, ``ef3`` or ``laser-only``."""
-    band_score: np.ndarray | None = None
+    band_score: np.ndarray
     """(H, W) float32 depth-discontinuity score of the prediction, at image resolution (computed
     on F_est's network-resolution output and resized); the band the labels use is
     ``band_score > DiagnosticsConfig.band_rel_residual`` (:func:`fusionmapping.diagnostics.band_score`)."""

@@ -5,9 +5,9 @@ F_refine training options in fusionmapping/weights/README.md were compared).
 
 Shipped ef2 depth weights, kiss-icp Map_t, frames 8, 12, 16, ... of the sequence, EMD averaged
 over 3 draws per frame (``--emd-voxel-m none``: on raw points instead of 0.2 m voxels). Prints one
-line: mean EMD hat / tilde and their ratio, mean EFS, and the
-mean absolute offset F_refine applies per axis (m) and, on synthetic sequences, the mean distance of
-hat and tilde points to their true positions (their pixels at the ground-truth depth).
+line: mean EMD hat / tilde and their ratio, mean EFS, the mean absolute offset F_refine applies per
+axis (m) and, on synthetic sequences, the mean distance of hat and tilde points to their true
+positions (their pixels at the ground-truth depth).
 """
 
 from __future__ import annotations
