@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -57,7 +58,9 @@ def test_truncated_bin(odo, capsys):
     with open(d / "velodyne" / "000001.bin", "ab") as f:
         f.write(b"\x00\x01\x02")
     before = snapshot(root)
-    err = _fails(root, "00", "000001.bin", "not a multiple of 16", capsys=capsys)
+    # the sequence opens (a bad scan costs only its frame); reading frame 1 names the file
+    assert len(open_sequence(root, "00")) == 3
+    err = _fails(root, "00", "000001.bin", "not a multiple of 16", frame=1, capsys=capsys)
     assert err.path == d / "velodyne" / "000001.bin"
     assert snapshot(root) == before
 
@@ -89,7 +92,10 @@ def test_bin_deleted_after_opening(odo):
 def test_empty_bin(odo, capsys):
     root, d = odo
     (d / "velodyne" / "000000.bin").write_bytes(b"")
-    _fails(root, "00", "000000.bin", "empty scan", capsys=capsys)
+    _fails(root, "00", "000000.bin", "empty scan", frame=0, capsys=capsys)
+    for i in (1, 2):  # no readable scan at all: the sequence is refused
+        (d / "velodyne" / f"{i:06d}.bin").write_bytes(b"")
+    _fails(root, "00", "no readable scan among its 3 scans", "000000.bin", "empty scan", capsys=capsys)
 
 
 def test_calib_without_tr_says_which_zip(odo, capsys):
@@ -137,10 +143,15 @@ def test_times_and_poses_counts_checked(odo, capsys):
     _fails(root, "00", "00.txt", "line 1", "12 numbers", capsys=capsys)
 
 
-def test_corrupt_first_png_found_at_open(odo, capsys):
+def test_corrupt_first_png_costs_only_its_frame(odo, capsys):
     root, d = odo
     (d / "image_2" / "000000.png").write_bytes(b"\x89PNG garbage")
-    _fails(root, "00", "000000.png", "corrupt PNG", capsys=capsys)
+    seq = open_sequence(root, "00")  # the image size comes from the first readable image
+    assert seq.calib.image_size == (64, 24) and seq[1].image.shape == (24, 64, 3)
+    _fails(root, "00", "000000.png", "corrupt PNG", frame=0, capsys=capsys)
+    for i in (1, 2):
+        (d / "image_2" / f"{i:06d}.png").write_bytes(b"garbage")
+    _fails(root, "00", "no readable image among its 3 images", "000000.png", "corrupt PNG", capsys=capsys)
 
 
 def test_corrupt_png_found_when_loaded(odo, capsys):
@@ -184,17 +195,30 @@ def test_ids_that_are_paths_are_refused(odo, capsys, bad):
     _fails(root, bad, "invalid sequence id", capsys=capsys)
 
 
-def test_symlink_out_of_the_root_is_refused(odo, tmp_path, capsys):
+def test_symlink_out_of_the_root_is_followed(odo, tmp_path):
+    """Links the user put in their data root (sequences/09 -> another disk) are followed."""
     root, d = odo
     outside = write_odometry(tmp_path / "elsewhere", "09", n=2)
     os.symlink(outside, root / "sequences" / "09")
-    _fails(root, "09", "outside the data root", capsys=capsys)
-    # a symlinked file inside a valid sequence is refused when read
+    seq = open_sequence(root, "09")
+    assert len(seq) == 2 and seq.data_dir == root / "sequences" / "09"
+    np.testing.assert_array_equal(seq.load_points(1), np.fromfile(outside / "velodyne" / "000001.bin", "<f4").reshape(-1, 4))
+    # a symlinked file inside a sequence is read through the link
     (d / "velodyne" / "000002.bin").unlink()
     os.symlink(outside / "velodyne" / "000001.bin", d / "velodyne" / "000002.bin")
-    seq = open_sequence(root, "00")
-    with pytest.raises(DataError, match="outside the data root"):
-        seq.load_points(2)
+    np.testing.assert_array_equal(open_sequence(root, "00").load_points(2), seq.load_points(1))
+
+
+def test_a_name_that_leaves_the_root_is_refused(odo):
+    from fusionmapping.data.kitti import ensure_inside
+
+    root, d = odo
+    root = root.resolve()
+    assert ensure_inside(root, root / "sequences" / "00") == root / "sequences" / "00"
+    with pytest.raises(DataError, match="leaves the data root"):
+        ensure_inside(root, root / "sequences" / ".." / ".." / "etc")
+    with pytest.raises(DataError, match="leaves the data root"):
+        ensure_inside(root, Path("/etc/passwd"))
 
 
 def test_symlink_inside_the_root_is_fine(odo):
@@ -252,7 +276,9 @@ def test_object_calib_without_tr_velo_to_cam(tmp_path, capsys):
     d = write_object(tmp_path)
     p = d / "calib" / "000000.txt"
     p.write_text("".join(ln + "\n" for ln in p.read_text().splitlines() if not ln.startswith("Tr_velo")))
-    _fails(tmp_path, "object", "000000.txt", "'Tr_velo_to_cam'", capsys=capsys)
+    seq = open_sequence(tmp_path, "object")  # frame 0 alone is unreadable
+    assert seq.calib.image_size == (62, 19)
+    _fails(tmp_path, "object", "000000.txt", "'Tr_velo_to_cam'", frame=0, capsys=capsys)
 
 
 def test_synth_laser_without_meta(tmp_path):

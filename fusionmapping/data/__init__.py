@@ -4,6 +4,7 @@
 >>> seq = open_sequence("/data/raw", "2011_09_26_drive_0001_sync")
 >>> seq = open_sequence("/data/object", "object")    # training/ frames, per-frame calibration
 >>> frame = seq[0]; points = seq.load_points(10)     # lazy: read on demand
+>>> ok, skipped = readable_frames(seq)                # a bad frame costs only itself
 
 See :mod:`fusionmapping.data.detect` for the detection rules and
 :mod:`fusionmapping.data.kitti` for the checks behind every :class:`~fusionmapping.errors.DataError`.
@@ -14,11 +15,13 @@ from .kitti import KittiSequence, read_velodyne_bin
 from .kitti_object import KittiObjectSequence
 from .kitti_odometry import KittiOdometrySequence, cam0_poses_to_velo
 from .kitti_raw import KittiRawSequence
+from .readable import FrameSkips, frame_problem, readable_frames
 from .types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
 
 __all__ = [
     "Calibration",
     "Frame",
+    "FrameSkips",
     "KittiObjectSequence",
     "KittiOdometrySequence",
     "KittiRawSequence",
@@ -30,6 +33,8 @@ __all__ = [
     "available_sequences",
     "cam0_poses_to_velo",
     "describe",
+    "frame_problem",
     "open_sequence",
     "read_velodyne_bin",
+    "readable_frames",
 ]

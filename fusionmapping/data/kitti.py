@@ -59,14 +59,19 @@ def validate_sequence_id(sequence: str) -> str:
 
 
 def ensure_inside(root: Path, path: Path) -> Path:
-    """``path`` with symlinks resolved, provided it stays inside ``root`` (already resolved).
+    """``path``, provided its own components keep it inside ``root`` (an absolute, resolved path).
 
-    A symlink that points out of the data root is refused rather than followed.
+    The check is on the name, not on where links lead: ``..`` or an absolute part that leaves
+    ``root`` is refused, while a symlink the user put inside the data root (``sequences/05 ->
+    /mnt/disk2/05``, a frame linked to another disk) is followed wherever it points. Sequence ids
+    are checked the same way beforehand (:func:`validate_sequence_id`); frame names come from
+    folder listings and cannot hold separators.
     """
-    resolved = path.resolve()
-    if resolved != root and not resolved.is_relative_to(root):
-        raise DataError(path, f"resolves to {resolved}, outside the data root {root}; refusing to open it")
-    return resolved
+    normal = Path(os.path.normpath(path))
+    if not normal.is_absolute() or not normal.is_relative_to(root):
+        raise DataError(path, f"leaves the data root {root} by its own name ('..' or an absolute path); "
+                              "refusing to open it")
+    return path
 
 
 def list_files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
@@ -251,12 +256,17 @@ def check_bin_size(path: Path, size: int, row_bytes: int = 16, what: str = "floa
 
 def read_velodyne_bin(path: Path) -> np.ndarray:
     """(N, 4) float32 Velodyne scan (x, y, z m; reflectance); rows with non-finite values removed."""
+    problem = scan_problem(path)
+    if problem is not None:
+        raise problem
     try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise DataError(path, "scan file not found") from None
-    check_bin_size(path, size)
-    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+        pts = np.fromfile(path, dtype="<f4")
+    except OSError as e:
+        raise DataError(path, f"cannot read: {e.strerror or e}") from None
+    if len(pts) % 4:  # shrank since the size check
+        raise DataError(path, f"truncated or corrupt: {len(pts) * 4} bytes is not a multiple of 16 "
+                              "(float32 x, y, z, reflectance)")
+    pts = pts.reshape(-1, 4)
     finite = np.isfinite(pts).all(axis=1)
     if not finite.all():
         dropped = int((~finite).sum())
@@ -363,6 +373,8 @@ class KittiSequence(Sequence):
     poses_source: Path | None = None
     is_continuous: bool = True
     synth_meta: dict | None = None
+    size_image: Path | None = None
+    """The image the sequence's image size was read from (the first readable one)."""
 
     _timestamps: np.ndarray
     _poses: np.ndarray | None = None
@@ -407,9 +419,26 @@ class KittiSequence(Sequence):
             raise DataError(
                 path,
                 f"image is {img.shape[1]}x{img.shape[0]} but the sequence's images are "
-                f"{calib.width}x{calib.height} (from {self.image_files[0].name})",
+                f"{calib.width}x{calib.height}" + (f" (from {self.size_image.name})" if self.size_image else ""),
             )
         return img
+
+    def check_frame(self, index: int) -> None:
+        """Raise :class:`DataError` (naming the file) if frame ``index`` cannot be read, judged
+        without decoding: the scan's size, the image's PNG signature, header, final IEND chunk and
+        size, and (object layout) its calibration file. A frame whose pixels are damaged behind an
+        intact header passes here and fails in :meth:`load_frame`."""
+        problem = scan_problem(self._open(self.scan_files[index]))
+        if problem is not None:
+            raise problem
+        path = self._open(self.image_files[index])
+        if path.suffix.lower() == ".png":
+            _check_png_complete(path)
+        size = image_size(path)
+        calib = self.calib_for(index)
+        if size != calib.image_size:
+            raise DataError(path, f"image is {size[0]}x{size[1]} but the sequence's images are "
+                                  f"{calib.width}x{calib.height}")
 
     def _frame_extras(self, index: int) -> dict:
         """Subclass hook: extra Frame fields (ground truth of synthetic sequences)."""
@@ -432,12 +461,44 @@ class KittiSequence(Sequence):
         )
 
 
-def list_frames(data_dir: Path, image_dir: Path, scan_dir: Path) -> tuple[list[Path], list[Path]]:
-    """Image and scan files of a sequence, checked to exist, be non-empty and pair up by stem.
+def scan_problem(path: Path) -> DataError | None:
+    """Why the scan ``path`` cannot be read, judged from one ``stat`` (missing, empty, size not
+    a multiple of 16 bytes), as the :class:`DataError` reading it would raise; None when it
+    looks readable."""
+    try:
+        check_bin_size(path, path.stat().st_size)
+    except FileNotFoundError:
+        return DataError(path, "scan file not found")
+    except OSError as e:
+        return DataError(path, f"cannot read: {e.strerror or e}")
+    except DataError as e:
+        return e
+    return None
 
-    Every ``.bin`` is also checked for a size that is a multiple of 16 bytes (one ``stat`` per
-    file, no reading), so a truncated scan is reported when the sequence is opened rather than
-    half-way through a run.
+
+def first_readable_image(images: list[Path], image_dir: Path) -> Path:
+    """The first image whose header can be read (the sequence's image size comes from it).
+
+    A sequence whose first image is corrupt still opens (that frame alone is unreadable); one
+    with no readable image at all is refused, naming the first image's problem.
+    """
+    first_error = None
+    for p in images:
+        try:
+            image_size(p)
+            return p
+        except DataError as e:
+            first_error = first_error or e
+    raise DataError(image_dir, f"no readable image among its {len(images)} images (first: {first_error})")
+
+
+def list_frames(data_dir: Path, image_dir: Path, scan_dir: Path) -> tuple[list[Path], list[Path]]:
+    """Image and scan files of a sequence, checked to exist and pair up by stem.
+
+    Every ``.bin`` is also checked for a size that is a non-zero multiple of 16 bytes (one
+    ``stat`` per file, no reading). A bad scan costs only its own frame: it is logged here and
+    reported when that frame is read (see :func:`fusionmapping.data.readable_frames`); a
+    sequence in which no scan passes is refused.
     """
     for folder, what in ((scan_dir, "scan"), (image_dir, "image")):
         if not folder.is_dir():
@@ -449,6 +510,10 @@ def list_frames(data_dir: Path, image_dir: Path, scan_dir: Path) -> tuple[list[P
     if not images:
         raise DataError(image_dir, "image folder is empty: no .png images")
     check_matching_stems(images, scans, image_dir, scan_dir)
-    for p in scans:
-        check_bin_size(p, p.stat().st_size)
+    problems = [str(e) for e in map(scan_problem, scans) if e is not None]
+    if len(problems) == len(scans):
+        raise DataError(scan_dir, f"no readable scan among its {len(scans)} scans (first: {problems[0]})")
+    if problems:
+        log.warning("%s: %d of %d scans cannot be read; those frames will be skipped (first: %s)",
+                    scan_dir, len(problems), len(scans), problems[0])
     return images, scans

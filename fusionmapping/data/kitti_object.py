@@ -76,7 +76,18 @@ class KittiObjectSequence(KittiSequence):
         self.timestamps_source = "none (independent frames; 0.1 s per index)"
         self._poses = None
         self._calib_cache = lru_cache(maxsize=256)(self._read_calib)
-        self.calib = self.calib_for(0)
+        self.calib = self._first_calibration()
+
+    def _first_calibration(self) -> Calibration:
+        """The calibration of the first frame whose calibration file and image header read (a
+        bad frame costs only itself); a DataError for the first frame when none does."""
+        first_error = None
+        for i in range(len(self)):
+            try:
+                return self.calib_for(i)
+            except DataError as e:
+                first_error = first_error or e
+        raise first_error
 
     def _read_calib(self, index: int) -> Calibration:
         return object_calibration(self._open(self.calib_files[index]), self._open(self.image_files[index]))

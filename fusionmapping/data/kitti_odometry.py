@@ -25,6 +25,7 @@ from .kitti import (
     calib_matrix,
     check_bin_size,
     ensure_inside,
+    first_readable_image,
     homogeneous,
     image_size,
     list_files,
@@ -101,7 +102,8 @@ class KittiOdometrySequence(KittiSequence):
         self.name = sequence
         self.image_files, self.scan_files = list_frames(data_dir, data_dir / "image_2", data_dir / "velodyne")
         n = len(self.scan_files)
-        self.calib = odometry_calibration(self._open(data_dir / "calib.txt"), self._open(self.image_files[0]))
+        self.size_image = first_readable_image(self.image_files, data_dir / "image_2")
+        self.calib = odometry_calibration(self._open(data_dir / "calib.txt"), self._open(self.size_image))
 
         times = data_dir / "times.txt"
         if times.is_file():

@@ -27,6 +27,7 @@ from .kitti import (
     KittiSequence,
     calib_matrix,
     ensure_inside,
+    first_readable_image,
     homogeneous,
     image_size,
     list_files,
@@ -109,10 +110,11 @@ class KittiRawSequence(KittiSequence):
             drive_dir, drive_dir / "image_02" / "data", drive_dir / "velodyne_points" / "data"
         )
         n = len(self.scan_files)
+        self.size_image = first_readable_image(self.image_files, drive_dir / "image_02" / "data")
         self.calib = raw_calibration(
             self._open(date_dir / "calib_cam_to_cam.txt"),
             self._open(date_dir / "calib_velo_to_cam.txt"),
-            self._open(self.image_files[0]),
+            self._open(self.size_image),
         )
 
         self.timestamps_source = "assumed 10 Hz"

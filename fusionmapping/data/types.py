@@ -153,6 +153,13 @@ class Sequence(abc.ABC):
         """(N, 4) float32 scan of frame ``index`` without reading the image (odometry, maps)."""
         return self.load_frame(index).points_velo
 
+    def check_frame(self, index: int) -> None:
+        """Raise :class:`~fusionmapping.errors.DataError` if frame ``index`` cannot be read.
+
+        Readers with files on disk override this with a check that decodes nothing; this
+        fallback reads the frame."""
+        self.load_frame(index)
+
     def __getitem__(self, index: int) -> Frame:
         n = len(self)
         if not -n <= index < n:
@@ -206,3 +213,6 @@ class LocalMap:
     """Points farther than this from the sensor were dropped."""
     pose_source: str = "kiss-icp"
     """Where the relative poses came from (``kiss-icp``, ``ground-truth``)."""
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+    """Scans that should have been merged but could not be read: (frame index, one-line reason).
+    Map_t is built without them (a gap), not refused."""
