@@ -16,6 +16,10 @@ _SOURCES: dict[str, str] = {
     "DataError": "fusionmapping.errors",
     "ConfigError": "fusionmapping.errors",
     "CheckpointError": "fusionmapping.errors",
+    "OutputError": "fusionmapping.errors",
+    "frame_out_of_range": "fusionmapping.errors",         # record.py: one wording for frame ranges
+    "bad_frame_spec": "fusionmapping.errors",
+    "no_frame_selected": "fusionmapping.errors",
     "FusionResult": "fusionmapping.result",
     "FrameMetrics": "fusionmapping.result",
     "PSEUDO_LIDAR_STRIDE": "fusionmapping.defaults",   # record.py
@@ -30,12 +34,14 @@ _SOURCES: dict[str, str] = {
     "transform_points": "fusionmapping.geometry",
     "invert_T": "fusionmapping.geometry",
     "atomic_write_json": "fusionmapping.io",
+    "check_output_dir": "fusionmapping.io",                # record.py, app.py: outputs checked before work
     "project_lidar_depth": "fusionmapping.metrics",
     "DiagnosticsConfig": "fusionmapping.diagnostics",
     "cache_dir": "fusionmapping.io",
     # data
     "open_sequence": "fusionmapping.data",
     "available_sequences": "fusionmapping.data",
+    "FrameSkips": "fusionmapping.data",                    # record.py: unreadable frames skipped, counted
     "default_sequence": "fusionmapping.data.synth",
     "SynthConfig": "fusionmapping.data.synth",
     "generate": "fusionmapping.data.synth",

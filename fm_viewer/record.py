@@ -371,12 +371,12 @@ def parse_range(spec: str, n: int, every: int = 1) -> list[int]:
         else:
             i = int(s)
             if not -n <= i < n:
-                raise _api.ConfigError(f"--frames {i} out of range: the sequence has {n} frames")
+                raise _api.frame_out_of_range("--frames", i, n)
             idx = [i % n]
     except ValueError:
-        raise _api.ConfigError(f"cannot read --frames {spec!r}: use A:B (end exclusive) or one index") from None
+        raise _api.bad_frame_spec("--frames", spec, "A:B (end exclusive; A: and :B allowed) or one index") from None
     if not idx:
-        raise _api.ConfigError(f"--frames {spec!r} selects no frame of a {n}-frame sequence")
+        raise _api.no_frame_selected("--frames", spec, n)
     return idx
 
 

@@ -34,7 +34,7 @@ import numpy as np
 import tyro
 
 from .data.types import Frame, LaserScan, Sequence
-from .errors import ConfigError
+from .errors import ConfigError, frame_out_of_range
 
 logger = logging.getLogger(__name__)
 
@@ -357,7 +357,7 @@ def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
     seq = open_sequence(root, seq_id)
     index = len(seq) // 2 if cmd.frame is None else cmd.frame
     if not 0 <= index < len(seq):
-        raise ConfigError(f"--frame {index} is out of range for {seq.name} ({len(seq)} frames)")
+        raise frame_out_of_range("--frame", index, len(seq))
     ctx = BenchContext(seq, index, cmd.repeats)
     rows = run_benchmarks(ctx, cmd.stages)
     frame = ctx.frame()

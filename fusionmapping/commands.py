@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from .errors import ConfigError, FusionMappingError
+from .errors import ConfigError, FusionMappingError, frame_out_of_range
 
 
 @dataclass
@@ -60,7 +60,7 @@ def _resolve(cfg: InfoConfig) -> tuple[Path, str]:
 def _frame_summary(seq, index: int) -> dict:
     n = len(seq)
     if not -n <= index < n:
-        raise ConfigError(f"--frame {index} out of range: sequence {seq.name!r} has {n} frames")
+        raise frame_out_of_range("--frame", index, n)
     f = seq[index]
     pts = f.points_velo
     rng = np.linalg.norm(pts[:, :3], axis=1) if len(pts) else np.zeros(1)

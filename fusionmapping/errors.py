@@ -30,3 +30,27 @@ class ConfigError(FusionMappingError):
 
 class CheckpointError(FusionMappingError):
     """A file that is not a fusionmapping checkpoint, or one that does not fit the request."""
+
+
+class OutputError(DataError, OSError):
+    """A file or folder a command was asked to write cannot be written (read-only, a file in
+    the way, disk full). One line naming the path; still an ``OSError`` for callers that treat
+    write failures as such (e.g. a cache that is best-effort)."""
+
+
+# ---- frame selections: one wording for every command ------------------------------------------
+
+def frame_out_of_range(option: str, index: int, num_frames: int) -> ConfigError:
+    """``--frames 40: frame 40 out of range, the sequence has 6 frames (0..5)``."""
+    span = f" (0..{num_frames - 1})" if num_frames > 0 else ""
+    return ConfigError(f"{option} {index}: frame {index} out of range, the sequence has {num_frames} frames{span}")
+
+
+def bad_frame_spec(option: str, spec: str, syntax: str) -> ConfigError:
+    """``--frames 'twelve' is not a frame selection: use A:B (end exclusive), e.g. 10:40``."""
+    return ConfigError(f"{option} {spec!r} is not a frame selection: use {syntax}")
+
+
+def no_frame_selected(option: str, spec: str, num_frames: int) -> ConfigError:
+    """``--frames '5:2' selects no frame of the 6-frame sequence``."""
+    return ConfigError(f"{option} {spec!r} selects no frame of the {num_frames}-frame sequence")

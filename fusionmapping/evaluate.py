@@ -33,7 +33,7 @@ import numpy as np
 import tyro
 
 from .defaults import PSEUDO_LIDAR_STRIDE
-from .errors import ConfigError
+from .errors import ConfigError, bad_frame_spec, frame_out_of_range, no_frame_selected
 from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
     project_lidar_depth
 
@@ -109,13 +109,17 @@ def parse_frames(spec: str | None, n: int) -> range:
         a = int(parts[0]) if parts[0].strip() else 0
         b = int(parts[1]) if parts[1].strip() else n
     except ValueError:
-        raise ConfigError(f"--frames must look like A:B (e.g. 10:40), got {spec!r}") from None
+        raise bad_frame_spec("--frames", spec, "A:B (end exclusive; either side may be empty), e.g. 10:40") from None
     if a < 0:
         a += n
     if b < 0:
         b += n
-    if not 0 <= a < b <= n:
-        raise ConfigError(f"--frames {spec}: the sequence has frames 0..{n - 1}, so need 0 <= A < B <= {n}")
+    if not 0 <= a < n:
+        raise frame_out_of_range("--frames", a, n)
+    if not 0 <= b <= n:
+        raise frame_out_of_range("--frames", b, n)
+    if a >= b:
+        raise no_frame_selected("--frames", spec, n)
     return range(a, b)
 
 

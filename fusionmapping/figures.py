@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any, Literal, Sequence as Seq
 
 import numpy as np
 
-from .errors import ConfigError
+from .errors import ConfigError, bad_frame_spec, frame_out_of_range, no_frame_selected
 from .geometry import project, transform_points
 from .io import atomic_write_bytes, atomic_write_json
 
@@ -566,12 +566,12 @@ def parse_frames(spec: str, num_frames: int) -> list[int]:
             else:
                 i = int(part)
                 if not -num_frames <= i < num_frames:
-                    raise ConfigError(f"frame {i} out of range: the sequence has {num_frames} frames")
+                    raise frame_out_of_range("--frames", i, num_frames)
                 out.append(i % num_frames)
         except ValueError:
-            raise ConfigError(f"cannot read frames {spec!r}: use indices and A:B ranges, e.g. 12,40") from None
+            raise bad_frame_spec("--frames", spec, "indices and A:B ranges (end exclusive), e.g. 12,40 or 10:14") from None
     if not out:
-        raise ConfigError(f"frames {spec!r} select no frame of a {num_frames}-frame sequence")
+        raise no_frame_selected("--frames", spec, num_frames)
     return sorted(set(out))
 
 

@@ -15,6 +15,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+from .errors import OutputError
+
 
 def cache_dir() -> Path:
     """The user cache: ``$FM_CACHE_DIR``, else ``$XDG_CACHE_HOME/fusionmapping``, else
@@ -28,15 +30,66 @@ def cache_dir() -> Path:
     return root
 
 
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or its nearest ancestor that exists (following links)."""
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output_dir(folder: str | Path, *, need_bytes: int | None = None, what: str = "output folder") -> Path:
+    """Check, before any work, that files can be written into ``folder``; returns it.
+
+    ``folder`` must exist as a writable folder, or be creatable: its nearest existing ancestor
+    is a writable folder (not a regular file). With ``need_bytes``, the file system must have
+    that much free space. Nothing is created. Raises :class:`OutputError` (one line naming the
+    path) otherwise. Writability is ``os.access`` plus the mount's read-only flag, so a
+    read-only mount is refused even for root.
+    """
+    folder = Path(folder).expanduser()
+    base = _nearest_existing(folder)
+    if not base.is_dir():
+        raise OutputError(folder, f"cannot create the {what}: {base} is a file, not a folder")
+    st = os.statvfs(base)
+    if st.f_flag & os.ST_RDONLY:
+        raise OutputError(folder, f"cannot write the {what}: {base} is on a read-only file system")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise OutputError(folder, f"cannot write the {what}: {base} is not writable")
+    if need_bytes is not None and st.f_bavail * st.f_frsize < need_bytes:
+        free = st.f_bavail * st.f_frsize
+        raise OutputError(folder, f"not enough free space for the {what}: about {need_bytes / 1e6:.1f} MB "
+                                  f"needed, {free / 1e6:.1f} MB free on {base}")
+    return folder
+
+
+def check_output_file(path: str | Path, *, need_bytes: int | None = None, what: str = "output file") -> Path:
+    """:func:`check_output_dir` for the folder of ``path``, and ``path`` is not a folder."""
+    path = Path(path).expanduser()
+    if path.is_dir():
+        raise OutputError(path, f"is a folder; the {what} needs a file name")
+    check_output_dir(path.parent, need_bytes=need_bytes, what=f"folder of the {what}")
+    return path
+
+
+def _write_error(path: Path, e: OSError) -> OutputError:
+    return OutputError(path, f"cannot write: {e.strerror or e}")
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[Any]:
     """Open a temporary sibling of ``path`` for writing; rename it over ``path`` on success.
 
-    On an exception the temporary file is removed and ``path`` is left untouched.
+    On an exception the temporary file is removed and ``path`` is left untouched. A failure of
+    the file system (read-only, disk full, a file where a folder should be) is raised as
+    :class:`OutputError`, one line naming ``path``.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise _write_error(path, e) from None
     # mkstemp creates 0600; give the file the permissions a plain open() would (0666 & ~umask).
     umask = os.umask(0)
     os.umask(umask)
@@ -47,6 +100,14 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[Any]:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OutputError:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    except OSError as e:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise _write_error(path, e) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

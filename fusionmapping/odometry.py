@@ -36,7 +36,8 @@ import tyro
 
 from .errors import ConfigError, DataError
 from .geometry import invert_T
-from .io import atomic_write, cache_dir
+from .io import atomic_write, cache_dir, check_output_file
+from .data.readable import FrameSkips
 from .data.types import Sequence
 
 logger = logging.getLogger(__name__)
@@ -149,6 +150,9 @@ class OdometryResult:
     config: OdometryConfig
     cache_path: Path | None = None
     """Where the poses are cached (None when the sequence cannot be cached)."""
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+    """Scans that could not be read: (frame index, one-line reason). Their poses are gaps,
+    predicted with kiss-icp's constant-velocity model."""
 
     @property
     def num_frames(self) -> int:
@@ -262,12 +266,14 @@ def odometry_config_for(sequence: Sequence, **overrides) -> OdometryConfig:
 
 
 def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
-                 progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                 progress: bool = False, skips: FrameSkips | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Run kiss-icp over every scan of ``sequence`` (``config`` is resolved for it first).
 
     Returns ``(poses_world_velo (N, 4, 4), frame_time_s (N,))``; world = the first LiDAR pose.
     A scan with fewer than 10 usable points is not registered: its pose is predicted with
-    kiss-icp's constant-velocity model and a warning is logged.
+    kiss-icp's constant-velocity model and a warning is logged. A scan that cannot be read is a
+    gap treated the same way, and recorded in ``skips`` (one warning line each); a sequence
+    with no readable scan is refused.
     """
     from kiss_icp.kiss_icp import KissICP
 
@@ -283,13 +289,21 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
         from tqdm import tqdm
 
         bar = tqdm(total=n, desc=f"kiss-icp {sequence.name}", unit="scan", file=sys.stderr, leave=False)
+    skips = skips if skips is not None else FrameSkips("odometry", sequence.name)
     try:
         for i in range(n):
-            pts = prepare_scan(sequence, i, config)
+            gap = False
+            try:
+                pts = prepare_scan(sequence, i, config)
+            except DataError as e:
+                skips.add(i, e)
+                pts, gap = np.zeros((0, 3)), True
             r = np.linalg.norm(pts, axis=1)
             usable = int(((r >= config.min_range_m) & (r <= config.max_range_m)).sum())
             t0 = time.perf_counter()
-            if usable < 10:
+            if gap:
+                odo.last_pose = odo.last_pose @ odo.last_delta   # unreadable scan: constant velocity
+            elif usable < 10:
                 logger.warning("odometry: scan %d of %s has %d usable points; pose predicted "
                                "with constant velocity", i, sequence.name, usable)
                 odo.last_pose = odo.last_pose @ odo.last_delta
@@ -302,6 +316,7 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
     finally:
         if bar is not None:
             bar.close()
+    skips.require_some(n - skips.count, getattr(sequence, "data_dir", None) or sequence.root)
     poses = invert_T(poses[0])[None] @ poses
     return poses, times
 
@@ -354,8 +369,9 @@ def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> bool:
     return bool(ortho and bottom and np.all(np.linalg.det(R) > 0))
 
 
-def _read_cache(path: Path, key: str, n: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(poses_world_velo, frame_time_s) from a cache file, or None (logged) if it is not valid."""
+def _read_cache(path: Path, key: str, n: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, str]]] | None:
+    """(poses_world_velo, frame_time_s, skipped scans) from a cache file, or None (logged) if it
+    is not valid."""
     if not path.is_file():
         return None
     try:
@@ -364,7 +380,8 @@ def _read_cache(path: Path, key: str, n: int) -> tuple[np.ndarray, np.ndarray] |
             poses = np.array(z["poses_world_velo"], dtype=np.float64)
             times = np.array(z["frame_time_s"], dtype=np.float64)
             version = int(z["cache_version"])
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            skipped = [(int(i), str(r)) for i, r in json.loads(str(z["skipped"]))] if "skipped" in z.files else []
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
         logger.warning("odometry cache %s is unreadable (%s); recomputing", path, e)
         return None
     problem = None
@@ -383,14 +400,15 @@ def _read_cache(path: Path, key: str, n: int) -> tuple[np.ndarray, np.ndarray] |
     if problem:
         logger.warning("odometry cache %s is invalid (%s); recomputing", path, problem)
         return None
-    return poses, times
+    return poses, times, skipped
 
 
 def _write_cache(path: Path, key: str, poses: np.ndarray, times: np.ndarray,
-                 config: OdometryConfig) -> None:
+                 config: OdometryConfig, skipped: list[tuple[int, str]] = ()) -> None:
     with atomic_write(path, "wb") as f:
         np.savez(f, key=np.array(key), poses_world_velo=poses, frame_time_s=times,
-                 cache_version=np.array(CACHE_VERSION), config=np.array(json.dumps(asdict(config))))
+                 cache_version=np.array(CACHE_VERSION), config=np.array(json.dumps(asdict(config))),
+                 skipped=np.array(json.dumps([list(x) for x in skipped])))
 
 
 def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
@@ -411,17 +429,19 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
     if path is not None and use_cache:
         hit = _read_cache(path, key, n)
         if hit is not None:
-            poses, times = hit
+            poses, times, skipped = hit
+            FrameSkips("odometry (cached)", sequence.name).extend(skipped)   # one warning line each
             return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=True, key=key,
-                                  config=config, cache_path=path)
-    poses, times = run_odometry(sequence, config, progress=progress)
+                                  config=config, cache_path=path, skipped=skipped)
+    skips = FrameSkips("odometry", sequence.name)
+    poses, times = run_odometry(sequence, config, progress=progress, skips=skips)
     if path is not None:
         try:
-            _write_cache(path, key, poses, times, config)
+            _write_cache(path, key, poses, times, config, skips.skipped)
         except OSError as e:
             logger.warning("odometry: could not write the cache %s (%s)", path, e)
     return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=False, key=key or "",
-                          config=config, cache_path=path)
+                          config=config, cache_path=path, skipped=list(skips.skipped))
 
 
 # ---- evaluation ---------------------------------------------------------------------------------
@@ -575,6 +595,8 @@ def summarise(sequence: Sequence, result: OdometryResult) -> dict:
         "mean_step_m": round(float(steps.mean()), 5),
         "config": asdict(result.config),
         "gt_poses": False,
+        "num_skipped": len(result.skipped),
+        "skipped_frames": [{"index": i, "reason": r} for i, r in result.skipped],
     }
     gt = sequence.poses_world_velo
     if gt is not None:
@@ -601,6 +623,10 @@ def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
     from .data import open_sequence
 
     cmd = tyro.cli(OdometryCommand, args=argv, prog=prog)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
+    if cmd.poses_out is not None:
+        check_output_file(cmd.poses_out, need_bytes=1_000_000, what="poses file")
     root, seq_id = _resolve(cmd.data_root, cmd.sequence)
     seq = open_sequence(root, seq_id)
     result = load_or_run_odometry(seq, cmd.odometry, use_cache=cmd.cache, progress=len(seq) > 20)
@@ -620,6 +646,9 @@ def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
                   f"rotational {re_ if re_ is None else f'{re_:.5f}'} deg/m over "
                   f"{report['segment_lengths_m']} m segments ({report['num_segments']}), "
                   f"ATE {report['ate_m']:.4f} m")
+        if report["num_skipped"]:
+            shown = ", ".join(str(s["index"]) for s in report["skipped_frames"][:20])
+            print(f"  skipped {report['num_skipped']} unreadable frame(s) (poses predicted across the gap): {shown}")
         if report["cache_path"]:
             print(f"  cache: {report['cache_path']}")
     return 0

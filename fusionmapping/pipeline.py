@@ -376,10 +376,11 @@ class Pipeline:
         except Exception as e:  # noqa: BLE001 - a missing map is a fallback, not a crash
             notes.append(f"Map_t could not be built ({type(e).__name__}: {e})")
             return None
+        notes += [f"Map_t: scan {k} left out, it cannot be read ({why})" for k, why in lm.skipped]
         if len(lm.points_velo) == 0:
             notes.append("Map_t is empty: errors and 3D metrics left out")
             return None
-        if len(lm.frame_indices) < cfg.num_scans:
+        if len(lm.frame_indices) + len(lm.skipped) < cfg.num_scans:
             notes.append(f"Map_t built from {len(lm.frame_indices)} scan(s) instead of {cfg.num_scans} "
                          "(frame near the start of the sequence)")
         return lm

@@ -197,7 +197,7 @@ def test_frame_and_variant_specs_are_checked():
     assert parse_variant("ef2+refine") == ("ef2", True) and parse_variant("none") == ("none", False)
     with pytest.raises(ConfigError, match="out of range"):
         parse_frames("12,60", 60)
-    with pytest.raises(ConfigError, match="cannot read frames"):
+    with pytest.raises(ConfigError, match="is not a frame selection"):
         parse_frames("twelve", 60)
     with pytest.raises(ConfigError, match="unknown variant"):
         parse_variant("ef4")

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from ..geometry import invert_T, transform_points
 from .types import LocalMap, Sequence
 
@@ -110,7 +110,8 @@ def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray
     Returns:
         :class:`LocalMap` with the merged points in the current Velodyne frame and the frame
         indices used, newest first. Near the start of a sequence fewer scans are available and
-        fewer are merged (logged at debug level).
+        fewer are merged (logged at debug level). A scan that cannot be read (DataError) is left
+        out as a gap and listed in ``LocalMap.skipped``.
     """
     n = len(sequence)
     if not 0 <= index < n:
@@ -122,10 +123,16 @@ def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray
     if len(frames) < config.num_scans:
         logger.debug("local map of frame %d: only %d of %d scans available", index, len(frames), config.num_scans)
     load = load_points if load_points is not None else sequence.load_points
-    scans = [load(k) for k in frames]
-    pts = merge_scans(scans, [poses[k] for k in frames], poses[index], config)
-    return LocalMap(points_velo=pts, frame_indices=frames, crop_radius_m=float(config.crop_radius_m),
-                    pose_source=pose_source)
+    scans, used, skipped = [], [], []
+    for k in frames:
+        try:
+            scans.append(load(k))
+            used.append(k)
+        except DataError as e:
+            skipped.append((k, str(e)))
+    pts = merge_scans(scans, [poses[k] for k in used], poses[index], config)
+    return LocalMap(points_velo=pts, frame_indices=used, crop_radius_m=float(config.crop_radius_m),
+                    pose_source=pose_source, skipped=skipped)
 
 
 def consecutive_scan_distance(prev_scan: np.ndarray, scan: np.ndarray, T_cur_prev: np.ndarray, *,
