@@ -42,6 +42,7 @@ _SOURCES: dict[str, str] = {
     "open_sequence": "fusionmapping.data",
     "available_sequences": "fusionmapping.data",
     "FrameSkips": "fusionmapping.data",                    # record.py: unreadable frames skipped, counted
+    "readable_frames": "fusionmapping.data",
     "default_sequence": "fusionmapping.data.synth",
     "SynthConfig": "fusionmapping.data.synth",
     "generate": "fusionmapping.data.synth",

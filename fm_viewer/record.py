@@ -12,7 +12,12 @@ writes ``<sessions-dir>/<YYYYmmdd-HHMMSS>_<name>/`` with
   max per metric), rewritten atomically after every frame;
 * ``bookmarks.json`` the bookmarks (frame, note) when there are any (the viewer's Record control);
 
-and points ``<sessions-dir>/latest`` at it (a relative symlink replaced atomically).
+and, once it is complete, points ``<sessions-dir>/latest`` at it (a relative symlink replaced
+atomically): a recording killed mid-way keeps ``run.json`` at ``recording`` and ``latest`` on the
+previous complete session. ``fm-viewer record --resume SESSION`` records the frames such a session
+lacks and closes it (see :func:`resume`). Unreadable frames are skipped with a warning and listed
+in ``run.json`` / ``metrics.json`` (``skipped_frames``). The sessions folder is checked (writable,
+room for about 3 MB per frame) before anything is computed.
 
 The viewer's Record control calls :func:`record_session` with the results it already has.
 """
@@ -22,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import importlib.metadata
+import json
 import logging
 import math
 import os
@@ -62,16 +68,18 @@ def _safe_name(name: str) -> str:
 def new_session_dir(sessions_dir: str | Path, name: str, *, now: _dt.datetime | None = None) -> Path:
     """Create and return ``sessions_dir/<YYYYmmdd-HHMMSS>_<name>`` (``-2``, ``-3``... if taken)."""
     sessions_dir = Path(sessions_dir)
-    sessions_dir.mkdir(parents=True, exist_ok=True)
+    _api.check_output_dir(sessions_dir, what="sessions folder")
     stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
     base = f"{stamp}_{_safe_name(name)}"
     for k in range(1, 1000):
         path = sessions_dir / (base if k == 1 else f"{base}-{k}")
         try:
-            path.mkdir()
+            path.mkdir(parents=True)
             return path
         except FileExistsError:
             continue
+        except OSError as e:
+            raise _api.OutputError(path, f"cannot create the session folder: {e.strerror or e}") from None
     raise _api.DataError(sessions_dir, f"cannot create a new session folder named {base!r}")
 
 
@@ -172,12 +180,60 @@ class SessionSummary:
     num_frames: int
     rrd_bytes: int
     status: Literal["complete", "interrupted", "failed", "empty"]
+    """``interrupted`` also when the run ended holding fewer frames than were asked for."""
     seconds: float
     frame_indices: list[int] = field(default_factory=list)
 
     @property
     def mb_per_frame(self) -> float:
         return self.rrd_bytes / 1e6 / max(self.num_frames, 1)
+
+
+@dataclass
+class PriorRecording:
+    """What a cut-off session already holds, for :func:`record_session` to carry over on resume."""
+
+    rrd_path: Path
+    """The session's old ``session.rrd`` (possibly without rerun's footer)."""
+    rows: list[dict[str, Any]]
+    """Its ``metrics.json`` rows: the frames known to be completely in the file."""
+
+    @property
+    def indices(self) -> list[int]:
+        return [int(r["index"]) for r in self.rows]
+
+
+def prior_chunks(prior: PriorRecording):
+    """The old recording's chunks, static ones and those rows whose ``frame`` is one of
+    ``prior.rows`` (a frame half-logged when the process died is dropped, and logged again)."""
+    import warnings
+
+    import pyarrow.compute as pc
+    from rerun.chunk import Chunk, RrdReader
+
+    keep = set(prior.indices)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # "no footer": that is why we are here
+        reader = RrdReader(str(prior.rrd_path))
+    for ch in reader.stream():
+        if ch.is_static:
+            yield ch
+            continue
+        rb = ch.to_record_batch()
+        if rr_log.FRAME_TIMELINE not in rb.schema.names:
+            continue
+        mask = pc.is_in(rb.column(rr_log.FRAME_TIMELINE), value_set=_int_array(keep))
+        n = pc.sum(mask).as_py() or 0
+        if n == len(rb):
+            yield ch
+        elif n:
+            yield Chunk.from_record_batch(rb.filter(mask))
+
+
+def _int_array(values: Iterable[int]):
+    import pyarrow as pa
+
+    return pa.array(sorted(values), type=pa.int64())
 
 
 def record_session(
@@ -192,6 +248,9 @@ def record_session(
     progress: bool = False,
     link_latest: bool = True,
     recording_name: str | None = None,
+    skips: Any = None,
+    requested: list[int] | None = None,
+    prior: PriorRecording | None = None,
 ) -> SessionSummary:
     """Write the FusionResults of ``results`` (any iterable, consumed lazily) into ``out_dir``.
 
@@ -208,13 +267,20 @@ def record_session(
         options: what to log and how densely.
         total: number of frames expected (for the progress bar).
         progress: show a tqdm progress bar on stderr.
-        link_latest: point ``<parent>/latest`` at this session once a frame is recorded.
+        link_latest: point ``<parent>/latest`` at this session when it completes.
         recording_name: human-readable name shown by the rerun viewer.
+        skips: a :class:`fusionmapping.data.FrameSkips` the producer of ``results`` records
+            unreadable frames in; stored in run.json and metrics.json (``skipped_frames``).
+        requested: the frame indices asked for; a run that ends holding fewer of them than that
+            (all but the skipped ones) is ``interrupted``, not ``complete``.
+        prior: resume a cut-off session: its frames are carried over into a new file (written
+            beside the old one, which is replaced only once the new one is closed).
 
     The rerun file is flushed after every frame and ``metrics.json`` rewritten atomically, so
-    a process killed mid-way leaves a session that opens up to the last finished frame. An
-    exception from ``results`` stops the recording (status ``failed``) and is re-raised after
-    the files are closed; KeyboardInterrupt ends it as ``interrupted``.
+    a process killed mid-way leaves a session that opens up to the last finished frame;
+    ``run.json`` then says ``recording`` and ``latest`` still points at the previous complete
+    session. An exception from ``results`` stops the recording (status ``failed``) and is
+    re-raised after the files are closed; KeyboardInterrupt ends it as ``interrupted``.
     """
     import rerun as rr
     from tqdm.auto import tqdm
@@ -222,6 +288,7 @@ def record_session(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rrd_path = out_dir / RRD_NAME
+    sink_path = rrd_path if prior is None else out_dir / f".{RRD_NAME}.resume.tmp"
     marks = sorted(dict(bookmarks).items())
     run: dict[str, Any] = dict(run_info or {})
     run.setdefault("created", _dt.datetime.now().astimezone().isoformat(timespec="seconds"))
@@ -237,10 +304,16 @@ def record_session(
         _api.atomic_write_json(out_dir / BOOKMARKS_NAME, {"bookmarks": run["bookmarks"]})
 
     rec = rr.RecordingStream(rr_log.APPLICATION_ID, recording_id=out_dir.name)
-    rec.set_sinks(rr.FileSink(str(rrd_path)), default_blueprint=rr_log.default_blueprint())
+    rec.set_sinks(rr.FileSink(str(sink_path)), default_blueprint=rr_log.default_blueprint())
     rec.send_recording_name(recording_name or out_dir.name)
     logger_ = rr_log.FrameLogger(rec, options)
     rows: list[dict[str, Any]] = []
+    if prior is not None:
+        rows = list(prior.rows)
+        rec.send_chunks(prior_chunks(prior))
+        if poses_world_velo is not None:   # the trajectory strip continues the recorded one
+            logger_.trajectory_world = [np.asarray(poses_world_velo[i][:3, 3], dtype=np.float64).copy()
+                                        for i in prior.indices if 0 <= i < len(poses_world_velo)]
     layer_points: dict[str, int] = {}
     status: str = "empty"
     error: BaseException | None = None
@@ -258,12 +331,11 @@ def record_session(
                 layer_points[k] = layer_points.get(k, 0) + v
             rec.flush()
             rows.append(frame_record(result))
-            _write_metrics(out_dir, rows)
-            if link_latest and len(rows) == 1:
-                update_latest(out_dir)
+            if prior is None:          # on resume the old metrics.json must keep matching the old file
+                _write_metrics(out_dir, rows, skips)
             bar.update(1)
-            bar.set_postfix_str(f"{rrd_path.stat().st_size / 1e6 / len(rows):.2f} MB/frame")
-        status = "complete" if rows else "empty"
+            bar.set_postfix_str(f"{sink_path.stat().st_size / 1e6 / len(rows):.2f} MB/frame")
+        status = _final_status(rows, requested, skips)
     except KeyboardInterrupt as e:
         status, error = "interrupted", e
     except BaseException as e:  # noqa: BLE001 - recorded in run.json, then re-raised
@@ -275,10 +347,12 @@ def record_session(
         rec.flush()
         rec.disconnect()  # closes the file sink and writes rerun's footer
 
+    if prior is not None:
+        os.replace(sink_path, rrd_path)   # the new file is closed: it replaces the cut-off one
     seconds = time.perf_counter() - t0
     size = rrd_path.stat().st_size if rrd_path.exists() else 0
     n = len(rows)
-    _write_metrics(out_dir, rows)
+    _write_metrics(out_dir, rows, skips)
     run.update({
         "status": status,
         "num_frames": n,
@@ -288,10 +362,16 @@ def record_session(
         "rrd_mb": round(size / 1e6, 3),
         "mb_per_frame": round(size / 1e6 / n, 3) if n else None,
         "mean_points_per_frame": {k: round(v / n, 1) for k, v in layer_points.items()} if n else {},
+        "num_skipped": skips.count if skips is not None else 0,
+        "skipped_frames": skips.as_json() if skips is not None else [],
     })
     if error is not None:
         run["error"] = f"{type(error).__name__}: {error}"
+    else:
+        run.pop("error", None)
     _api.atomic_write_json(out_dir / RUN_NAME, run)
+    if link_latest and status == "complete":
+        update_latest(out_dir)
     summary = SessionSummary(session_dir=out_dir, rrd_path=rrd_path, num_frames=n, rrd_bytes=size,
                              status=status, seconds=seconds, frame_indices=[r["index"] for r in rows])
     if error is not None:
@@ -299,9 +379,21 @@ def record_session(
     return summary
 
 
-def _write_metrics(out_dir: Path, rows: list[dict[str, Any]]) -> None:
-    _api.atomic_write_json(out_dir / METRICS_NAME, {"frames": rows, "num_frames": len(rows),
-                                                    "summary": summarize(rows)})
+def _final_status(rows: list[dict[str, Any]], requested: list[int] | None, skips: Any) -> str:
+    """``complete`` when every requested frame that was not skipped as unreadable is recorded,
+    ``interrupted`` when some are missing, ``empty`` when nothing was recorded."""
+    if not rows:
+        return "empty"
+    if requested is None:
+        return "complete"
+    have = {int(r["index"]) for r in rows} | set(skips.indices if skips is not None else ())
+    return "complete" if set(requested) <= have else "interrupted"
+
+
+def _write_metrics(out_dir: Path, rows: list[dict[str, Any]], skips: Any = None) -> None:
+    _api.atomic_write_json(out_dir / METRICS_NAME, {
+        "frames": rows, "num_frames": len(rows), "summary": summarize(rows),
+        "skipped_frames": skips.as_json() if skips is not None else []})
 
 
 # -- command line --------------------------------------------------------------------------
@@ -357,6 +449,10 @@ class RecordConfig:
     """Velodyne points logged per frame (0: none)."""
     progress: bool = True
     """Show a progress bar."""
+    resume: Path | None = None
+    """A session folder left by a killed or failed recording: record the frames it lacks (the
+    session's own run.json says what to run; the other options are ignored) and close it, so
+    it replays in full and ``latest`` points at it."""
 
 
 def parse_range(spec: str, n: int, every: int = 1) -> list[int]:
@@ -477,14 +573,48 @@ def _jsonable_config(obj: Any) -> Any:
     return repr(obj)
 
 
+BYTES_PER_FRAME_ESTIMATE = 3_000_000
+"""Room asked for per recorded frame before a recording starts (KITTI-sized frames with the
+default point caps take 1-2.5 MB in session.rrd)."""
+
+
+def _results(pipe: Any, seq: Any, indices: list[int], skips: Any) -> Iterable[Any]:
+    """The pipeline's results over ``indices``; an unreadable frame is skipped (one warning
+    line, counted in ``skips``) and the recording goes on."""
+    for i in indices:
+        try:
+            frame = seq[i]
+        except _api.DataError as e:
+            skips.add(i, e)
+            continue
+        yield pipe.process(seq, i, frame=frame)
+
+
+def _readable(seq: Any, indices: list[int], skips: Any) -> list[int]:
+    """``indices`` without the frames a cheap check (no decoding) finds unreadable; none left
+    is an error, raised before a session folder is made."""
+    ok, bad = _api.readable_frames(seq, indices)
+    skips.extend(bad)
+    skips.require_some(len(ok), getattr(seq, "data_dir", seq.root))
+    return ok
+
+
 def main(argv: list[str] | None = None, prog: str = "fm-viewer record") -> int:
     import tyro
 
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     argv = list(sys.argv[1:] if argv is None else argv)
     cfg = tyro.cli(RecordConfig, args=argv, prog=prog)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
+    if cfg.resume is not None:
+        return resume(cfg.resume, progress=cfg.progress)
     seq = _open_sequence(cfg)
     indices = parse_range(cfg.frames, len(seq), cfg.every)
+    _api.check_output_dir(cfg.sessions_dir, need_bytes=len(indices) * BYTES_PER_FRAME_ESTIMATE,
+                          what="sessions folder")
+    skips = _api.FrameSkips("record", seq.name)
+    todo = _readable(seq, indices, skips)
     pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
     variant = pipe.variant + ("+refine" if refine_ckpt is not None else "")
     name = cfg.name or f"{seq.name}_{variant}"
@@ -502,14 +632,123 @@ def main(argv: list[str] | None = None, prog: str = "fm-viewer record") -> int:
                      "depth_checkpoint": _file_info(depth_ckpt), "refine_checkpoint": _file_info(refine_ckpt),
                      "pose_source": pose_source},
     }
-    print(f"recording {len(indices)} frame(s) of {seq.name} [{variant}] into {session}", file=sys.stderr)
-    results = (pipe.process(seq, i) for i in indices)
-    summary = record_session(results, session, run_info=run_info, poses_world_velo=poses,
-                             options=rr_log.LogOptions(jpeg_quality=cfg.jpeg_quality, pl_max_points=cfg.pl_max_points,
-                                                       map_max_points=cfg.map_max_points,
-                                                       lidar_max_points=cfg.lidar_max_points),
-                             total=len(indices), progress=cfg.progress, recording_name=name)
+    print(f"recording {len(todo)} frame(s) of {seq.name} [{variant}] into {session}", file=sys.stderr)
+    summary = record_session(_results(pipe, seq, todo, skips), session, run_info=run_info, poses_world_velo=poses,
+                             options=_log_options(cfg), total=len(todo), progress=cfg.progress, recording_name=name,
+                             skips=skips, requested=indices)
+    _report(summary, skips)
+    return 0
+
+
+def _log_options(cfg: RecordConfig) -> rr_log.LogOptions:
+    return rr_log.LogOptions(jpeg_quality=cfg.jpeg_quality, pl_max_points=cfg.pl_max_points,
+                             map_max_points=cfg.map_max_points, lidar_max_points=cfg.lidar_max_points)
+
+
+def _report(summary: SessionSummary, skips: Any) -> None:
     print(f"wrote {summary.rrd_path} ({summary.num_frames} frames, {summary.rrd_bytes / 1e6:.1f} MB, "
-          f"{summary.mb_per_frame:.2f} MB/frame, {summary.seconds:.1f} s)", file=sys.stderr)
+          f"{summary.mb_per_frame:.2f} MB/frame, {summary.seconds:.1f} s)"
+          + (f"; {skips.summary()}" if skips.count else ""), file=sys.stderr)
     print(summary.session_dir)
+
+
+# -- resuming a cut-off recording ----------------------------------------------------------------
+def read_run(session_dir: Path) -> dict[str, Any]:
+    """``run.json`` of a session folder, or a DataError saying why it is not one."""
+    path = Path(session_dir) / RUN_NAME
+    try:
+        run = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise _api.DataError(session_dir, f"is not a session folder: it has no {RUN_NAME}") from None
+    except (OSError, ValueError) as e:
+        raise _api.DataError(path, f"cannot be read as JSON ({e})") from None
+    if not isinstance(run, dict):
+        raise _api.DataError(path, "is not a JSON object")
+    return run
+
+
+def recorded_rows(session_dir: Path) -> list[dict[str, Any]]:
+    """The ``metrics.json`` rows of a session: the frames completely in its file (written after
+    each frame's flush). A missing or unreadable metrics.json counts as none."""
+    try:
+        rows = json.loads((Path(session_dir) / METRICS_NAME).read_text(encoding="utf-8")).get("frames", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    return [r for r in rows if isinstance(r, dict) and isinstance(r.get("index"), int)]
+
+
+def config_from_run(run: dict[str, Any]) -> RecordConfig:
+    """The RecordConfig a CLI recording stored in run.json (paths back to Path)."""
+    import dataclasses
+
+    saved = run["config"]
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(RecordConfig):
+        if f.name not in saved:
+            continue
+        v = saved[f.name]
+        kwargs[f.name] = Path(v) if v is not None and "Path" in str(f.type) else v
+    kwargs["resume"] = None
+    return RecordConfig(**kwargs)
+
+
+def _check_same_checkpoint(stored: dict[str, Any] | None, now: Path | None) -> None:
+    """A resumed recording must run the checkpoint it started with (same sha256)."""
+    if stored is None and now is None:
+        return
+    info = _file_info(now) if now is not None else None
+    if stored is None or info is None or info["sha256"] != stored.get("sha256"):
+        raise _api.ConfigError(f"{now or stored.get('path')}: the checkpoint differs from the one this session was "
+                               "recorded with; cannot resume it (record a new session)")
+
+
+def resume(session_dir: Path, *, progress: bool = True) -> int:
+    """``fm-viewer record --resume SESSION``: record the frames a cut-off session lacks and close it.
+
+    The session's own run.json says what to run (sequence, frames, variant, checkpoints; the
+    checkpoints must be unchanged). Frames already in the file are kept, not recomputed. A
+    session recorded from the viewer (no command line to rerun) is closed as it is: its file
+    gets rerun's footer and its run.json its real frame count. ``latest`` moves to the session
+    once it is complete.
+    """
+    session_dir = Path(session_dir)
+    run = read_run(session_dir)
+    if run.get("status") == "complete":
+        print(f"{session_dir}: already complete ({run.get('num_frames')} frames); nothing to do", file=sys.stderr)
+        print(session_dir)
+        return 0
+    rrd = session_dir / RRD_NAME
+    if not rrd.is_file():
+        raise _api.DataError(session_dir, f"has no {RRD_NAME} to resume")
+    prior = PriorRecording(rrd_path=rrd, rows=recorded_rows(session_dir))
+    run_info = {k: v for k, v in run.items() if k not in ("status", "error")}
+    run_info["resumed"] = list(run.get("resumed", [])) + [
+        _dt.datetime.now().astimezone().isoformat(timespec="seconds")]
+    if "config" not in run:   # the viewer's Record control: nothing to rerun, close it as it is
+        print(f"closing {session_dir} with its {len(prior.rows)} frame(s) (recorded from the viewer: "
+              "no command to rerun)", file=sys.stderr)
+        summary = record_session(iter(()), session_dir, run_info=run_info, prior=prior,
+                                 requested=run.get("frames"), progress=False)
+        _report(summary, _api.FrameSkips("record"))
+        return 0
+    cfg = config_from_run(run)
+    seq = _open_sequence(cfg)
+    requested = [int(i) for i in run.get("frames_requested") or parse_range(cfg.frames, len(seq), cfg.every)]
+    done = set(prior.indices)
+    missing = [i for i in requested if i not in done]
+    _api.check_output_dir(session_dir, need_bytes=(len(missing) + 1) * BYTES_PER_FRAME_ESTIMATE + rrd.stat().st_size,
+                          what="session folder")
+    skips = _api.FrameSkips("record --resume", seq.name)
+    todo = _readable(seq, missing, skips) if missing else []
+    pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
+    _check_same_checkpoint((run.get("pipeline") or {}).get("depth_checkpoint"), depth_ckpt)
+    _check_same_checkpoint((run.get("pipeline") or {}).get("refine_checkpoint"), refine_ckpt)
+    poses, _, pose_note = pipe.poses_world_velo(seq)
+    if pose_note:
+        print(f"note: {pose_note}", file=sys.stderr)
+    print(f"resuming {session_dir}: {len(done)} frame(s) recorded, {len(todo)} to go", file=sys.stderr)
+    summary = record_session(_results(pipe, seq, todo, skips), session_dir, run_info=run_info, poses_world_velo=poses,
+                             options=_log_options(cfg), total=len(todo), progress=progress,
+                             recording_name=session_dir.name, skips=skips, requested=requested, prior=prior)
+    _report(summary, skips)
     return 0

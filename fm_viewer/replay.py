@@ -90,6 +90,57 @@ def has_footer(rrd: str | Path) -> bool:
     return not any("no footer" in str(w.message) for w in caught)
 
 
+def recorded_frames(rrd: str | Path) -> list[int]:
+    """The values of the ``frame`` timeline the recording holds data at (sorted), read from the
+    small per-frame transform entity only, so the images and clouds are never decoded."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    from . import rr_log
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            reader = RrdReader(str(rrd))
+            chunks = list(reader.stream()) if reader.recordings() else []
+        except (RuntimeError, OSError, ValueError) as e:
+            raise _api.DataError(rrd, f"is not a readable rerun recording ({e})") from None
+    frames: set[int] = set()
+    for ch in chunks:
+        if ch.entity_path.strip("/") != rr_log.VELO or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        if rr_log.FRAME_TIMELINE in rb.schema.names:
+            frames |= {int(v) for v in rb.column(rr_log.FRAME_TIMELINE).to_pylist() if v is not None}
+    return sorted(frames)
+
+
+def session_note(rrd: Path) -> str | None:
+    """What a user should know before replaying ``rrd``: None for a complete session; for a
+    partial one how many frames it holds and how to complete it. A recording with no frame at
+    all is refused (DataError): there would be nothing to show."""
+    frames = recorded_frames(rrd)
+    run_path = rrd.parent / "run.json"
+    run: dict = {}
+    with contextlib.suppress(OSError, ValueError):
+        import json
+
+        run = json.loads(run_path.read_text(encoding="utf-8"))
+    status = run.get("status") if isinstance(run, dict) else None
+    if not frames:
+        raise _api.DataError(rrd, f"holds no frames (status {status or 'unknown'}: the recording stopped before "
+                                  "its first frame was written); nothing to replay")
+    closed = has_footer(rrd)
+    if closed and status in (None, "complete"):
+        return None
+    requested = run.get("frames_requested") or run.get("frames") if isinstance(run, dict) else None
+    of = f" of the {len(requested)} requested" if isinstance(requested, list) else ""
+    how = (f"; `fm-viewer record --resume {rrd.parent}` completes it" if run_path.is_file() else "")
+    state = "was not closed (recording killed or still running)" if not closed else f"is {status}"
+    return f"partial session: {rrd} {state}; it holds {len(frames)} frame(s){of}{how}"
+
+
 def rerun_binary() -> Path:
     """The ``rerun`` executable shipped in the rerun-sdk wheel (rerun_cli/rerun)."""
     spec = importlib.util.find_spec("rerun_cli")
@@ -238,9 +289,9 @@ def main(argv: list[str] | None = None, prog: str = "fm-viewer replay") -> int:
     cfg = tyro.cli(ReplayConfig, args=argv, prog=prog)
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     rrd = resolve_rrd(cfg.path)
-    if not has_footer(rrd):  # also refuses files that are not rerun recordings
-        print(f"note: {rrd} was not closed (recording interrupted); it replays up to its last flushed frame",
-              file=sys.stderr)
+    note = session_note(rrd)  # refuses files that are not recordings or hold no frame
+    if note:
+        print(f"note: {note}", file=sys.stderr, flush=True)
     if cfg.native:
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise _api.ConfigError("--native needs a display ($DISPLAY / $WAYLAND_DISPLAY are unset); "

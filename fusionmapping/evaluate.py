@@ -33,7 +33,9 @@ import numpy as np
 import tyro
 
 from .defaults import PSEUDO_LIDAR_STRIDE
-from .errors import ConfigError, bad_frame_spec, frame_out_of_range, no_frame_selected
+from .io import atomic_write_json, check_output_file
+from .data.readable import FrameSkips
+from .errors import ConfigError, DataError, bad_frame_spec, frame_out_of_range, no_frame_selected
 from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
     project_lidar_depth
 
@@ -91,7 +93,8 @@ class EvalConfig:
     no_emd: bool = False
     """Skip EMD (the slowest metric)."""
     output: Path | None = None
-    """Also write the JSON result to this file (atomically)."""
+    """Also write the JSON result to this file (atomically). Checked before any work; the table
+    is printed even when writing it fails."""
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
     progress: bool = True
@@ -233,13 +236,18 @@ def _evaluate(cfg: EvalConfig) -> dict:
                                                "emd_hat": [], "efs_hat": [], "lt": [], "ma": [], "ms": []}
                                            for n in pipes}
     map_notes: list[str] = []
+    skips = FrameSkips("eval", seq.name)
     iterator = frames
     if cfg.progress:
         from tqdm import tqdm
 
         iterator = tqdm(frames, desc=f"eval {seq.name}", unit="frame", file=sys.stderr)
     for i in iterator:
-        frame = seq[i]
+        try:
+            frame = seq[i]
+        except DataError as e:          # an unreadable frame costs only itself
+            skips.add(i, e)
+            continue
         notes: list[str] = []
         lm = map_pipe.local_map(seq, i, notes)
         map_notes += [f"frame {i}: {n}" for n in notes]
@@ -284,6 +292,7 @@ def _evaluate(cfg: EvalConfig) -> dict:
                 if n_ not in results[name].notes:
                     results[name].notes.append(n_)
 
+    skips.require_some(len(frames) - skips.count, seq.data_dir)
     for name, acc in per_row.items():
         r = results[name]
         for key, items in acc["2d"].items():
@@ -301,6 +310,9 @@ def _evaluate(cfg: EvalConfig) -> dict:
         "synthetic": bool(seq.is_synthetic),
         "frames": [frames.start, frames.stop],
         "num_frames": len(frames),
+        "num_evaluated": len(frames) - skips.count,
+        "num_skipped": skips.count,
+        "skipped_frames": skips.as_json(),
         "laser_source": cfg.laser_source,
         "pose_source": cfg.pose_source,
         "cloud_protocol": asdict(cloud_cfg),
@@ -313,12 +325,20 @@ def _fmt(v: float | None, digits: int = 3) -> str:
     return "NA" if v is None else f"{v:.{digits}f}"
 
 
+def _skipped_text(result: dict) -> str:
+    """``", 1 skipped as unreadable: 4"`` for the table's title (empty when none was)."""
+    skipped = result.get("skipped_frames") or []
+    if not skipped:
+        return ""
+    return f", {len(skipped)} skipped as unreadable: " + ", ".join(str(s["index"]) for s in skipped[:20])
+
+
 def markdown(result: dict) -> str:
     """The tables of ``result`` as Markdown."""
     rows = result["rows"]
     lines = [f"# Ablation on {result['sequence']} ({result['layout']}"
              f"{', synthetic' if result['synthetic'] else ''}), frames {result['frames'][0]}:{result['frames'][1]} "
-             f"({result['num_frames']} frames)", ""]
+             f"({result['num_frames']} frames{_skipped_text(result)})", ""]
     cp = result["cloud_protocol"]
     lines.append(f"3D protocol: crop x {cp['x_min_m']:g}..{cp['x_max_m']:g} m, |y| <= {cp['y_abs_max_m']:g} m, "
                  f"z {cp['z_min_m']:g}..{cp['z_max_m']:g} m{' + camera frustum' if cp['frustum'] else ''}; "
@@ -384,10 +404,10 @@ def main(argv: list[str], prog: str = "fusionmapping eval") -> int:
     cfg = tyro.cli(EvalConfig, args=argv, prog=prog)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
-    result = evaluate(cfg)
     if cfg.output is not None:
-        from .io import atomic_write_json
-
+        check_output_file(cfg.output, need_bytes=1_000_000, what="--output file")
+    result = evaluate(cfg)
+    print(json.dumps(result) if cfg.json else markdown(result), flush=True)   # before --output: never lost
+    if cfg.output is not None:
         atomic_write_json(cfg.output, result)
-    print(json.dumps(result) if cfg.json else markdown(result))
     return 0

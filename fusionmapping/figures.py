@@ -39,9 +39,10 @@ from typing import TYPE_CHECKING, Any, Literal, Sequence as Seq
 
 import numpy as np
 
-from .errors import ConfigError, bad_frame_spec, frame_out_of_range, no_frame_selected
+from .data.readable import FrameSkips
+from .errors import ConfigError, DataError, bad_frame_spec, frame_out_of_range, no_frame_selected
 from .geometry import project, transform_points
-from .io import atomic_write_bytes, atomic_write_json
+from .io import atomic_write_bytes, atomic_write_json, check_output_dir
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -529,7 +530,7 @@ class FiguresConfig:
     frames: str = "12,40"
     """Frames to draw: comma-separated indices and A:B ranges (end exclusive), e.g. 12,40 or 10:14."""
     out: Path = Path("figures")
-    """Output folder (created)."""
+    """Output folder (created; checked to be writable, with room for the figures, before any work)."""
     variants: tuple[str, ...] = ("none", "ef2+refine")
     """Variants, each ``VARIANT`` or ``VARIANT+refine`` with VARIANT one of none, ef1, ef2, ef3,
     laser-only. The first is the "monocular" column of figure 1, the last the "fused" one."""
@@ -697,13 +698,16 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
         parse_variant(v)
     seq = _open(cfg)
     frames = parse_frames(cfg.frames, len(seq))
+    check_output_dir(cfg.out, need_bytes=_estimated_bytes(len(frames), len(cfg.variants), cfg.formats),
+                     what="figures folder")
+    frames, loaded, skips = _load_frames(seq, frames)
     pcfg = PipelineConfig(stride=cfg.stride, pose_source=cfg.pose_source, compute_emd=cfg.compute_emd)
     results: dict[tuple[int, str], Any] = {}
     t0 = time.perf_counter()
     for v in cfg.variants:
         pipe = build_pipeline(v, checkpoints_dir=cfg.checkpoints_dir, config=pcfg)
         for fi in frames:
-            results[(fi, v)] = pipe.process(seq, fi)
+            results[(fi, v)] = pipe.process(seq, fi, frame=loaded[fi])
             print(f"pipeline {v} frame {fi}: {_metrics_text(results[(fi, v)])}", file=sys.stderr)
     t_pipe = time.perf_counter() - t0
     style = Style(forward_m=cfg.forward_m, max_points=cfg.max_points, dpi=cfg.dpi)
@@ -711,12 +715,40 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
                             formats=cfg.formats)
     manifest = {"sequence": seq.name, "root": str(seq.root), "frames": frames, "variants": list(cfg.variants),
                 "pipeline_seconds": round(t_pipe, 2), "figures": entries, "palette": PALETTE,
+                "num_skipped": skips.count, "skipped_frames": skips.as_json(),
                 "metrics": {f"{fi}/{v}": results[(fi, v)].metrics.as_dict() for fi in frames for v in cfg.variants}}
     atomic_write_json(Path(cfg.out) / "figures.json", manifest)
     for e in entries:
         for name in e["files"]:
             print(Path(cfg.out) / name)
+    if skips.count:
+        print(f"figures: {skips.summary()}", file=sys.stderr)
     return 0
+
+
+BYTES_PER_FIGURE_FILE = 4_000_000
+"""Room asked for per written file (PNG at 150 dpi or PDF with up to 25k points per panel: 0.3-3 MB)."""
+
+
+def _estimated_bytes(num_frames: int, num_variants: int, formats: Seq[str]) -> int:
+    """An upper estimate of what ``figures`` writes: per frame two figures plus two per
+    variant, one grid, in every format."""
+    files = (num_frames * (2 + 2 * num_variants) + 1) * max(1, len(formats))
+    return files * BYTES_PER_FIGURE_FILE
+
+
+def _load_frames(seq: "Sequence", frames: list[int]) -> tuple[list[int], dict[int, Any], FrameSkips]:
+    """Read the chosen frames once: (readable frames, index -> Frame, the skipped ones).
+    An unreadable frame is skipped with one warning line; none readable is an error."""
+    skips = FrameSkips("figures", seq.name)
+    loaded: dict[int, Any] = {}
+    for fi in frames:
+        try:
+            loaded[fi] = seq[fi]
+        except DataError as e:
+            skips.add(fi, e)
+    skips.require_some(len(loaded), getattr(seq, "data_dir", seq.root))
+    return [fi for fi in frames if fi in loaded], loaded, skips
 
 
 __all__ = ["FIGURE_KINDS", "LABELS", "PALETTE", "FiguresConfig", "Style", "build_pipeline", "figure_grid",

@@ -147,7 +147,7 @@ def test_record_session_api_bookmarks_latest_and_failures(seq_root, tmp_path):
     # the trajectory is the GT LiDAR path so far: at frame 4 a strip through both poses
     assert got.frames["/world/trajectory"] == {2, 4}
 
-    # a second session replaces `latest`; a failing producer leaves a readable, marked session
+    # a failing producer leaves a readable, marked session; `latest` stays on the last complete one
     def failing():
         yield results[0]
         raise RuntimeError("frame 3 broke")
@@ -156,7 +156,7 @@ def test_record_session_api_bookmarks_latest_and_failures(seq_root, tmp_path):
     assert second != first
     with pytest.raises(RuntimeError, match="frame 3 broke"):
         record_session(failing(), second)
-    assert (tmp_path / "latest").resolve() == second.resolve()
+    assert (tmp_path / "latest").resolve() == first.resolve()
     run2 = json.loads((second / "run.json").read_text())
     assert run2["status"] == "failed" and run2["num_frames"] == 1 and "frame 3 broke" in run2["error"]
     assert read_rrd(second / "session.rrd").frames["/world/velo/pl_hat"] == {2}
