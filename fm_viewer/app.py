@@ -613,6 +613,8 @@ class ViewerApp:
                     for nodes in self.scene.layer_nodes().values():
                         for h in nodes:
                             h.visible = False
+                    self._clear_panels(op, key.index, bundle.message)
+                self.server.flush()
             else:
                 self._clear_error("frame")
                 self._set_model_error(bundle)
@@ -720,6 +722,20 @@ class ViewerApp:
             self.gui_counts.content = "_choose a variant to label points_"
         notes = list(sf.notes) + (list(m.notes) if m is not None else [])
         self.gui_model_notes.content = ("\n".join(f"- {n}" for n in notes)) if notes else ""
+
+    def _clear_panels(self, op: Opened, index: int, message: str) -> None:
+        """A frame that could not be computed: its 2D panels show a placeholder (never the
+        previous frame's pictures), its metrics and counts are emptied and its note says why."""
+        calib = op.source.seq.calib
+        w = int(op.source.config.panel_width)
+        h = max(32, int(round(w * calib.height / max(1, calib.width))))
+        img = P.placeholder(w, h, f"frame {index}: no data (see the note)")
+        jpeg = P.encode_jpeg(img)
+        for handle in (self.gui_img, self.gui_depth, self.gui_err):
+            P.set_gui_jpeg(handle, img, jpeg)
+        self.gui_metrics.content = f"_frame {index} could not be read: no metrics_"
+        self.gui_counts.content = ""
+        self.gui_model_notes.content = f"- {message}"
 
     def _set_model_error(self, bundle: FrameBundle) -> None:
         if bundle.model_error:

@@ -50,8 +50,20 @@ class ServeConfig(AppConfig):
         return AppConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(AppConfig)})
 
 
+def check_data_root(root: Path, sequence: str | None) -> None:
+    """A data root that is missing or not a folder is said to be so, before anything else."""
+    looked = f" (looked for sequence {sequence!r} there)" if sequence else ""
+    if not root.exists():
+        raise _api.DataError(root, f"data root not found{looked}. " + KITTI_HINT)
+    if not root.is_dir():
+        raise _api.DataError(root, f"data root is not a folder{looked}: point --data-root at the folder "
+                                   "holding the sequences. " + KITTI_HINT)
+
+
 def resolve_sequence(cfg: ServeConfig) -> tuple[Path, str]:
     """(data root, sequence id) to open; raises FusionMappingError when it is not there."""
+    if cfg.data_root is not None:
+        check_data_root(Path(cfg.data_root).expanduser(), cfg.sequence)
     if cfg.sequence is None:
         if cfg.data_root is not None:
             raise _api.ConfigError("--data-root needs --sequence ID (which sequence under it?). " + KITTI_HINT)
@@ -63,8 +75,7 @@ def resolve_sequence(cfg: ServeConfig) -> tuple[Path, str]:
         raise _api.ConfigError(f"sequence {cfg.sequence!r}: no data root given (--data-root) and $KITTI_ROOT "
                                f"is not set. " + KITTI_HINT)
     root = Path(root).expanduser()
-    if not root.is_dir():
-        raise _api.DataError(root, f"data root not found (looked for sequence {cfg.sequence!r} there). " + KITTI_HINT)
+    check_data_root(root, cfg.sequence)
     try:
         ids = _api.available_sequences(root)
     except _api.FusionMappingError as e:

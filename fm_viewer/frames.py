@@ -264,7 +264,10 @@ class FrameSource:
             try:
                 poses, source, note = self.base.poses_world_velo(self.seq)
             except Exception as e:  # noqa: BLE001
-                logger.exception("poses failed")
+                if _is_user_error(e):
+                    logger.warning("poses failed: %s", _one_line(e))
+                else:
+                    logger.exception("poses failed")
                 poses, source, note = None, None, f"poses failed: {_one_line(e)}"
             self._poses = None if poses is None else np.asarray(poses, dtype=np.float64)
             self.poses_source = source if poses is not None else None

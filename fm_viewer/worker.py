@@ -264,7 +264,10 @@ class Precomputer(Generic[K]):
             except Exception as e:  # noqa: BLE001 - any failure is shown in the page, never fatal
                 detail = traceback.format_exc()
                 msg = f"{self._describe(key)}: {type(e).__name__}: {e}" if not _is_user_error(e) else f"{self._describe(key)}: {e}"
-                logger.error("precompute failed for %s\n%s", self._describe(key), detail)
+                if _is_user_error(e):   # expected (a bad file, a missing checkpoint): one line
+                    logger.warning("%s", msg)
+                else:
+                    logger.error("precompute failed for %s\n%s", self._describe(key), detail)
                 result = Failure(message=msg, detail=detail)
                 self.failed += 1
             dt_ms = (time.perf_counter() - t0) * 1e3

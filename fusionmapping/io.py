@@ -48,28 +48,34 @@ def check_output_dir(folder: str | Path, *, need_bytes: int | None = None, what:
     read-only mount is refused even for root.
     """
     folder = Path(folder).expanduser()
-    base = _nearest_existing(folder)
-    if not base.is_dir():
-        raise OutputError(folder, f"cannot create the {what}: {base} is a file, not a folder")
-    st = os.statvfs(base)
-    if st.f_flag & os.ST_RDONLY:
-        raise OutputError(folder, f"cannot write the {what}: {base} is on a read-only file system")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise OutputError(folder, f"cannot write the {what}: {base} is not writable")
-    if need_bytes is not None and st.f_bavail * st.f_frsize < need_bytes:
-        free = st.f_bavail * st.f_frsize
-        raise OutputError(folder, f"not enough free space for the {what}: about {need_bytes / 1e6:.1f} MB "
-                                  f"needed, {free / 1e6:.1f} MB free on {base}")
+    _check_writable(folder, folder, need_bytes, what)
     return folder
 
 
 def check_output_file(path: str | Path, *, need_bytes: int | None = None, what: str = "output file") -> Path:
-    """:func:`check_output_dir` for the folder of ``path``, and ``path`` is not a folder."""
+    """:func:`check_output_dir` for the folder of ``path`` (errors name ``path``), and ``path``
+    is not a folder."""
     path = Path(path).expanduser()
     if path.is_dir():
         raise OutputError(path, f"is a folder; the {what} needs a file name")
-    check_output_dir(path.parent, need_bytes=need_bytes, what=f"folder of the {what}")
+    _check_writable(path.parent, path, need_bytes, what)
     return path
+
+
+def _check_writable(folder: Path, named: Path, need_bytes: int | None, what: str) -> None:
+    """The checks of :func:`check_output_dir` on ``folder``; errors name ``named``."""
+    base = _nearest_existing(folder)
+    if not base.is_dir():
+        raise OutputError(named, f"cannot create the {what}: {base} is a file, not a folder")
+    st = os.statvfs(base)
+    if st.f_flag & os.ST_RDONLY:
+        raise OutputError(named, f"cannot write the {what}: {base} is on a read-only file system")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise OutputError(named, f"cannot write the {what}: {base} is not writable")
+    free = st.f_bavail * st.f_frsize
+    if need_bytes is not None and free < need_bytes:
+        raise OutputError(named, f"not enough free space for the {what}: about {need_bytes / 1e6:.1f} MB "
+                                 f"needed, {free / 1e6:.1f} MB free on {base}")
 
 
 def _write_error(path: Path, e: OSError) -> OutputError:
