@@ -924,7 +924,7 @@ class ViewerApp:
                                               f"({summary.mb_per_frame:.2f} MB/frame); "
                                               f"replay: `fm-viewer replay {summary.session_dir}`")
             except Exception as e:  # noqa: BLE001
-                logger.exception("recording failed")
+                logger.error("recording failed: %s", _one_line(e), exc_info=not _is_user_error(e))
                 self._set_error("record", f"recording failed: {_one_line(e)}")
                 self.gui_record_md.content = ""
 

@@ -8,8 +8,11 @@ Order of the checks (the first that matches wins):
 3. KITTI raw: ``<root>/<date>/<id>/`` or ``<root>/<id>/`` with ``velodyne_points/``, where
    ``<id>`` is the drive folder name (``2011_09_26_drive_0001_sync``).
 
-The id is validated first and every folder and file is resolved and checked to lie inside the
-resolved data root, so ``../../etc``, absolute paths and symlinks that leave the root are refused.
+The id is validated first and every folder and file is checked, by its name, to lie inside the
+resolved data root: ``../../etc`` and absolute paths are refused, while symlinks the user put
+in the data root (``sequences/05 -> /mnt/disk2/05``, frames linked to another disk) are followed.
+A truncated scan or a corrupt image costs only its own frame (see
+:mod:`fusionmapping.data.readable`); a sequence with no readable scan or image is refused.
 """
 
 from __future__ import annotations

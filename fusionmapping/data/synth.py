@@ -1414,6 +1414,11 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping synth") -> in
                          camera_sampling=args.camera_sampling)
     if args.workers < 1:
         raise ConfigError(f"--workers must be at least 1 (got {args.workers})")
+    from ..io import check_output_dir
+
+    # upper estimate per frame: RGB + two 16-bit PNGs uncompressed, a 64-beam scan, the planar scan
+    per_frame = args.width * args.height * (3 + 2 + 2) + (args.lidar_columns or 2083) * 64 * 16 + 64_000
+    check_output_dir(args.out, need_bytes=args.frames * per_frame, what="synthetic sequence folder")
     if Path(sys.argv[0] if sys.argv else "").name in ("fusionmapping", "cli.py"):
         # The `fusionmapping synth` process itself (not a caller of main() in its own process,
         # such as a test): it only ray-casts, so Open3D loads without its GUI (0.8 s sooner).
