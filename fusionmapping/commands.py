@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from .errors import ConfigError, FusionMappingError, frame_out_of_range
+from .errors import ConfigError, DataError, FusionMappingError, frame_out_of_range
 
 
 @dataclass
@@ -33,7 +33,8 @@ class InfoConfig:
     frame: int | None = None
     """Also load this frame and report its image and scan (point count, ranges, ground truth)."""
     check: bool = False
-    """Read every image and scan once and stop at the first bad file (slow on long sequences)."""
+    """Read every image and scan once; fail (exit 2) naming every unreadable frame and the first
+    one's problem (slow on long sequences)."""
 
 
 def _resolve(cfg: InfoConfig) -> tuple[Path, str]:
@@ -112,7 +113,7 @@ def _human(info: dict) -> str:
 
 def info_main(cfg: InfoConfig) -> dict:
     """Build the ``info`` dictionary for ``cfg`` (raises FusionMappingError on bad input)."""
-    from .data import describe, open_sequence
+    from .data import describe, open_sequence, readable_frames
 
     root, sequence = _resolve(cfg)
     seq = open_sequence(root, sequence)
@@ -120,9 +121,12 @@ def info_main(cfg: InfoConfig) -> dict:
     if cfg.frame is not None:
         info["frame"] = _frame_summary(seq, cfg.frame)
     if cfg.check:
-        for i in range(len(seq)):
-            seq.load_frame(i)
-        info["checked_frames"] = len(seq)
+        ok, bad = readable_frames(seq, decode=True)
+        if bad:
+            i, why = bad[0]
+            raise DataError(seq.data_dir, f"{len(bad)} of {len(seq)} frames cannot be read "
+                                          f"(frames {', '.join(str(j) for j, _ in bad[:20])}); first: frame {i}: {why}")
+        info["checked_frames"] = len(ok)
     return info
 
 

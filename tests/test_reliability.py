@@ -95,7 +95,7 @@ def _one_error_line(err: str, *needles: str) -> str:
 
 # ---- 1. a bad frame costs one frame -----------------------------------------------------------
 
-def test_truncated_bin_and_garbage_png_cost_only_their_frames(raw):
+def test_truncated_bin_and_garbage_png_cost_only_their_frames(raw, capsys):
     root, d = raw
     good = open_sequence(root, DRIVE)
     expected = {i: good[i] for i in (0, 3, 5)}
@@ -117,6 +117,9 @@ def test_truncated_bin_and_garbage_png_cost_only_their_frames(raw):
     assert [i for i, _ in skipped] == [2, 4]
     assert "0000000002.png" in skipped[0][1] and "0000000004.bin" in skipped[1][1]
     assert readable_frames(seq, [5, 4, 3], decode=True) == ([5, 3], [(4, skipped[1][1])])
+    # `info --check` names every unreadable frame
+    assert cli.main(["info", "--data-root", str(root), "--sequence", DRIVE, "--check"]) == 2
+    _one_error_line(capsys.readouterr().err, "2 of 6 frames cannot be read (frames 2, 4)", "0000000002.png")
 
 
 def test_first_frame_corrupt_still_opens_and_no_readable_frame_is_refused(raw, capsys):

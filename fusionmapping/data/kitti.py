@@ -514,6 +514,6 @@ def list_frames(data_dir: Path, image_dir: Path, scan_dir: Path) -> tuple[list[P
     if len(problems) == len(scans):
         raise DataError(scan_dir, f"no readable scan among its {len(scans)} scans (first: {problems[0]})")
     if problems:
-        log.warning("%s: %d of %d scans cannot be read; those frames will be skipped (first: %s)",
-                    scan_dir, len(problems), len(scans), problems[0])
+        warn_once(f"{scan_dir}:{len(problems)}", f"{scan_dir}: {len(problems)} of {len(scans)} scans cannot be read; "
+                  f"those frames will be skipped (first: {problems[0]})")
     return images, scans
