@@ -44,8 +44,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..errors import CheckpointError, ConfigError
-from .resnet import ResNet, ResNetName, stage_channels
+from .mobilenet import IMAGENET_MEAN, IMAGENET_STD, MobileNetV2, mobilenet_stage_channels
+from .resnet import BLOCKS_PER_LAYER, ResNet, stage_channels
 
+EncoderName = Literal["resnet18", "resnet34", "mobilenetv2"]
+ENCODERS: tuple[str, ...] = (*BLOCKS_PER_LAYER, "mobilenetv2")
 FusionVariant = Literal["none", "ef1", "ef2", "ef3"]
 FUSION_VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3")
 FUSION_STAGES: dict[str, int] = {"none": 0, "ef1": 1, "ef2": 2, "ef3": 3}
@@ -64,8 +67,9 @@ class DepthNetConfig:
 
     fusion: FusionVariant = "ef2"
     """Early-fusion variant: ``none`` (Monodepth2 baseline), ``ef1``, ``ef2`` (the paper's pick), ``ef3``."""
-    encoder: ResNetName = "resnet18"
-    """ResNet depth of both branches."""
+    encoder: EncoderName = "resnet18"
+    """Trunk of both branches: ResNet-18/34 (the paper's, Monodepth2's) or MobileNetV2 (about 5x
+    cheaper; ImageNet weights available offline, see :mod:`.pretrained`)."""
     width_mult: float = 1.0
     """Channel multiplier for encoder and decoder (1.0 = torchvision/Monodepth2 widths; 0.25 for tiny models)."""
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
@@ -88,6 +92,8 @@ class DepthNetConfig:
     """Input width the network is trained and run at (pixels)."""
 
     def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"unknown encoder {self.encoder!r}; choose one of {list(ENCODERS)}")
         if self.fusion not in FUSION_STAGES:
             raise ConfigError(f"unknown fusion variant {self.fusion!r}; choose one of {list(FUSION_VARIANTS)}")
         if not 1 <= self.num_scales <= 5:
@@ -160,15 +166,24 @@ def encode_mask(mask_depth_m: Tensor, near_m: float) -> Tensor:
     return torch.where(valid, inv.clamp(max=1.0), torch.zeros_like(mask_depth_m))
 
 
-class FusionEncoder(nn.Module):
-    """Image ResNet with a 3D-Mask ResNet summed in after each of the first ``fusion_stages`` stages."""
+def make_trunk(encoder: str, *, in_channels: int, width_mult: float, num_stages: int = 5) -> ResNet | MobileNetV2:
+    """A five-stage trunk (``stage(i, x)`` halves the resolution i times) of the named encoder."""
+    if encoder == "mobilenetv2":
+        return MobileNetV2(in_channels=in_channels, width_mult=width_mult, num_stages=num_stages)
+    return ResNet(encoder, in_channels=in_channels, width_mult=width_mult, num_stages=num_stages)  # type: ignore[arg-type]
 
-    def __init__(self, encoder: ResNetName, *, width_mult: float, fusion_stages: int):
+
+class FusionEncoder(nn.Module):
+    """Image trunk with a 3D-Mask trunk of the same kind summed in after each of the first
+    ``fusion_stages`` stages."""
+
+    def __init__(self, encoder: str, *, width_mult: float, fusion_stages: int):
         super().__init__()
         self.fusion_stages = fusion_stages
-        self.channels = stage_channels(width_mult)
-        self.image = ResNet(encoder, in_channels=3, width_mult=width_mult)
-        self.mask = (ResNet(encoder, in_channels=1, width_mult=width_mult, num_stages=fusion_stages)
+        self.channels = (mobilenet_stage_channels(width_mult) if encoder == "mobilenetv2"
+                         else stage_channels(width_mult))
+        self.image = make_trunk(encoder, in_channels=3, width_mult=width_mult)
+        self.mask = (make_trunk(encoder, in_channels=1, width_mult=width_mult, num_stages=fusion_stages)
                      if fusion_stages > 0 else None)
 
     def forward(self, image: Tensor, mask: Tensor | None) -> list[Tensor]:
@@ -241,13 +256,18 @@ class FusionDepthNet(nn.Module):
     resolution of at least 64x64, multiple of 32 or not (the one in ``config`` is what it was
     trained at)."""
 
-    # ImageNet-ish statistics Monodepth2 normalises with (kept so torchvision weights fit).
+    # ImageNet-ish statistics Monodepth2 normalises ResNet inputs with (kept so torchvision
+    # weights fit); MobileNetV2 gets the per-channel ImageNet statistics its weights expect.
     IMAGE_MEAN = 0.45
     IMAGE_STD = 0.225
 
     def __init__(self, config: DepthNetConfig):
         super().__init__()
         self.config = config
+        mean, std = ((IMAGENET_MEAN, IMAGENET_STD) if config.encoder == "mobilenetv2"
+                     else ((self.IMAGE_MEAN,) * 3, (self.IMAGE_STD,) * 3))
+        self.register_buffer("image_mean", torch.tensor(mean).reshape(1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(std).reshape(1, 3, 1, 1), persistent=False)
         dec = tuple(max(8, int(round(c * config.width_mult))) for c in config.decoder_channels)
         self.encoder = FusionEncoder(config.encoder, width_mult=config.width_mult,
                                      fusion_stages=config.fusion_stages)
@@ -281,9 +301,9 @@ class FusionDepthNet(nn.Module):
                 raise ValueError(f"mask_depth_m must be {(image.shape[0], 1, *image.shape[2:])}, "
                                  f"got {tuple(mask_depth_m.shape)}")
             mask = encode_mask(mask_depth_m, self.config.mask_near_m)  # (B, 1, H, W)
-        x = (image - self.IMAGE_MEAN) / self.IMAGE_STD
-        if self.encoder.image.conv1.weight.is_contiguous(memory_format=torch.channels_last) \
-                and not self.encoder.image.conv1.weight.is_contiguous():
+        x = (image - self.image_mean) / self.image_std
+        first = next(self.encoder.image.parameters())  # the first convolution's weight
+        if first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous():
             # model.to(memory_format=torch.channels_last): feed NHWC too (much faster oneDNN
             # convolutions and max-pooling on CPUs)
             x = x.contiguous(memory_format=torch.channels_last)
