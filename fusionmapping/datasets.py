@@ -10,9 +10,13 @@ sources ``t - 1`` and ``t + 1``:
   transform taking target-camera points into each source camera (what the warp needs);
 * the 3D-Mask drawn directly at network resolution (laser scan -> :func:`build_mask` with the
   scaled calibration), metres, 0 = unmasked;
-* optionally a sparse LiDAR depth image at network resolution (for the optional LiDAR term).
+* optionally a sparse LiDAR depth image at network resolution (for the optional LiDAR term);
+* ``photometric``: whether the platform moved enough between the target and each source for the
+  photometric loss (Monodepth2 leaves static frames out of training; here a static target still
+  serves the LiDAR term when there is one, and is left out otherwise).
 
-No augmentation: a horizontal flip would need the poses mirrored too (DESIGN.md).
+Augmentation happens on whole batches (:mod:`fusionmapping.augment`). :class:`MixedDepthDataset`
+concatenates the datasets of several training sources (:mod:`fusionmapping.sources`).
 """
 
 from __future__ import annotations
@@ -53,6 +57,12 @@ class DepthBatch:
     """(B, 1, H, W) float32 3D-Mask depth (metres, 0 = unmasked); None when not requested."""
     lidar_depth_m: Tensor | None = None
     """(B, 1, H, W) float32 sparse LiDAR depth (0 = no point), when requested."""
+    photometric: Tensor | None = None
+    """(B,) bool: the platform moved between the target and every source (the photometric loss
+    applies); None: every sample."""
+    network_image: Tensor | None = None
+    """(B, 3, H, W) float32 what the network sees, when it differs from ``image`` (colour
+    augmentation: the loss compares the un-augmented images, as in Monodepth2)."""
 
     def to(self, device: torch.device | str) -> "DepthBatch":
         return DepthBatch(**{f.name: (None if getattr(self, f.name) is None
@@ -163,6 +173,11 @@ class DepthDataset(torch.utils.data.Dataset):
         with_mask: build the 3D-Mask (not needed by the ``none`` variant).
         with_lidar: also return the sparse LiDAR depth image.
         limit: use only the first ``limit`` frames of the sequence (None: all).
+        frames: the frames training may use (None: all); a target needs itself and its sources
+            among them, so an evaluation-only frame is never even a source.
+        min_motion_m: a target is ``photometric`` when the camera moved at least this far (metres)
+            towards each source; targets below it are kept for the LiDAR term only, or left out
+            when there is none.
         cache_frames: keep the resized images and masks of this many recently used frames in
             memory (each frame serves as target and as source; 0 disables the cache). A 192 x 640
             frame costs about 0.9 MB.
@@ -171,7 +186,7 @@ class DepthDataset(torch.utils.data.Dataset):
     def __init__(self, sequence: Sequence, poses_world_cam2: np.ndarray, *, height: int, width: int,
                  mask_fn: MaskFn | None = None, source_offsets: tuple[int, ...] = (-1, 1),
                  with_mask: bool = True, with_lidar: bool = False, limit: int | None = None,
-                 cache_frames: int = 512):
+                 frames: np.ndarray | None = None, min_motion_m: float = 0.0, cache_frames: int = 512):
         poses = np.asarray(poses_world_cam2, dtype=np.float64)
         n = len(sequence)
         if poses.shape != (len(sequence), 4, 4):
@@ -192,7 +207,24 @@ class DepthDataset(torch.utils.data.Dataset):
         self.source_offsets = tuple(source_offsets)
         self.with_mask = with_mask
         self.with_lidar = with_lidar
-        self.targets = np.arange(lo, n - hi)
+        targets = np.arange(lo, n - hi)
+        if frames is not None:
+            allowed = np.zeros(len(sequence), dtype=bool)
+            allowed[np.asarray(frames, dtype=np.int64)] = True
+            targets = targets[np.all([allowed[targets + o] for o in (0, *source_offsets)], axis=0)]
+        # camera travel (m) from each target to its nearest-travelled source
+        motion = np.min([np.linalg.norm(poses[targets + o, :3, 3] - poses[targets, :3, 3], axis=1)
+                         for o in source_offsets], axis=0)
+        moving = motion >= min_motion_m
+        if not with_lidar:
+            targets, moving = targets[moving], moving[moving]
+        self.num_static = int((~moving).sum()) if with_lidar else int(len(motion) - len(targets))
+        if len(targets) == 0:
+            raise DataError(getattr(sequence, "root", None),
+                            f"sequence {sequence.name!r}: no training sample left (every target lacks a usable "
+                            f"neighbour or stands still, < {min_motion_m} m)")
+        self.targets = targets
+        self.moving = moving
         self._cache: OrderedDict[int, _FrameTensors] = OrderedDict()
         self.cache_frames = int(cache_frames)
 
@@ -231,7 +263,17 @@ class DepthDataset(torch.utils.data.Dataset):
         return DepthBatch(image=_to_float(target.image), sources=sources, K=target.K,
                           T_source_target=torch.from_numpy(T.astype(np.float32)),
                           mask_depth_m=target.mask, index=torch.tensor(t, dtype=torch.int64),
-                          lidar_depth_m=target.lidar)
+                          lidar_depth_m=target.lidar, photometric=torch.tensor(bool(self.moving[i])))
+
+
+class MixedDepthDataset(torch.utils.data.ConcatDataset):
+    """The samples of several :class:`DepthDataset` (one per training source), in order, with
+    the sampling probability of each (None: all equally likely)."""
+
+    def __init__(self, datasets: list[DepthDataset], probabilities: np.ndarray | None = None):
+        super().__init__(datasets)
+        self.parts = datasets
+        self.probabilities = probabilities
 
 
 @dataclass

@@ -17,6 +17,7 @@ All functions are batch-agnostic: nothing depends on the batch size or is precom
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -37,8 +38,16 @@ class DepthLossConfig:
     """Per-pixel minimum over source frames (else their average)."""
     automask: bool = True
     """Drop pixels whose identity (unwarped) reprojection error is lower than the warped one."""
+    photometric_weight: float = 1.0
+    """Weight of the photometric term (1: the paper's self-supervision; 0 leaves the smoothness,
+    LiDAR and 3D-Mask terms)."""
     lidar_weight: float = 0.0
-    """Weight of the optional sparse-LiDAR L1 depth term (0 = purely self-supervised, the paper)."""
+    """Weight of the optional sparse-LiDAR depth term (0 = purely self-supervised, the paper). The
+    training platform carries the LiDAR, so this departs from the paper's self-supervision but not
+    from what the platform has."""
+    lidar_error: Literal["abs", "log"] = "abs"
+    """LiDAR term per pixel: ``abs`` = |d - r| in metres (far points weigh most), ``log`` =
+    |log d - log r| (a relative error, as AbsRel measures)."""
     mask_weight: float = 0.0
     """Weight of an optional 3D-Mask consistency term: mean relative error ``|d - m| / m`` of the
     prediction on the pixels where the 3D-Mask gives F_est the laser's depth m (0 = off, the
@@ -49,7 +58,7 @@ class DepthLossConfig:
 
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ConfigError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
-        if self.smoothness_weight < 0 or self.lidar_weight < 0 or self.mask_weight < 0:
+        if min(self.smoothness_weight, self.lidar_weight, self.mask_weight, self.photometric_weight) < 0:
             raise ConfigError("loss weights must be non-negative")
 
 
@@ -204,20 +213,32 @@ def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
 # -- the loss -------------------------------------------------------------------------------
 
 
-def _sparse_depth_error(depth_m: Tensor, reference_m: Tensor, *, relative: bool = False) -> Tensor:
-    """Mean ``|d - r|`` (``relative``: ``|d - r| / r``) over the pixels where the reference depth
-    ``reference_m`` (B, 1, H, W) is > 0; 0 where it has none."""
+def _sparse_depth_error(depth_m: Tensor, reference_m: Tensor, *, error: str = "abs") -> Tensor:
+    """Mean per-pixel error over the pixels where the reference depth ``reference_m`` (B, 1, H, W)
+    is > 0 (0 where it has none): ``abs`` |d - r|, ``relative`` |d - r| / r, ``log`` |log d - log r|."""
     valid = reference_m > 0
     if not bool(valid.any()):
         return depth_m.new_zeros(())
-    r = reference_m[valid]
-    err = (depth_m[valid] - r).abs()
-    return (err / r if relative else err).mean()
+    r, d = reference_m[valid], depth_m[valid]
+    if error == "log":
+        return (torch.log(d) - torch.log(r)).abs().mean()
+    err = (d - r).abs()
+    return (err / r if error == "relative" else err).mean()
+
+
+def _masked_mean(per_pixel: Tensor, samples: Tensor | None) -> Tensor:
+    """Mean of (B, ...) ``per_pixel`` over the samples flagged in ``samples`` (B,) bool (None: all)."""
+    if samples is None or bool(samples.all()):
+        return per_pixel.mean()
+    per_sample = per_pixel.reshape(per_pixel.shape[0], -1).mean(1)
+    w = samples.to(per_sample.dtype)
+    return (per_sample * w).sum() / w.sum().clamp(min=1.0)
 
 
 def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor, K: Tensor,
                          T_source_target: Tensor, config: DepthLossConfig,
-                         lidar_depth_m: Tensor | None = None, mask_depth_m: Tensor | None = None) -> LossTerms:
+                         lidar_depth_m: Tensor | None = None, mask_depth_m: Tensor | None = None,
+                         photometric_samples: Tensor | None = None) -> LossTerms:
     """Monodepth2's loss with external poses.
 
     Args:
@@ -229,6 +250,8 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
         config: weights.
         lidar_depth_m: (B, 1, H, W) sparse LiDAR depth (0 = no point); used if lidar_weight > 0.
         mask_depth_m: (B, 1, H, W) 3D-Mask depth (0 = unmasked); used if mask_weight > 0.
+        photometric_samples: (B,) bool, the samples the photometric term covers (the others stood
+            still); None: all.
     """
     S = sources.shape[1]
     H, W = target.shape[-2:]
@@ -253,27 +276,30 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
             both = torch.cat([ident, reproj], 1)  # (B, S' + S, H, W)
             best, idx = both.min(1)
             use = idx >= ident.shape[1]  # the warped source won
-            photometric = photometric + best.mean()  # masked pixels contribute their (constant) identity error
+            # masked pixels contribute their (constant) identity error
+            photometric = photometric + _masked_mean(best, photometric_samples)
             if scale == 0:
                 kept = use.float().mean()
         else:
-            photometric = photometric + reproj.min(1).values.mean()
+            photometric = photometric + _masked_mean(reproj.min(1).values, photometric_samples)
         image_s = target if disp.shape[-2:] == (H, W) else F.interpolate(
             target, size=disp.shape[-2:], mode="bilinear", align_corners=False)
         smooth = smooth + edge_aware_smoothness(disp, image_s) / (2 ** scale)
     n = len(output.disp)
     photometric, smooth = photometric / n, smooth / n
-    total = photometric + config.smoothness_weight * smooth
+    if photometric_samples is not None and not bool(photometric_samples.any()):
+        photometric = photometric * 0.0
+    total = config.photometric_weight * photometric + config.smoothness_weight * smooth
     lidar = mask = target.new_zeros(())
     if config.lidar_weight > 0:
         if lidar_depth_m is None:
             raise ValueError("lidar_weight > 0 needs lidar_depth_m in the batch")
-        lidar = _sparse_depth_error(output.depth_full_m, lidar_depth_m)
+        lidar = _sparse_depth_error(output.depth_full_m, lidar_depth_m, error=config.lidar_error)
         total = total + config.lidar_weight * lidar
     if config.mask_weight > 0:
         if mask_depth_m is None:
             raise ValueError("mask_weight > 0 needs the 3D-Mask in the batch (a fused variant)")
-        mask = _sparse_depth_error(output.depth_full_m, mask_depth_m, relative=True)
+        mask = _sparse_depth_error(output.depth_full_m, mask_depth_m, error="relative")
         total = total + config.mask_weight * mask
     return LossTerms(total=total, photometric=photometric, smoothness=smooth, lidar=lidar, mask=mask,
                      automask_fraction=kept)

@@ -62,8 +62,9 @@ from .diagnostics import crop_map_to_view
 from .io import atomic_write_json
 from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
     refine_loss, save_refine_checkpoint
+from .sources import sample_probabilities
 from .train import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
-    seed_everything, batch_indices, open_training_data
+    seed_everything, batch_indices, open_training_sources
 
 logger = logging.getLogger(__name__)
 
@@ -445,19 +446,25 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     if sequence is None:
         if not dist.is_main:
             barrier(dist)
-        sequence, poses_cam2 = open_training_data(config.data)
+        sources = [(s.sequence, s.poses_world_cam2 @ s.sequence.calib.T_cam2_velo, s.frames.tolist(), s.spec.weight)
+                   for s in open_training_sources(config.data, say)]
         if dist.is_main:
             barrier(dist)
-        poses_velo = poses_cam2 @ sequence.calib.T_cam2_velo
-    elif poses_velo is None:
-        from .train import camera_poses
+    else:
+        if poses_velo is None:
+            from .train import camera_poses
 
-        poses_velo = camera_poses(sequence, config.data.poses) @ sequence.calib.T_cam2_velo
-    n = len(sequence) if config.data.max_frames is None else min(len(sequence), config.data.max_frames)
+            poses_velo = camera_poses(sequence, config.data.poses) @ sequence.calib.T_cam2_velo
+        n = len(sequence) if config.data.max_frames is None else min(len(sequence), config.data.max_frames)
+        sources = [(sequence, poses_velo, list(range(n)), 1.0)]
     t0 = time.perf_counter()
-    frames = prepare_frames(config, depth_net, sequence, np.asarray(poses_velo), list(range(n)), report=say)
+    per_source = [prepare_frames(config, depth_net, seq, np.asarray(poses), indices, report=say)
+                  for seq, poses, indices, _ in sources]
+    frames = [f for part in per_source for f in part]
+    probabilities = sample_probabilities([w for *_, w in sources], [len(part) for part in per_source])
     prep_s = time.perf_counter() - t0
-    say(f"prepared {len(frames)} frames of {sequence.name!r} behind {config.depth_ckpt} ({variant}, "
+    names = ", ".join(repr(seq.name) for seq, *_ in sources)
+    say(f"prepared {len(frames)} frames of {names} behind {config.depth_ckpt} ({variant}, "
         f"{resolution[0]}x{resolution[1]}): {sum(len(f.pl_hat) for f in frames)} points "
         f"({sum(int(f.supervised.sum()) for f in frames)} supervised by Map_t) in {prep_s:.1f} s")
 
@@ -489,7 +496,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
                                           "world_size": dist.world_size})
 
     schedule = dict(num_samples=len(frames), batch_size=config.frames_per_step, world_size=dist.world_size,
-                    seed=config.seed)
+                    seed=config.seed, probabilities=probabilities)
     losses: list[float] = []
     step, last = start, None
     bar = tqdm(total=config.steps, initial=start, unit="step", dynamic_ncols=True, desc=f"train-refine {variant}",

@@ -199,7 +199,8 @@ def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_p
 def test_two_process_ddp_with_gloo(synth_root, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "fusionmapping.cli", "train-depth", *_data_args(synth_root), "--poses", "gt", *TINY,
+           "-m", "fusionmapping.cli", "train-depth", "--poses", "gt", *TINY,
+           "--source", f"{synth_root}:00:0:6@2", "--source", f"{synth_root}:00",  # two weighted sources
            "--batch-size", "1", "--fusion", "ef2", "--steps", "3", "--run-dir", str(run), "--device", "cpu",
            "--no-cost-probe"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -208,6 +209,8 @@ def test_two_process_ddp_with_gloo(synth_root, tmp_path):
     info = json.loads((run / "run.json").read_text())
     assert info["world_size"] == 2 and info["final_step"] == 3
     assert info["ddp_replicas_in_sync"] is True
+    resolved = json.loads((run / "config.json").read_text())["data_resolved"]
+    assert [r["samples"] for r in resolved] == [4, len(open_sequence(synth_root, "00")) - 2]
     assert load_checkpoint(run / "checkpoints" / "last.pt").step == 3
     assert proc.stdout.count('"final_step": 3') == 1  # only rank 0 reports
 

@@ -1,0 +1,143 @@
+"""Training sources: which sequences, frames and sampling weights a training run draws from.
+
+A source is written ``ROOT:SEQ[:A:B][@W]``: a data root (KITTI odometry, KITTI raw or synthetic;
+``$VARS`` and ``~`` are expanded), a sequence id, an optional frame range ``A:B`` (B exclusive)
+and a sampling weight ``W`` (default 1: every sample of every source is equally likely; 2 makes
+each sample of that source twice as likely). ``train-depth`` and ``train-refine`` take any number
+of them (``--source``, repeatable) or a source-list file (``--sources-file``, one per line, ``#``
+comments), e.g. the paper's KITTI odometry setup::
+
+    $KITTI_ROOT:00
+    $KITTI_ROOT:01
+    ...
+    $KITTI_ROOT:10
+
+Frames that are for evaluation only (:mod:`fusionmapping.data.splits`) never reach training: a
+source whose explicit range covers one is refused, a source without a range leaves them out.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .errors import ConfigError, DataError
+
+SOURCE_SYNTAX = "ROOT:SEQ[:A:B][@W]"
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """One training source as written on the command line."""
+
+    root: Path | None
+    """Data root; None: the bundled synthetic sequence."""
+    sequence: str | None
+    """Sequence id under the root."""
+    frames: str | None = None
+    """Frame range ``A:B`` (B exclusive); None: every frame."""
+    weight: float = 1.0
+    """Sampling weight of each of this source's samples."""
+
+    def __str__(self) -> str:
+        s = f"{self.root if self.root is not None else '<bundled>'}:{self.sequence}"
+        return s + (f":{self.frames}" if self.frames else "") + (f"@{self.weight:g}" if self.weight != 1 else "")
+
+
+def parse_source(text: str, *, where: str = "--source") -> SourceSpec:
+    """``ROOT:SEQ[:A:B][@W]`` -> :class:`SourceSpec`; :class:`ConfigError` naming ``where`` otherwise."""
+    raw = text
+    text = os.path.expanduser(os.path.expandvars(text.strip()))
+    weight = 1.0
+    if "@" in text:
+        text, w = text.rsplit("@", 1)
+        try:
+            weight = float(w)
+        except ValueError:
+            weight = float("nan")
+        if not weight > 0 or not np.isfinite(weight):
+            raise ConfigError(f"{where} {raw!r}: the weight after '@' must be a positive number, got {w!r}")
+    parts = text.split(":")
+    if len(parts) not in (2, 4) or not parts[0] or not parts[1]:
+        raise ConfigError(f"{where} {raw!r}: expected {SOURCE_SYNTAX}, e.g. $KITTI_ROOT:05:0:500@2")
+    if "$" in parts[0]:
+        raise ConfigError(f"{where} {raw!r}: {parts[0]!r} names an environment variable that is not set")
+    frames = f"{parts[2]}:{parts[3]}" if len(parts) == 4 else None
+    return SourceSpec(root=Path(parts[0]), sequence=parts[1], frames=frames, weight=weight)
+
+
+def read_sources_file(path: Path) -> list[SourceSpec]:
+    """The sources listed in a text file, one ``ROOT:SEQ[:A:B][@W]`` per line (``#`` comments)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: sources file not found")
+    specs = []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            specs.append(parse_source(line, where=f"{path}:{n}:"))
+    if not specs:
+        raise ConfigError(f"{path}: lists no source")
+    return specs
+
+
+@dataclass
+class TrainingSource:
+    """An opened source: its sequence, camera poses and the frames training may use."""
+
+    spec: SourceSpec
+    sequence: object
+    """The :class:`~fusionmapping.data.types.Sequence`."""
+    poses_world_cam2: np.ndarray
+    """(N, 4, 4) camera-2-to-world poses of every frame of the sequence."""
+    frames: np.ndarray
+    """(F,) int64 indices of the frames training may use (range, evaluation-only rule applied)."""
+    left_out: dict[str, int] = field(default_factory=dict)
+    """Why frames of the range were left out, and how many."""
+
+
+def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingSource:
+    """Open a source's sequence, get its poses, and choose the frames training may use."""
+    from .data import open_sequence
+    from .data.splits import evaluation_only
+    from .evaluate import parse_frames
+    from .train import camera_poses
+
+    if spec.root is None:
+        from .data.synth import default_sequence
+
+        root, seq_id = default_sequence()
+    else:
+        root, seq_id = spec.root, spec.sequence
+    sequence = open_sequence(root, seq_id)
+    n = len(sequence)
+    try:
+        frames = np.asarray(parse_frames(spec.frames, n), dtype=np.int64)
+    except ConfigError as e:
+        raise ConfigError(f"source {spec}: {e}") from None
+    eval_only, why = evaluation_only(sequence)
+    left_out: dict[str, int] = {}
+    if eval_only[frames].any():
+        hit = frames[eval_only[frames]]
+        if spec.frames is not None:
+            raise ConfigError(f"source {spec}: frames {hit[0]}-{hit[-1]} of {sequence.name!r} are evaluation only "
+                              f"({why}); choose a range of development frames")
+        left_out[why] = int(len(hit))
+        frames = frames[~eval_only[frames]]
+    if len(frames) == 0:
+        raise DataError(getattr(sequence, "root", None), f"source {spec}: no frame left to train on")
+    return TrainingSource(spec=spec, sequence=sequence, poses_world_cam2=camera_poses(sequence, poses),
+                          frames=frames, left_out=left_out)
+
+
+def sample_probabilities(weights: list[float], counts: list[int]) -> np.ndarray | None:
+    """(sum(counts),) probability of each sample, sample j of source s weighing ``weights[s]``;
+    None when every weight is 1 (plain concatenation: the sampler walks permutations instead)."""
+    if all(w == 1.0 for w in weights):
+        return None
+    p = np.concatenate([np.full(c, w, dtype=np.float64) for w, c in zip(weights, counts)])
+    return p / p.sum()
