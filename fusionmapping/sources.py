@@ -14,6 +14,7 @@ comments), e.g. the paper's KITTI odometry setup::
 
 Frames that are for evaluation only (:mod:`fusionmapping.data.splits`) never reach training: a
 source whose explicit range covers one is refused, a source without a range leaves them out.
+Unreadable frames (:mod:`fusionmapping.data.readable`) are left out with one warning line each.
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ class TrainingSource:
 def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingSource:
     """Open a source's sequence, get its poses, and choose the frames training may use."""
     from .data import open_sequence
+    from .data.readable import FrameSkips, readable_frames
     from .data.splits import evaluation_only
     from .evaluate import parse_frames
     from .train import camera_poses
@@ -128,6 +130,11 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
                               f"({why}); choose a range of development frames")
         left_out[why] = int(len(hit))
         frames = frames[~eval_only[frames]]
+    ok, unreadable = readable_frames(sequence, frames)
+    if unreadable:
+        FrameSkips("train", sequence.name).extend(unreadable)  # one warning line each
+        left_out["unreadable"] = len(unreadable)
+        frames = np.asarray(ok, dtype=np.int64)
     if len(frames) == 0:
         raise DataError(getattr(sequence, "root", None), f"source {spec}: no frame left to train on")
     return TrainingSource(spec=spec, sequence=sequence, poses_world_cam2=camera_poses(sequence, poses),

@@ -154,3 +154,32 @@ def test_viewer_opens_real_04_with_the_shipped_weights(tmp_path):
         assert app.scene.clouds["map"].visible and len(app.scene.clouds["map"].points) > 10_000
     finally:
         app.stop()
+
+
+@pytest.mark.slow
+def test_train_depth_leaves_out_an_unreadable_frame(tmp_path, capsys, caplog, monkeypatch):
+    """A copy of the raw drive's frames 0-7 whose frame 4 scan is 7 bytes short: training goes on
+    without it (and without the targets that would need it as a source) and says so."""
+    import shutil
+
+    monkeypatch.setenv("FM_CACHE_DIR", str(tmp_path / "cache"))
+    date = RAW_ROOT / "2011_09_26"
+    dst = tmp_path / "raw" / "2011_09_26"
+    for sub in ("image_02/data", "velodyne_points/data"):
+        (dst / RAW_DRIVE / sub).mkdir(parents=True)
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
+        shutil.copy(date / name, dst / name)
+    for i in range(8):
+        for sub, ext in (("image_02/data", "png"), ("velodyne_points/data", "bin")):
+            shutil.copy(date / RAW_DRIVE / sub / f"{i:010d}.{ext}", dst / RAW_DRIVE / sub / f"{i:010d}.{ext}")
+    bad = dst / RAW_DRIVE / "velodyne_points" / "data" / "0000000004.bin"
+    bad.write_bytes(bad.read_bytes()[:-7])
+    run = tmp_path / "run"
+    with caplog.at_level("WARNING"):
+        assert cli.main(["train-depth", *TINY, "--fusion", "ef2", "--steps", "1", "--run-dir", str(run),
+                         "--source", f"{tmp_path / 'raw'}:{RAW_DRIVE}"]) == 0
+    assert "1 frames left out (unreadable)" in capsys.readouterr().out
+    assert sum(r.getMessage().startswith("train: skipping frame 4") and "0000000004.bin" in r.getMessage()
+               for r in caplog.records) == 1  # (odometry says so once more: kiss-icp bridges the gap)
+    resolved = json.loads((run / "config.json").read_text())["data_resolved"]
+    assert resolved["samples"] == 3  # targets 1, 2 and 6: every other one needs frame 4
