@@ -14,7 +14,7 @@ Library use::
 Modules: ``app`` (wiring, threads, GUI), ``state`` (pure state logic), ``scene`` (3D layers),
 ``panels`` (2D panels), ``frames`` (what a frame looks like to the viewer), ``worker``
 (background precompute + LRU cache), ``bench`` (``python -m fm_viewer.bench``). fm_viewer
-reaches fusionmapping only through its public API (``fm_viewer._api``).
+reaches fusionmapping only through its public API (``import fusionmapping as fm``).
 
 Names are imported lazily so that ``import fm_viewer`` (e.g. for ``fm-viewer replay``) loads
 neither viser nor torch.

@@ -33,7 +33,8 @@ import numpy as np
 import viser
 from viser import uplot
 
-from . import _api
+import fusionmapping as fm
+
 from . import panels as P
 from .frames import FrameBundle, FrameSource, ModelRunner, SourceConfig
 from .scene import SceneLayers
@@ -116,26 +117,14 @@ def available_variants(checkpoints: Path | None) -> list[str]:
     ``laser-only`` (no network), in the paper's order."""
     out = []
     for v in VARIANTS:
-        if v == "laser-only" or _depth_ckpt(checkpoints, v).is_file():
+        if v == "laser-only" or fm.checkpoint_path("depth", v, checkpoints).is_file():
             out.append(v)
     return out
 
 
-def _weights_dir(checkpoints: Path | None) -> Path:
-    return Path(checkpoints) if checkpoints is not None else Path(_api.WEIGHTS_DIR)
-
-
-def _depth_ckpt(checkpoints: Path | None, variant: str) -> Path:
-    return _weights_dir(checkpoints) / f"depth_{variant}.pt"
-
-
-def _refine_ckpt(checkpoints: Path | None, variant: str) -> Path:
-    return _weights_dir(checkpoints) / f"refine_{variant}.pt"
-
-
 def pipeline_factory(config: AppConfig):
     """variant, refine -> Pipeline (the checkpoints of ``config``; raises CheckpointError)."""
-    base_cfg = _api.PipelineConfig(laser_source=config.laser_source, compute_emd=config.emd)
+    base_cfg = fm.PipelineConfig(laser_source=config.laser_source, compute_emd=config.emd)
     loaded: dict[str, Any] = {}
     lock = threading.Lock()
 
@@ -145,19 +134,19 @@ def pipeline_factory(config: AppConfig):
                 if variant == "laser-only":
                     depth = None
                 else:
-                    depth = _depth_ckpt(config.checkpoints, variant)
+                    depth = fm.checkpoint_path("depth", variant, config.checkpoints)
                     if not depth.is_file():
-                        raise _api.CheckpointError(
+                        raise fm.CheckpointError(
                             f"{depth}: no depth checkpoint for variant {variant!r} (train one with "
                             f"`fusionmapping train-depth`, or pass --checkpoints DIR)")
-                rck = _refine_ckpt(config.checkpoints, variant)
-                loaded[variant] = _api.Pipeline.from_checkpoints(
+                rck = fm.checkpoint_path("refine", variant, config.checkpoints)
+                loaded[variant] = fm.Pipeline.from_checkpoints(
                     depth_ckpt=depth, refine_ckpt=rck if rck.is_file() else None,
                     config=replace(base_cfg, expected_variant=variant))
             pipe = loaded[variant]
         if refine == pipe.config.refine:
             return pipe
-        return _api.Pipeline(pipe.depth_net, pipe.refine_net, config=replace(pipe.config, refine=refine),
+        return fm.Pipeline(pipe.depth_net, pipe.refine_net, config=replace(pipe.config, refine=refine),
                              depth_checkpoint=pipe.depth_checkpoint, refine_checkpoint=pipe.refine_checkpoint)
 
     return make
@@ -184,8 +173,8 @@ class ViewerApp:
         self.opened: Opened | None = None
         self.errors: dict[str, str] = {}
         self.notices: dict[str, str] = {}
-        self.variants = available_variants(cfg.checkpoints) if _api.available("Pipeline") else []
-        self.models = ModelRunner(pipeline_factory(cfg), self.variants) if self.variants else None
+        self.variants = available_variants(cfg.checkpoints)
+        self.models = ModelRunner(pipeline_factory(cfg), self.variants)
         self.default_variant = self._default_variant()
         # benchmark / test hooks
         self.latencies: collections.deque[tuple[float, bool]] = collections.deque(maxlen=4096)
@@ -215,16 +204,13 @@ class ViewerApp:
 
     def _default_variant(self) -> str:
         cfg = self.config
-        if not self.variants:
-            self.notices["model"] = "the pipeline is not available in this build: no model layers"
-            return NO_MODEL
         if cfg.variant is not None:
             if cfg.variant != NO_MODEL and cfg.variant not in VARIANTS:
-                raise _api.ConfigError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
+                raise fm.ConfigError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
             return cfg.variant
         if "ef2" in self.variants:
             return "ef2"
-        msg = (f"no shipped weights found in {_weights_dir(cfg.checkpoints)}: showing the laser-only "
+        msg = (f"no shipped weights found in {cfg.checkpoints or fm.WEIGHTS_DIR}: showing the laser-only "
                "baseline (no network). Train with `fusionmapping train-depth` or pass --checkpoints DIR.")
         self.notices["model"] = msg
         logger.warning(msg)
@@ -290,7 +276,7 @@ class ViewerApp:
             self.gui_retry = gui.add_button("Retry failed frames", icon=viser.Icon.REFRESH)
             self.gui_model_notes = gui.add_markdown("")
         with tabs.add_tab("Diagnostics", viser.Icon.ALERT_TRIANGLE):
-            th = self._default_thresholds()
+            th = Thresholds()
             self.gui_err_abs = gui.add_slider("Error ≥ (m)", min=0.05, max=3.0, step=0.05,
                                               initial_value=round(th.error_abs_m, 2))
             self.gui_err_rel = gui.add_slider("… and ≥ range ×", min=0.0, max=0.2, step=0.005,
@@ -348,11 +334,6 @@ class ViewerApp:
         self.gui_open.on_click(lambda e: threading.Thread(
             target=self.open, args=(self.gui_root.value, self.gui_seq.value), daemon=True).start())
 
-    def _default_thresholds(self) -> Thresholds:
-        if _api.available("DiagnosticsConfig"):
-            return Thresholds.from_config(_api.DiagnosticsConfig())
-        return Thresholds()
-
     # ------------------------------------------------------------------ opening a sequence
 
     def open(self, data_root: str | Path, sequence_id: str, *, sequence: Any = None) -> bool:
@@ -361,12 +342,12 @@ class ViewerApp:
         sequence_id = str(sequence_id).strip()
         self.gui_seq_md.content = f"opening `{sequence_id}` under `{data_root}` …"
         try:
-            seq = sequence if sequence is not None else _api.open_sequence(data_root, sequence_id)
+            seq = sequence if sequence is not None else fm.open_sequence(data_root, sequence_id)
             if len(seq) < 1:
-                raise _api.DataError(data_root, f"sequence {sequence_id!r} has no frames")
+                raise fm.DataError(data_root, f"sequence {sequence_id!r} has no frames")
         except Exception as e:  # noqa: BLE001 - shown in the page; the server keeps serving
-            msg = f"sequence `{sequence_id}` under `{data_root}` failed to load: {_one_line(e)}"
-            logger.error("%s", msg, exc_info=not _is_user_error(e))
+            msg = f"sequence `{sequence_id}` under `{data_root}` failed to load: {fm.one_line(e)}"
+            logger.error("%s", msg, exc_info=not isinstance(e, fm.FusionMappingError))
             self._set_error("sequence", msg)
             self.gui_seq_md.content = msg
             return False
@@ -924,8 +905,8 @@ class ViewerApp:
                                               f"({summary.mb_per_frame:.2f} MB/frame); "
                                               f"replay: `fm-viewer replay {summary.session_dir}`")
             except Exception as e:  # noqa: BLE001
-                logger.error("recording failed: %s", _one_line(e), exc_info=not _is_user_error(e))
-                self._set_error("record", f"recording failed: {_one_line(e)}")
+                logger.error("recording failed: %s", fm.one_line(e), exc_info=not isinstance(e, fm.FusionMappingError))
+                self._set_error("record", f"recording failed: {fm.one_line(e)}")
                 self.gui_record_md.content = ""
 
         self._recording = threading.Thread(target=run, name="fm-record", daemon=True)
@@ -1002,11 +983,3 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "._-" else "_" for c in name) or "sequence"
 
 
-def _is_user_error(e: BaseException) -> bool:
-    return any(c.__name__ == "FusionMappingError" for c in type(e).__mro__)
-
-
-def _one_line(e: BaseException) -> str:
-    lines = str(e).strip().splitlines()
-    first = lines[0] if lines else ""
-    return first if _is_user_error(e) and first else f"{type(e).__name__}: {first}"

@@ -32,17 +32,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from . import _api
+import fusionmapping as fm
+
 
 
 @dataclass
-class BenchConfig:
+class BenchConfig(fm.SequenceArgs):
     """Benchmark the viewer on one sequence."""
 
-    sequence: str | None = None
-    """Sequence id; default: the bundled synthetic sequence."""
-    data_root: Path | None = None
-    """Data root of ``--sequence`` (default ``$KITTI_ROOT``)."""
     variant: Literal["no model", "none", "ef1", "ef2", "ef3", "laser-only"] | None = None
     """Variant to benchmark; default as the viewer chooses (ef2, else laser-only)."""
     refine: bool = True
@@ -134,9 +131,9 @@ def _wait(pred, timeout_s: float) -> bool:
 
 def run(cfg: BenchConfig) -> BenchResult:
     from .app import AppConfig, ViewerApp
-    from .cli import ServeConfig, resolve_sequence
+    from .cli import resolve_sequence
 
-    root, seq_id = resolve_sequence(ServeConfig(sequence=cfg.sequence, data_root=cfg.data_root))
+    root, seq_id = resolve_sequence(cfg)
     scratch = Path(tempfile.mkdtemp(prefix="fm-viewer-bench-"))
     app = ViewerApp(AppConfig(port=8123, variant=cfg.variant, refine=cfg.refine, checkpoints=cfg.checkpoints,
                               max_points=cfg.max_points, lookahead=0, prefetch_all_max=0, fps=cfg.fps,
@@ -144,11 +141,11 @@ def run(cfg: BenchConfig) -> BenchResult:
     wire = None
     try:
         if not app.open(root, seq_id):
-            raise _api.DataError(root, f"cannot open {seq_id}: {app.errors.get('sequence')}")
+            raise fm.DataError(root, f"cannot open {seq_id}: {app.errors.get('sequence')}")
         op = app.opened
         n = min(cfg.frames, len(op.source.seq))
         if n < 3:
-            raise _api.ConfigError("the benchmark needs at least 3 frames")
+            raise fm.ConfigError("the benchmark needs at least 3 frames")
         op.source.prepare_poses()            # odometry first (cached on disk), as a user would have it
         op.worker.invalidate(lambda k, v: True)
         wire = _WireCounter(app.port)

@@ -9,15 +9,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
-import os
 import sys
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import _api
+import fusionmapping as fm
+
 from .app import AppConfig
 
 SUBCOMMANDS = {"record": "fm_viewer.record", "replay": "fm_viewer.replay"}
@@ -31,17 +31,12 @@ KITTI_HINT = (
 
 
 @dataclass
-class ServeConfig(AppConfig):
+class ServeConfig(AppConfig, fm.SequenceArgs):
     """Open a sequence in the browser debugger (prints the URL to open).
 
     Other verbs: ``fm-viewer record --help`` (write a rerun session), ``fm-viewer replay --help``.
     """
 
-    sequence: str | None = None
-    """Sequence id: KITTI odometry (``05``), a KITTI raw drive (``2011_09_26_drive_0001_sync``) or
-    ``object``. Default: the bundled synthetic sequence (generated on first use, then cached)."""
-    data_root: Path | None = None
-    """Folder holding the sequence; default ``$KITTI_ROOT``."""
     log_level: str = "INFO"
     """Logging level (DEBUG, INFO, WARNING)."""
 
@@ -50,43 +45,23 @@ class ServeConfig(AppConfig):
         return AppConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(AppConfig)})
 
 
-def check_data_root(root: Path, sequence: str | None) -> None:
-    """A data root that is missing or not a folder is said to be so, before anything else."""
-    looked = f" (looked for sequence {sequence!r} there)" if sequence else ""
-    if not root.exists():
-        raise _api.DataError(root, f"data root not found{looked}. " + KITTI_HINT)
-    if not root.is_dir():
-        raise _api.DataError(root, f"data root is not a folder{looked}: point --data-root at the folder "
-                                   "holding the sequences. " + KITTI_HINT)
-
-
-def resolve_sequence(cfg: ServeConfig) -> tuple[Path, str]:
-    """(data root, sequence id) to open; raises FusionMappingError when it is not there."""
-    if cfg.data_root is not None:
-        check_data_root(Path(cfg.data_root).expanduser(), cfg.sequence)
-    if cfg.sequence is None:
-        if cfg.data_root is not None:
-            raise _api.ConfigError("--data-root needs --sequence ID (which sequence under it?). " + KITTI_HINT)
+def resolve_sequence(cfg: fm.SequenceArgs) -> tuple[Path, str]:
+    """(data root, sequence id) to open (``fusionmapping.resolve_sequence``), checked to be there
+    before any server starts; raises FusionMappingError naming what is missing."""
+    if cfg.data_root is None and cfg.sequence is None:
         print("fm-viewer: preparing the bundled synthetic sequence (generated on first use) ...", flush=True)
-        root, seq_id = _api.default_sequence()
-        return Path(root), str(seq_id)
-    root = cfg.data_root or (Path(os.environ["KITTI_ROOT"]) if os.environ.get("KITTI_ROOT") else None)
-    if root is None:
-        raise _api.ConfigError(f"sequence {cfg.sequence!r}: no data root given (--data-root) and $KITTI_ROOT "
-                               f"is not set. " + KITTI_HINT)
-    root = Path(root).expanduser()
-    check_data_root(root, cfg.sequence)
+    root, seq_id = fm.resolve_sequence(cfg, hint=KITTI_HINT)
     try:
-        ids = _api.available_sequences(root)
-    except _api.FusionMappingError as e:
-        raise _api.DataError(root, f"cannot list sequences: {e}. " + KITTI_HINT) from None
-    if cfg.sequence not in ids:
+        ids = fm.available_sequences(root)
+    except fm.FusionMappingError as e:
+        raise fm.DataError(root, f"cannot list sequences: {e}. " + KITTI_HINT) from None
+    if seq_id not in ids:
         # open_sequence's message says where it looked and what is there
         try:
-            _api.open_sequence(root, cfg.sequence)
-        except _api.FusionMappingError as e:
-            raise _api.DataError(None, f"{e}. {KITTI_HINT}") from None
-    return root, cfg.sequence
+            fm.open_sequence(root, seq_id)
+        except fm.FusionMappingError as e:
+            raise fm.DataError(None, f"{e}. {KITTI_HINT}") from None
+    return root, seq_id
 
 
 def serve(argv: list[str], prog: str = "fm-viewer") -> int:
@@ -124,11 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # noqa: BLE001 - FusionMappingError -> one clear line
-        if any(c.__name__ == "FusionMappingError" for c in type(e).__mro__):
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        raise
+    except fm.FusionMappingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

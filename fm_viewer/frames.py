@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from . import _api
+import fusionmapping as fm
+
 from . import panels as P
 from .state import NO_MODEL, FrameKey
 
@@ -229,7 +230,7 @@ class FrameSource:
         self.config = config or SourceConfig()
         self.models = models
         self.num_frames = len(sequence)
-        self.base = _api.Pipeline.laser_only(_api.PipelineConfig(laser_source=laser_source, compute_metrics=False))
+        self.base = fm.Pipeline.laser_only(fm.PipelineConfig(laser_source=laser_source, compute_metrics=False))
         self._poses: np.ndarray | None = None
         self.poses_source: str | None = None
         self.pose_note: str | None = None
@@ -264,11 +265,11 @@ class FrameSource:
             try:
                 poses, source, note = self.base.poses_world_velo(self.seq)
             except Exception as e:  # noqa: BLE001
-                if _is_user_error(e):
-                    logger.warning("poses failed: %s", _one_line(e))
+                if isinstance(e, fm.FusionMappingError):
+                    logger.warning("poses failed: %s", fm.one_line(e))
                 else:
                     logger.exception("poses failed")
-                poses, source, note = None, None, f"poses failed: {_one_line(e)}"
+                poses, source, note = None, None, f"poses failed: {fm.one_line(e)}"
             self._poses = None if poses is None else np.asarray(poses, dtype=np.float64)
             self.poses_source = source if poses is not None else None
             self.pose_note = note
@@ -307,15 +308,15 @@ class FrameSource:
                     result = self.models.process(self.seq, key.index, key.variant, key.refine,
                                                  frame=frame, local_map=local_map)
                 except Exception as e:  # noqa: BLE001 - shown in the page; no-model layers still drawn
-                    if not _is_user_error(e):
+                    if not isinstance(e, fm.FusionMappingError):
                         logger.exception("pipeline failed on frame %d (%s)", key.index, key.variant)
-                    model_error = f"frame {key.index} ({key.variant}): {_one_line(e)}"
+                    model_error = f"frame {key.index} ({key.variant}): {fm.one_line(e)}"
         if result is not None:
             laser, mask = result.laser, result.mask
         else:
             notes: list[str] = []
             laser = self.base.laser_scan(frame, self.seq, notes)
-            mask = _api.build_mask(laser, frame.calib, self.base.config.mask)
+            mask = fm.build_mask(laser, frame.calib, self.base.config.mask)
             map_notes += notes
         scene = self._scene_frame(frame, laser, mask, local_map)
         scene.notes += map_notes
@@ -332,7 +333,7 @@ class FrameSource:
         pts = np.asarray(frame.points_velo[:, :3], dtype=np.float32)
         order = shuffled_order(len(pts), cfg.store_points, seed=1)
         lidar = Cloud(points_velo=pts[order], total=len(pts))
-        lidar_depth = _api.project_lidar_depth(pts, calib)
+        lidar_depth = fm.project_lidar_depth(pts, calib)
         lv, lu = np.nonzero(lidar_depth > 0)
         s = P.panel_scale(calib.width, cfg.panel_width)
         image_small = P.resize(frame.image, s)
@@ -411,12 +412,6 @@ class FrameSource:
         )
 
 
-def _one_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    first = text[0] if text else ""
-    return first if _is_user_error(e) and first else f"{type(e).__name__}: {first}"
-
-
 # --------------------------------------------------------------------------- models
 
 
@@ -458,7 +453,3 @@ class ModelRunner:
     def forget_errors(self) -> None:
         with self._lock:
             self._errors.clear()
-
-
-def _is_user_error(e: BaseException) -> bool:
-    return any(c.__name__ == "FusionMappingError" for c in type(e).__mro__)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+import fusionmapping as fm
+
 from .state import METRIC_LABELS, METRIC_NAMES
 
 # colours (RGB)
@@ -114,7 +116,7 @@ def mask_overlay(image: np.ndarray, mask_depth_m: np.ndarray | None, lower_uv: n
     return out
 
 
-def depth_panel(depth_m: np.ndarray, panel_width: int, *, max_depth_m: float = 80.0) -> np.ndarray:
+def depth_panel(depth_m: np.ndarray, panel_width: int, *, max_depth_m: float = fm.MAX_DEPTH_M) -> np.ndarray:
     """Predicted depth as a colour image (turbo, near = red... far = blue), black where 0."""
     s = panel_scale(depth_m.shape[1], panel_width)
     d = resize(depth_m.astype(np.float32), s, nearest=True)

@@ -42,7 +42,8 @@ from typing import Any, Iterable, Literal
 
 import numpy as np
 
-from . import _api
+import fusionmapping as fm
+
 from . import rr_log
 
 logger = logging.getLogger(__name__)
@@ -68,7 +69,7 @@ def _safe_name(name: str) -> str:
 def new_session_dir(sessions_dir: str | Path, name: str, *, now: _dt.datetime | None = None) -> Path:
     """Create and return ``sessions_dir/<YYYYmmdd-HHMMSS>_<name>`` (``-2``, ``-3``... if taken)."""
     sessions_dir = Path(sessions_dir)
-    _api.check_output_dir(sessions_dir, what="sessions folder")
+    fm.check_output_dir(sessions_dir, what="sessions folder")
     stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
     base = f"{stamp}_{_safe_name(name)}"
     for k in range(1, 1000):
@@ -79,8 +80,8 @@ def new_session_dir(sessions_dir: str | Path, name: str, *, now: _dt.datetime | 
         except FileExistsError:
             continue
         except OSError as e:
-            raise _api.OutputError(path, f"cannot create the session folder: {e.strerror or e}") from None
-    raise _api.DataError(sessions_dir, f"cannot create a new session folder named {base!r}")
+            raise fm.OutputError(path, f"cannot create the session folder: {e.strerror or e}") from None
+    raise fm.DataError(sessions_dir, f"cannot create a new session folder named {base!r}")
 
 
 def update_latest(session_dir: str | Path) -> Path:
@@ -88,7 +89,7 @@ def update_latest(session_dir: str | Path) -> Path:
     session_dir = Path(session_dir)
     link = session_dir.parent / LATEST_NAME
     if link.exists() and not link.is_symlink():
-        raise _api.DataError(link, "exists and is not a symlink; not replacing it with the 'latest' link")
+        raise fm.DataError(link, "exists and is not a symlink; not replacing it with the 'latest' link")
     tmp = session_dir.parent / f".{LATEST_NAME}.{os.getpid()}.tmp"
     with contextlib.suppress(FileNotFoundError):
         tmp.unlink()
@@ -299,9 +300,9 @@ def record_session(
     run["rerun"] = {"file": RRD_NAME, "application_id": rr_log.APPLICATION_ID,
                     "recording_id": out_dir.name, "timelines": [rr_log.FRAME_TIMELINE, rr_log.TIME_TIMELINE]}
     run["status"] = "recording"
-    _api.atomic_write_json(out_dir / RUN_NAME, run)
+    fm.atomic_write_json(out_dir / RUN_NAME, run)
     if marks:
-        _api.atomic_write_json(out_dir / BOOKMARKS_NAME, {"bookmarks": run["bookmarks"]})
+        fm.atomic_write_json(out_dir / BOOKMARKS_NAME, {"bookmarks": run["bookmarks"]})
 
     rec = rr.RecordingStream(rr_log.APPLICATION_ID, recording_id=out_dir.name)
     rec.set_sinks(rr.FileSink(str(sink_path)), default_blueprint=rr_log.default_blueprint())
@@ -369,7 +370,7 @@ def record_session(
         run["error"] = f"{type(error).__name__}: {error}"
     else:
         run.pop("error", None)
-    _api.atomic_write_json(out_dir / RUN_NAME, run)
+    fm.atomic_write_json(out_dir / RUN_NAME, run)
     if link_latest and status == "complete":
         update_latest(out_dir)
     summary = SessionSummary(session_dir=out_dir, rrd_path=rrd_path, num_frames=n, rrd_bytes=size,
@@ -391,7 +392,7 @@ def _final_status(rows: list[dict[str, Any]], requested: list[int] | None, skips
 
 
 def _write_metrics(out_dir: Path, rows: list[dict[str, Any]], skips: Any = None) -> None:
-    _api.atomic_write_json(out_dir / METRICS_NAME, {
+    fm.atomic_write_json(out_dir / METRICS_NAME, {
         "frames": rows, "num_frames": len(rows), "summary": summarize(rows),
         "skipped_frames": skips.as_json() if skips is not None else []})
 
@@ -401,18 +402,15 @@ VARIANTS = ("none", "ef1", "ef2", "ef3", "laser-only")
 
 
 @dataclass
-class RecordConfig:
+class RecordConfig(fm.SequenceFramesArgs):
     """Run the pipeline over frames of a sequence and record a rerun session.
 
     Example: fm-viewer record --sequence 05 --data-root ~/kitti --frames 0:200 --every 5
     """
 
-    sequence: str | None = None
-    """Sequence id (05, 2011_09_26_drive_0001_sync, ...). Default: the bundled synthetic sequence."""
-    data_root: Path | None = None
-    """Folder holding the sequence; default $KITTI_ROOT when --sequence is given."""
-    frames: str = ":"
-    """Frame range A:B (end exclusive; A: and :B allowed) or one index."""
+    frames: str | None = ":"
+    """Frames: A:B (end exclusive; A or B may be left out), A:B:S (every S-th) or single indices,
+    separated by commas, e.g. 0:200, 0:200:5 or 12,40."""
     every: int = 1
     """Record every N-th frame of the range."""
     variant: str | None = None
@@ -430,7 +428,7 @@ class RecordConfig:
     """2D laser: sliced out of the Velodyne scan, or the synthetic planar scanner's own scan."""
     pose_source: Literal["odometry", "ground-truth"] = "odometry"
     """Poses for Map_t and the trajectory: kiss-icp LiDAR odometry or the sequence's ground truth."""
-    stride: int = _api.PSEUDO_LIDAR_STRIDE
+    stride: int = fm.PSEUDO_LIDAR_STRIDE
     """Back-project every stride-th pixel into pseudo-LiDAR (default: the pipeline's, the
     stride F_refine is trained at)."""
     compute_emd: bool = True
@@ -455,37 +453,12 @@ class RecordConfig:
     it replays in full and ``latest`` points at it."""
 
 
-def parse_range(spec: str, n: int, every: int = 1) -> list[int]:
-    """``"A:B"`` / ``"A:"`` / ``":B"`` / ``"I"`` -> frame indices of an ``n``-frame sequence."""
+def parse_range(spec: str | None, n: int, every: int = 1) -> list[int]:
+    """Frame indices of an ``n``-frame sequence that ``--frames spec --every every`` select:
+    ``fusionmapping.parse_frames``, then every ``every``-th of them."""
     if every < 1:
-        raise _api.ConfigError(f"--every must be >= 1, got {every}")
-    s = spec.strip()
-    try:
-        if ":" in s:
-            a, _, b = s.partition(":")
-            idx = list(range(*slice(int(a) if a else None, int(b) if b else None).indices(n)))[::every]
-        else:
-            i = int(s)
-            if not -n <= i < n:
-                raise _api.frame_out_of_range("--frames", i, n)
-            idx = [i % n]
-    except ValueError:
-        raise _api.bad_frame_spec("--frames", spec, "A:B (end exclusive; A: and :B allowed) or one index") from None
-    if not idx:
-        raise _api.no_frame_selected("--frames", spec, n)
-    return idx
-
-
-def _open_sequence(cfg: RecordConfig):
-    if cfg.sequence is None and cfg.data_root is None:
-        root, seq_id = _api.default_sequence()
-        return _api.open_sequence(root, seq_id)
-    root = cfg.data_root or (Path(os.environ["KITTI_ROOT"]) if os.environ.get("KITTI_ROOT") else None)
-    if root is None:
-        raise _api.ConfigError("--sequence given without --data-root (and $KITTI_ROOT is not set)")
-    if cfg.sequence is None:
-        raise _api.ConfigError(f"--sequence is needed with --data-root {root}")
-    return _api.open_sequence(root, cfg.sequence)
+        raise fm.ConfigError(f"--every must be >= 1, got {every}")
+    return fm.parse_frames(spec, n)[::every]
 
 
 def _file_info(path: Path | None) -> dict[str, Any] | None:
@@ -506,16 +479,7 @@ def default_variant(cfg: RecordConfig) -> str | None:
     --depth-checkpoint is given (its own variant is used)."""
     if cfg.depth_checkpoint is not None:
         return None
-    ef2 = cfg.checkpoints_dir / "depth_ef2.pt" if cfg.checkpoints_dir else _api.default_depth_checkpoint("ef2")
-    return "ef2" if Path(ef2).is_file() else "laser-only"
-
-
-def _checkpoint_path(cfg: RecordConfig, kind: str, variant: str) -> Path:
-    if cfg.checkpoints_dir is not None:
-        return Path(cfg.checkpoints_dir) / f"{kind}_{variant}.pt"
-    if kind == "depth":
-        return Path(_api.default_depth_checkpoint(variant))
-    return Path(_api.default_refine_checkpoint(variant))
+    return "ef2" if fm.checkpoint_path("depth", "ef2", cfg.checkpoints_dir).is_file() else "laser-only"
 
 
 def build_pipeline(cfg: RecordConfig):
@@ -530,28 +494,27 @@ def build_pipeline(cfg: RecordConfig):
     if cfg.variant is None and variant == "laser-only":
         print("note: no ef2 depth checkpoint found; recording the laser-only variant", file=sys.stderr)
     if variant is not None and variant not in VARIANTS:
-        raise _api.ConfigError(f"unknown --variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+        raise fm.ConfigError(f"unknown --variant {variant!r}; choose one of {', '.join(VARIANTS)}")
     depth: Path | None = None
     if variant != "laser-only":
-        depth = Path(cfg.depth_checkpoint) if cfg.depth_checkpoint else _checkpoint_path(cfg, "depth", variant)
+        depth = Path(cfg.depth_checkpoint) if cfg.depth_checkpoint else fm.checkpoint_path("depth", variant, cfg.checkpoints_dir)
         if not depth.is_file():
-            raise _api.ConfigError(f"{depth}: no depth checkpoint for variant {variant or '?'!r} "
+            raise fm.ConfigError(f"{depth}: no depth checkpoint for variant {variant or '?'!r} "
                                    "(pass --depth-checkpoint / --checkpoints-dir, or --variant laser-only)")
-    pcfg = _api.PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
+    pcfg = fm.PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
                                compute_emd=cfg.compute_emd,
                                expected_variant=None if variant in (None, "laser-only") else variant)
     refine: Path | None = Path(cfg.refine_checkpoint) if cfg.refine_checkpoint else None
     if refine is None and cfg.refine is not False and variant is not None:
-        refine = (depth.parent / f"refine_{variant}.pt" if cfg.depth_checkpoint
-                  else _checkpoint_path(cfg, "refine", variant))
+        refine = fm.checkpoint_path("refine", variant, depth.parent if cfg.depth_checkpoint else cfg.checkpoints_dir)
         if not refine.is_file():
             if cfg.refine:
-                raise _api.ConfigError(f"{refine}: no F_refine checkpoint for variant {variant!r} "
+                raise fm.ConfigError(f"{refine}: no F_refine checkpoint for variant {variant!r} "
                                        "(pass --refine-checkpoint, or --no-refine)")
             refine = None
     if cfg.refine is False:
         refine = None
-    pipe = _api.Pipeline.from_checkpoints(depth_ckpt=depth, refine_ckpt=refine, config=pcfg)
+    pipe = fm.Pipeline.from_checkpoints(depth_ckpt=depth, refine_ckpt=refine, config=pcfg)
     return pipe, depth, refine
 
 
@@ -584,7 +547,7 @@ def _results(pipe: Any, seq: Any, indices: list[int], skips: Any) -> Iterable[An
     for i in indices:
         try:
             frame = seq[i]
-        except _api.DataError as e:
+        except fm.DataError as e:
             skips.add(i, e)
             continue
         yield pipe.process(seq, i, frame=frame)
@@ -593,7 +556,7 @@ def _results(pipe: Any, seq: Any, indices: list[int], skips: Any) -> Iterable[An
 def _readable(seq: Any, indices: list[int], skips: Any) -> list[int]:
     """``indices`` without the frames a cheap check (no decoding) finds unreadable; none left
     is an error, raised before a session folder is made."""
-    ok, bad = _api.readable_frames(seq, indices)
+    ok, bad = fm.readable_frames(seq, indices)
     skips.extend(bad)
     skips.require_some(len(ok), getattr(seq, "data_dir", seq.root))
     return ok
@@ -609,11 +572,11 @@ def main(argv: list[str] | None = None, prog: str = "fm-viewer record") -> int:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
     if cfg.resume is not None:
         return resume(cfg.resume, progress=cfg.progress)
-    seq = _open_sequence(cfg)
+    seq = fm.open_selected(cfg)
     indices = parse_range(cfg.frames, len(seq), cfg.every)
-    _api.check_output_dir(cfg.sessions_dir, need_bytes=len(indices) * BYTES_PER_FRAME_ESTIMATE,
+    fm.check_output_dir(cfg.sessions_dir, need_bytes=len(indices) * BYTES_PER_FRAME_ESTIMATE,
                           what="sessions folder")
-    skips = _api.FrameSkips("record", seq.name)
+    skips = fm.FrameSkips("record", seq.name)
     todo = _readable(seq, indices, skips)
     pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
     variant = pipe.variant + ("+refine" if refine_ckpt is not None else "")
@@ -659,11 +622,11 @@ def read_run(session_dir: Path) -> dict[str, Any]:
     try:
         run = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise _api.DataError(session_dir, f"is not a session folder: it has no {RUN_NAME}") from None
+        raise fm.DataError(session_dir, f"is not a session folder: it has no {RUN_NAME}") from None
     except (OSError, ValueError) as e:
-        raise _api.DataError(path, f"cannot be read as JSON ({e})") from None
+        raise fm.DataError(path, f"cannot be read as JSON ({e})") from None
     if not isinstance(run, dict):
-        raise _api.DataError(path, "is not a JSON object")
+        raise fm.DataError(path, "is not a JSON object")
     return run
 
 
@@ -698,7 +661,7 @@ def _check_same_checkpoint(stored: dict[str, Any] | None, now: Path | None) -> N
         return
     info = _file_info(now) if now is not None else None
     if stored is None or info is None or info["sha256"] != stored.get("sha256"):
-        raise _api.ConfigError(f"{now or stored.get('path')}: the checkpoint differs from the one this session was "
+        raise fm.ConfigError(f"{now or stored.get('path')}: the checkpoint differs from the one this session was "
                                "recorded with; cannot resume it (record a new session)")
 
 
@@ -719,7 +682,7 @@ def resume(session_dir: Path, *, progress: bool = True) -> int:
         return 0
     rrd = session_dir / RRD_NAME
     if not rrd.is_file():
-        raise _api.DataError(session_dir, f"has no {RRD_NAME} to resume")
+        raise fm.DataError(session_dir, f"has no {RRD_NAME} to resume")
     prior = PriorRecording(rrd_path=rrd, rows=recorded_rows(session_dir))
     run_info = {k: v for k, v in run.items() if k not in ("status", "error")}
     run_info["resumed"] = list(run.get("resumed", [])) + [
@@ -729,16 +692,16 @@ def resume(session_dir: Path, *, progress: bool = True) -> int:
               "no command to rerun)", file=sys.stderr)
         summary = record_session(iter(()), session_dir, run_info=run_info, prior=prior,
                                  requested=run.get("frames"), progress=False)
-        _report(summary, _api.FrameSkips("record"))
+        _report(summary, fm.FrameSkips("record"))
         return 0
     cfg = config_from_run(run)
-    seq = _open_sequence(cfg)
+    seq = fm.open_selected(cfg)
     requested = [int(i) for i in run.get("frames_requested") or parse_range(cfg.frames, len(seq), cfg.every)]
     done = set(prior.indices)
     missing = [i for i in requested if i not in done]
-    _api.check_output_dir(session_dir, need_bytes=(len(missing) + 1) * BYTES_PER_FRAME_ESTIMATE + rrd.stat().st_size,
+    fm.check_output_dir(session_dir, need_bytes=(len(missing) + 1) * BYTES_PER_FRAME_ESTIMATE + rrd.stat().st_size,
                           what="session folder")
-    skips = _api.FrameSkips("record --resume", seq.name)
+    skips = fm.FrameSkips("record --resume", seq.name)
     todo = _readable(seq, missing, skips) if missing else []
     pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
     _check_same_checkpoint((run.get("pipeline") or {}).get("depth_checkpoint"), depth_ckpt)

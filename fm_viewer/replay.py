@@ -33,7 +33,8 @@ from typing import Literal
 
 import tyro
 
-from . import _api
+import fusionmapping as fm
+
 from .record import LATEST_NAME, RRD_NAME
 
 
@@ -64,16 +65,16 @@ def resolve_rrd(path: str | Path) -> Path:
     if p.is_dir():
         rrd = p / RRD_NAME
         if not rrd.is_file():
-            raise _api.DataError(p, f"is not a session folder: it has no {RRD_NAME}")
+            raise fm.DataError(p, f"is not a session folder: it has no {RRD_NAME}")
         return rrd.resolve()
     if p.is_file():
         if p.suffix != ".rrd":
-            raise _api.DataError(p, "is not a rerun recording (expected a session folder or an .rrd file)")
+            raise fm.DataError(p, "is not a rerun recording (expected a session folder or an .rrd file)")
         return p.resolve()
     if p.is_symlink():
-        raise _api.DataError(p, f"is a dangling link (to {os.readlink(p)!r}); record a session first")
+        raise fm.DataError(p, f"is a dangling link (to {os.readlink(p)!r}); record a session first")
     hint = " (record one with `fm-viewer record`)" if p.name == LATEST_NAME else ""
-    raise _api.DataError(p, f"no such session folder or .rrd file{hint}")
+    raise fm.DataError(p, f"no such session folder or .rrd file{hint}")
 
 
 def has_footer(rrd: str | Path) -> bool:
@@ -86,7 +87,7 @@ def has_footer(rrd: str | Path) -> bool:
         try:
             RrdReader(str(rrd))
         except (RuntimeError, OSError, ValueError) as e:
-            raise _api.DataError(rrd, f"is not a readable rerun recording ({e})") from None
+            raise fm.DataError(rrd, f"is not a readable rerun recording ({e})") from None
     return not any("no footer" in str(w.message) for w in caught)
 
 
@@ -105,7 +106,7 @@ def recorded_frames(rrd: str | Path) -> list[int]:
             reader = RrdReader(str(rrd))
             chunks = list(reader.stream()) if reader.recordings() else []
         except (RuntimeError, OSError, ValueError) as e:
-            raise _api.DataError(rrd, f"is not a readable rerun recording ({e})") from None
+            raise fm.DataError(rrd, f"is not a readable rerun recording ({e})") from None
     frames: set[int] = set()
     for ch in chunks:
         if ch.entity_path.strip("/") != rr_log.VELO or ch.is_static:
@@ -129,7 +130,7 @@ def session_note(rrd: Path) -> str | None:
         run = json.loads(run_path.read_text(encoding="utf-8"))
     status = run.get("status") if isinstance(run, dict) else None
     if not frames:
-        raise _api.DataError(rrd, f"holds no frames (status {status or 'unknown'}: the recording stopped before "
+        raise fm.DataError(rrd, f"holds no frames (status {status or 'unknown'}: the recording stopped before "
                                   "its first frame was written); nothing to replay")
     closed = has_footer(rrd)
     if closed and status in (None, "complete"):
@@ -151,7 +152,7 @@ def rerun_binary() -> Path:
     found = shutil.which("rerun")
     if found:
         return Path(found)
-    raise _api.ConfigError("cannot find the rerun executable (rerun-sdk's rerun_cli); reinstall rerun-sdk")
+    raise fm.ConfigError("cannot find the rerun executable (rerun-sdk's rerun_cli); reinstall rerun-sdk")
 
 
 def port_is_free(host: str, port: int) -> bool:
@@ -167,7 +168,7 @@ def free_port(host: str, start: int, *, avoid: set[int] = frozenset(), tries: in
     for port in range(start, start + tries):
         if port not in avoid and port_is_free(host, port):
             return port
-    raise _api.ConfigError(f"no free port on {host} in {start}..{start + tries - 1}")
+    raise fm.ConfigError(f"no free port on {host} in {start}..{start + tries - 1}")
 
 
 def viewer_url(host: str, web_port: int, grpc_port: int) -> str:
@@ -179,13 +180,13 @@ def _wait_http(url: str, timeout_s: float, proc: subprocess.Popen | None = None)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            raise _api.FusionMappingError(f"rerun exited with code {proc.returncode} before serving {url}")
+            raise fm.FusionMappingError(f"rerun exited with code {proc.returncode} before serving {url}")
         with contextlib.suppress(OSError):
             with urllib.request.urlopen(url, timeout=1.0) as r:
                 if r.status == 200:
                     return
         time.sleep(0.1)
-    raise _api.FusionMappingError(f"rerun's web viewer did not answer at {url} within {timeout_s:.0f} s")
+    raise fm.FusionMappingError(f"rerun's web viewer did not answer at {url} within {timeout_s:.0f} s")
 
 
 def _die_with_parent() -> None:
@@ -220,10 +221,10 @@ class ReplayServer:
                                      stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
         try:
             _wait_http(f"http://{shown}:{self.web_port}/", startup_timeout_s, self.proc)
-        except _api.FusionMappingError as e:
+        except fm.FusionMappingError as e:
             tail = self.log_tail()
             self.stop()
-            raise _api.FusionMappingError(f"{e}{': ' + tail if tail else ''}") from None
+            raise fm.FusionMappingError(f"{e}{': ' + tail if tail else ''}") from None
         except BaseException:
             self.stop()
             raise
@@ -294,7 +295,7 @@ def main(argv: list[str] | None = None, prog: str = "fm-viewer replay") -> int:
         print(f"note: {note}", file=sys.stderr, flush=True)
     if cfg.native:
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise _api.ConfigError("--native needs a display ($DISPLAY / $WAYLAND_DISPLAY are unset); "
+            raise fm.ConfigError("--native needs a display ($DISPLAY / $WAYLAND_DISPLAY are unset); "
                                    "drop --native to use the web viewer")
         return subprocess.call([str(rerun_binary()), str(rrd)],
                                env=dict(os.environ, RERUN_TELEMETRY_ENABLED="false"))

@@ -26,8 +26,7 @@ Entity paths mirror the frame tree (rerun examples' convention)::
 
 Timelines: ``frame`` (sequence index) and ``time`` (seconds since the first frame, a duration).
 Everything here takes an explicit :class:`rerun.RecordingStream`; nothing touches rerun's global
-recording. Colours come from :data:`COLORS_RGB`, the same values as
-``fusionmapping.figures.PALETTE`` (a test keeps them equal).
+recording. Colours come from :data:`COLORS_RGB`, ``fusionmapping.PALETTE`` as (r, g, b).
 """
 
 from __future__ import annotations
@@ -39,8 +38,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-if TYPE_CHECKING:  # annotations only; fm_viewer reaches fusionmapping through _api at run time
-    from ._api import Calibration, FusionResult
+import fusionmapping as fm
+
+if TYPE_CHECKING:
+    from fusionmapping import Calibration, FusionResult
 
 APPLICATION_ID = "fusionmapping"
 """Rerun application id: the default blueprint is stored per application id."""
@@ -72,22 +73,9 @@ BOOKMARKS = "bookmarks"
 FRAME_TIMELINE = "frame"
 TIME_TIMELINE = "time"
 
-# -- colours (hex values identical to fusionmapping.figures.PALETTE) ------------------------
-_HEX = {
-    "gt": "#d62728",
-    "lidar": "#8c8c8c",
-    "pl_hat": "#1f77b4",
-    "pl_tilde": "#17becf",
-    "laser": "#e6b800",
-    "mask_lower": "#2ca02c",
-    "mask_upper": "#9467bd",
-    "mask_area": "#c5b0d5",
-    "long_tail": "#ff7f0e",
-    "misaligned": "#e41a9c",
-    "trajectory": "#bcbd22",
-}
+# -- colours: fusionmapping's palette, as (r, g, b) -----------------------------------------
 COLORS_RGB: dict[str, tuple[int, int, int]] = {
-    k: (int(v[1:3], 16), int(v[3:5], 16), int(v[5:7], 16)) for k, v in _HEX.items()
+    k: (int(v[1:3], 16), int(v[3:5], 16), int(v[5:7], 16)) for k, v in fm.PALETTE.items()
 }
 """Layer name -> (r, g, b) 0-255."""
 
@@ -187,24 +175,6 @@ def voxel_decimate(points: np.ndarray, voxel_m: float, cap: int) -> np.ndarray:
         _, first = np.unique(keys, return_index=True)
         pts = pts[np.sort(first)]
     return pts[_stride_indices(len(pts), cap)]
-
-
-def boundary_strips(values: np.ndarray, segment_id: np.ndarray) -> list[np.ndarray]:
-    """Split boundary points into polylines: consecutive rows with the same segment id >= 0,
-    broken wherever a row is not finite. Returns a list of (K, D) arrays with K >= 2."""
-    values = np.asarray(values, dtype=np.float32)
-    seg = np.asarray(segment_id)
-    finite = np.isfinite(values).all(axis=1) & (seg >= 0)
-    strips: list[np.ndarray] = []
-    start = None
-    for i in range(len(values) + 1):
-        cont = i < len(values) and finite[i] and start is not None and seg[i] == seg[i - 1]
-        if cont:
-            continue
-        if start is not None and i - start >= 2:
-            strips.append(values[start:i])
-        start = i if i < len(values) and finite[i] else None
-    return strips
 
 
 def point_classes(long_tail: np.ndarray, misaligned: np.ndarray) -> np.ndarray:
@@ -307,10 +277,10 @@ class FrameLogger:
         rec.log(RGB, rr.Image(np.ascontiguousarray(frame.image)).compress(jpeg_quality=opt.jpeg_quality))
         mask = result.mask
         rec.log(MASK_IMAGE, rr.SegmentationImage((np.asarray(mask.depth_m) > 0).astype(np.uint8), opacity=0.45))
-        rec.log(MASK_LOWER_2D, rr.LineStrips2D(boundary_strips(mask.lower_uv, mask.segment_id), colors=c["mask_lower"], radii=1.5))
-        rec.log(MASK_UPPER_2D, rr.LineStrips2D(boundary_strips(mask.upper_uv, mask.segment_id), colors=c["mask_upper"], radii=1.5))
-        rec.log(MASK_LOWER_3D, rr.LineStrips3D(boundary_strips(mask.lower_velo, mask.segment_id), colors=c["mask_lower"], radii=0.03))
-        rec.log(MASK_UPPER_3D, rr.LineStrips3D(boundary_strips(mask.upper_velo, mask.segment_id), colors=c["mask_upper"], radii=0.03))
+        rec.log(MASK_LOWER_2D, rr.LineStrips2D(fm.boundary_polylines(mask.lower_uv, mask.segment_id, np.float32), colors=c["mask_lower"], radii=1.5))
+        rec.log(MASK_UPPER_2D, rr.LineStrips2D(fm.boundary_polylines(mask.upper_uv, mask.segment_id, np.float32), colors=c["mask_upper"], radii=1.5))
+        rec.log(MASK_LOWER_3D, rr.LineStrips3D(fm.boundary_polylines(mask.lower_velo, mask.segment_id, np.float32), colors=c["mask_lower"], radii=0.03))
+        rec.log(MASK_UPPER_3D, rr.LineStrips3D(fm.boundary_polylines(mask.upper_velo, mask.segment_id, np.float32), colors=c["mask_upper"], radii=0.03))
         rec.log(DEPTH, depth_archetype(result.depth_m, opt.depth_encoding))
 
         # 3D layers

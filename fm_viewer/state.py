@@ -23,7 +23,8 @@ from typing import Callable, Iterable, Literal, NamedTuple
 
 import numpy as np
 
-from . import _api
+import fusionmapping as fm
+
 
 # --------------------------------------------------------------------------- model choices
 
@@ -195,19 +196,24 @@ def frames_ahead(playback: Playback, count: int) -> list[int]:
 # --------------------------------------------------------------------------- diagnostics
 
 
+def _diagnostics_default(name: str) -> float:
+    return float(getattr(fm.DiagnosticsConfig(), name))
+
+
 @dataclass
 class Thresholds:
     """Live thresholds of the two labels (the paper's two problems).
 
-    Same definitions as ``fusionmapping.diagnostics``: a point is *erroneous* when its Map_t
-    error exceeds ``max(error_abs_m, error_rel * range)``; an erroneous point is *long-tail*
-    when its source pixel lies in the depth-discontinuity band (band score above
-    ``band_rel_residual``) and *misaligned* when it does not. Defaults are the pipeline's.
+    The definitions are ``fusionmapping.diagnostics``'s (:func:`fusionmapping.label_errors`): a
+    point is *erroneous* when its Map_t error exceeds ``max(error_abs_m, error_rel * range)``; an
+    erroneous point is *long-tail* when its source pixel lies in the depth-discontinuity band
+    (band score above ``band_rel_residual``) and *misaligned* when it does not. The defaults are
+    ``fusionmapping.DiagnosticsConfig``'s, the pipeline's.
     """
 
-    error_abs_m: float = 0.5
-    error_rel: float = 0.03
-    band_rel_residual: float = 0.04
+    error_abs_m: float = field(default_factory=lambda: _diagnostics_default("error_abs_m"))
+    error_rel: float = field(default_factory=lambda: _diagnostics_default("error_rel"))
+    band_rel_residual: float = field(default_factory=lambda: _diagnostics_default("band_rel_residual"))
 
     @classmethod
     def from_config(cls, config: object) -> "Thresholds":
@@ -218,17 +224,14 @@ class Thresholds:
 
 def label_points(error_m: np.ndarray, range_m: np.ndarray, band_score: np.ndarray,
                  thresholds: Thresholds) -> tuple[np.ndarray, np.ndarray]:
-    """(long_tail, misaligned) boolean masks; points with NaN error are never labelled."""
+    """(long_tail, misaligned) (N,) bool masks of points with (N,) ``error_m`` and ``range_m``
+    (metres) and (N,) ``band_score`` at their pixels; points with NaN error are never labelled."""
     err = np.asarray(error_m, dtype=np.float32)
     rng = np.asarray(range_m, dtype=np.float32)
     score = np.asarray(band_score, dtype=np.float32)
     if not (err.shape == rng.shape == score.shape):
         raise ValueError(f"error_m {err.shape}, range_m {rng.shape} and band_score {score.shape} must match")
-    thresh = np.maximum(np.float32(thresholds.error_abs_m), np.float32(thresholds.error_rel) * rng)
-    with np.errstate(invalid="ignore"):
-        bad = np.isfinite(err) & (err > thresh)
-    band = score > thresholds.band_rel_residual
-    return bad & band, bad & ~band
+    return fm.label_errors(err, rng, score > thresholds.band_rel_residual, thresholds)
 
 
 # --------------------------------------------------------------------------- metrics history
@@ -357,7 +360,7 @@ class BookmarkStore:
 
     def save(self) -> None:
         if self.path is not None:
-            _api.atomic_write_json(self.path, self.to_json())
+            fm.atomic_write_json(self.path, self.to_json())
 
     def load(self) -> int:
         """Read the file if it exists; returns how many bookmarks were loaded.

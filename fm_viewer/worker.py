@@ -22,6 +22,8 @@ import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Generic, Hashable, Iterable, TypeVar
 
+import fusionmapping as fm
+
 logger = logging.getLogger(__name__)
 
 K = TypeVar("K", bound=Hashable)
@@ -263,8 +265,8 @@ class Precomputer(Generic[K]):
                 self.computed += 1
             except Exception as e:  # noqa: BLE001 - any failure is shown in the page, never fatal
                 detail = traceback.format_exc()
-                msg = f"{self._describe(key)}: {type(e).__name__}: {e}" if not _is_user_error(e) else f"{self._describe(key)}: {e}"
-                if _is_user_error(e):   # expected (a bad file, a missing checkpoint): one line
+                msg = f"{self._describe(key)}: {fm.one_line(e)}"
+                if isinstance(e, fm.FusionMappingError):   # expected (a bad file, a missing checkpoint): one line
                     logger.warning("%s", msg)
                 else:
                     logger.error("precompute failed for %s\n%s", self._describe(key), detail)
@@ -286,7 +288,3 @@ class Precomputer(Generic[K]):
                 except Exception:  # noqa: BLE001
                     logger.exception("on_done callback failed for %s", self._describe(key))
 
-
-def _is_user_error(e: BaseException) -> bool:
-    """Errors fusionmapping raises on purpose carry their own clear message."""
-    return any(c.__name__ == "FusionMappingError" for c in type(e).__mro__)

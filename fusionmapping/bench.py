@@ -27,12 +27,13 @@ import logging
 import statistics
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import tyro
 
+from .data import open_sequence
+from .data.selection import SequenceArgs, resolve_sequence
 from .data.types import Frame, LaserScan, Sequence
 from .errors import ConfigError, frame_out_of_range
 
@@ -290,17 +291,12 @@ def _local_map_voxel(ctx: BenchContext) -> Timed:
 # ---- CLI ----------------------------------------------------------------------------------------
 
 @dataclass
-class BenchCommand:
+class BenchCommand(SequenceArgs):
     """Per-stage timings on a sequence (default: the embedded synthetic one), median over repeats.
 
     Example: fusionmapping bench --json
     """
 
-    data_root: Path | None = None
-    """Folder holding the sequence (as for ``fusionmapping info``). Default: the embedded
-    synthetic sequence."""
-    sequence: str | None = None
-    """Sequence id; may be left out when the data root holds exactly one sequence."""
     frame: int | None = None
     """Frame the per-frame stages run on (default: the middle frame)."""
     repeats: int = 20
@@ -342,9 +338,6 @@ def import_stage_modules() -> None:
 
 
 def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
-    from .data import open_sequence
-    from .odometry import _resolve
-
     cmd = tyro.cli(BenchCommand, args=argv, prog=prog)
     import_stage_modules()
     if cmd.list:
@@ -353,7 +346,7 @@ def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
         return 0
     if cmd.repeats < 1:
         raise ConfigError(f"--repeats must be >= 1, got {cmd.repeats}")
-    root, seq_id = _resolve(cmd.data_root, cmd.sequence)
+    root, seq_id = resolve_sequence(cmd)
     seq = open_sequence(root, seq_id)
     index = len(seq) // 2 if cmd.frame is None else cmd.frame
     if not 0 <= index < len(seq):

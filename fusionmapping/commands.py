@@ -6,28 +6,21 @@ import json
 import logging
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import tyro
 
-from .errors import ConfigError, DataError, FusionMappingError, frame_out_of_range
+from .data.selection import SequenceArgs, open_selected
+from .errors import DataError, FusionMappingError, frame_out_of_range
 
 
 @dataclass
-class InfoConfig:
+class InfoConfig(SequenceArgs):
     """Describe a sequence: layout, frame count, image size, calibration, poses, timestamps.
 
     Example: fusionmapping info --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
     """
 
-    data_root: Path | None = None
-    """Folder holding the sequence (KITTI odometry dataset folder, KITTI raw folder above or at
-    the date, or the object benchmark folder above training/). Default: the embedded synthetic
-    sequence (generated once into the cache)."""
-    sequence: str | None = None
-    """Sequence id: 05, 2011_09_26_drive_0001_sync, object. May be left out when the data root
-    holds exactly one sequence."""
     json: bool = False
     """Print one JSON object instead of a human summary."""
     frame: int | None = None
@@ -35,27 +28,6 @@ class InfoConfig:
     check: bool = False
     """Read every image and scan once; fail (exit 2) naming every unreadable frame and the first
     one's problem (slow on long sequences)."""
-
-
-def _resolve(cfg: InfoConfig) -> tuple[Path, str]:
-    from .data import available_sequences
-
-    if cfg.data_root is None:
-        if cfg.sequence is not None:
-            raise ConfigError("--sequence given without --data-root")
-        try:
-            from .data.synth import default_sequence
-        except ImportError as e:
-            raise ConfigError(f"no --data-root given and the synthetic default is unavailable ({e})") from None
-        root, seq = default_sequence()
-        return Path(root), seq
-    if cfg.sequence is not None:
-        return cfg.data_root, cfg.sequence
-    ids = available_sequences(cfg.data_root)
-    if len(ids) != 1:
-        listed = ", ".join(ids) if ids else "none found"
-        raise ConfigError(f"--sequence is needed for {cfg.data_root} (sequences: {listed})")
-    return cfg.data_root, ids[0]
 
 
 def _frame_summary(seq, index: int) -> dict:
@@ -113,10 +85,9 @@ def _human(info: dict) -> str:
 
 def info_main(cfg: InfoConfig) -> dict:
     """Build the ``info`` dictionary for ``cfg`` (raises FusionMappingError on bad input)."""
-    from .data import describe, open_sequence, readable_frames
+    from .data import describe, readable_frames
 
-    root, sequence = _resolve(cfg)
-    seq = open_sequence(root, sequence)
+    seq = open_selected(cfg)
     info = describe(seq)
     if cfg.frame is not None:
         info["frame"] = _frame_summary(seq, cfg.frame)

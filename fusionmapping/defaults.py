@@ -1,11 +1,14 @@
 """Defaults that several configs share, in a module that imports nothing heavy.
 
-``PipelineConfig`` (torch) and the configs of ``fusionmapping eval``, ``train-refine`` and
-``fm-viewer record`` all default to the same pseudo-LiDAR stride; they read it from here, which
-lets ``fm_viewer.record`` (which imports no torch) do so too.
+``PipelineConfig`` (torch), the configs of ``fusionmapping eval``, ``train-refine`` and
+``fm-viewer record`` and the viewer's panels read them from here, so that a module which imports
+no torch can use them too.
 """
 
 PSEUDO_LIDAR_STRIDE = 4
 """Back-project every 4th pixel in u and v: ~29k points on a KITTI-sized image (about what an
 HDL-64E returns inside the camera's view), and the stride F_refine is trained at (its Eq. 7
 neighbours come from the pixel grid, so it should run at the spacing it learnt)."""
+
+MAX_DEPTH_M = 80.0
+"""Deepest depth anything is evaluated, back-projected or drawn at (metres; KITTI's evaluation cap)."""

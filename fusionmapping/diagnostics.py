@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .defaults import MAX_DEPTH_M
 from .knn import KnnIndex
 from .result import PointErrors
 
@@ -120,7 +121,7 @@ def point_errors(points_velo: np.ndarray, map_velo: np.ndarray | None,
 
 
 def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
-                     max_depth_m: float = 80.0) -> np.ndarray:
+                     max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
     """(M', 3) float32 rows of Map_t ``map_velo`` (M, >=3) inside camera 2's frustum widened by
     ``margin_px`` pixels, with camera depth in (0, ``max_depth_m`` + the same margin in metres]."""
     import torch  # multi-threaded element-wise work: ~1.4x faster than numpy on 600k points
@@ -217,22 +218,46 @@ def discontinuity_band(depth_m: np.ndarray, config: DiagnosticsConfig = Diagnost
     return band
 
 
+def erroneous_errors(error_m: np.ndarray, range_m: np.ndarray, config) -> np.ndarray:
+    """(N,) bool: ``error_m > max(error_abs_m, error_rel * range_m)``, False where the error is NaN.
+
+    ``error_m``, ``range_m``: (N,) metres (range from the Velodyne origin). ``config``: a
+    :class:`DiagnosticsConfig`, or anything with its ``error_abs_m`` and ``error_rel`` (the
+    viewer's live thresholds). The one definition of an erroneous point.
+    """
+    thresh = np.maximum(config.error_abs_m, config.error_rel * np.asarray(range_m, dtype=np.float64))
+    e = np.asarray(error_m)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(e) & (e > thresh)
+
+
+def label_errors(error_m: np.ndarray, range_m: np.ndarray, in_band: np.ndarray,
+                 config) -> tuple[np.ndarray, np.ndarray]:
+    """(long_tail, misaligned), each (N,) bool, from per-point errors and band membership.
+
+    ``error_m``, ``range_m``: (N,) metres; ``in_band``: (N,) bool, the point's source pixel is in
+    the discontinuity band. ``config`` as for :func:`erroneous_errors`. The two labels are disjoint.
+    """
+    bad = erroneous_errors(error_m, range_m, config)
+    in_band = np.asarray(in_band, dtype=bool)
+    return bad & in_band, bad & ~in_band
+
+
 def erroneous(errors: PointErrors, points_velo: np.ndarray,
               config: DiagnosticsConfig = DiagnosticsConfig()) -> np.ndarray:
     """(N,) bool: error above ``max(error_abs_m, error_rel * range)`` (False where NaN)."""
     p = np.asarray(points_velo, dtype=np.float64).reshape(-1, 3)
-    thresh = np.maximum(config.error_abs_m, config.error_rel * np.linalg.norm(p, axis=1))
-    e = errors.error_m
-    return np.isfinite(e) & (e > thresh)
+    return erroneous_errors(errors.error_m, np.linalg.norm(p, axis=1), config)
 
 
 def label_points(errors: PointErrors, points_velo: np.ndarray, pl_uv: np.ndarray, band: np.ndarray,
                  config: DiagnosticsConfig = DiagnosticsConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """(long_tail, misaligned), each (N,) bool, for points from pixels ``pl_uv`` (N, 2) (u, v)."""
-    bad = erroneous(errors, points_velo, config)
+    """(long_tail, misaligned), each (N,) bool, for points ``points_velo`` (N, 3) from pixels
+    ``pl_uv`` (N, 2) (u, v) of the (H, W) bool ``band``."""
+    p = np.asarray(points_velo, dtype=np.float64).reshape(-1, 3)
     uv = np.asarray(pl_uv, dtype=np.int64).reshape(-1, 2)
     in_band = band[uv[:, 1], uv[:, 0]] if len(uv) else np.zeros(0, bool)
-    return bad & in_band, bad & ~in_band
+    return label_errors(errors.error_m, np.linalg.norm(p, axis=1), in_band, config)
 
 
 @dataclass

@@ -54,3 +54,11 @@ def bad_frame_spec(option: str, spec: str, syntax: str) -> ConfigError:
 def no_frame_selected(option: str, spec: str, num_frames: int) -> ConfigError:
     """``--frames '5:2' selects no frame of the 6-frame sequence``."""
     return ConfigError(f"{option} {spec!r} selects no frame of the {num_frames}-frame sequence")
+
+
+def one_line(e: BaseException) -> str:
+    """What a log line or a page says about ``e``: the first line of its message, after the class
+    name unless ``e`` is a :class:`FusionMappingError` (raised on purpose, it says all itself)."""
+    lines = str(e).strip().splitlines()
+    first = lines[0] if lines else ""
+    return first if isinstance(e, FusionMappingError) and first else f"{type(e).__name__}: {first}"

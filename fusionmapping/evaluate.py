@@ -35,7 +35,8 @@ import tyro
 from .defaults import PSEUDO_LIDAR_STRIDE
 from .io import atomic_write_json, check_output_file
 from .data.readable import FrameSkips
-from .errors import ConfigError, DataError, bad_frame_spec, frame_out_of_range, no_frame_selected
+from .data.selection import SequenceFramesArgs, parse_frames, resolve_sequence
+from .errors import ConfigError, DataError
 from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
     project_lidar_depth
 
@@ -51,18 +52,12 @@ much of that input a network keeps."""
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(SequenceFramesArgs):
     """Evaluate the variants over a sequence and print the ablation table (paper Table I).
 
     Example: fusionmapping eval --data-root ROOT --sequence 00 --frames 10:40 --json
     """
 
-    data_root: Path | None = None
-    """Folder holding the sequence; default: the embedded synthetic sequence."""
-    sequence: str | None = None
-    """Sequence id (may be left out when the data root holds exactly one sequence)."""
-    frames: str | None = None
-    """Frame range ``A:B`` (B exclusive; either side may be empty), default all frames."""
     json: bool = False
     """Print one JSON object instead of Markdown tables."""
     rows: tuple[str, ...] = ROWS
@@ -101,31 +96,6 @@ class EvalConfig:
     """Show a progress bar on stderr."""
 
 
-def parse_frames(spec: str | None, n: int) -> range:
-    """``"A:B"`` -> range(A, B) within [0, n); ConfigError for anything else."""
-    if spec is None:
-        return range(n)
-    parts = spec.split(":")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        a = int(parts[0]) if parts[0].strip() else 0
-        b = int(parts[1]) if parts[1].strip() else n
-    except ValueError:
-        raise bad_frame_spec("--frames", spec, "A:B (end exclusive; either side may be empty), e.g. 10:40") from None
-    if a < 0:
-        a += n
-    if b < 0:
-        b += n
-    if not 0 <= a < n:
-        raise frame_out_of_range("--frames", a, n)
-    if not 0 <= b <= n:
-        raise frame_out_of_range("--frames", b, n)
-    if a >= b:
-        raise no_frame_selected("--frames", spec, n)
-    return range(a, b)
-
-
 @dataclass
 class RowSpec:
     name: str
@@ -137,9 +107,8 @@ class RowSpec:
 def row_specs(cfg: EvalConfig) -> list[RowSpec]:
     """Checkpoint paths per row; a row whose *default* checkpoint is missing is skipped (with a
     reason), an explicitly given path that is missing is an error at load time."""
-    from .pipeline import WEIGHTS_DIR
+    from .checkpoint_paths import checkpoint_path
 
-    wdir = cfg.weights_dir or WEIGHTS_DIR
     explicit = {"none": cfg.ckpt_none, "ef1": cfg.ckpt_ef1, "ef2": cfg.ckpt_ef2, "ef3": cfg.ckpt_ef3}
     specs = []
     for name in cfg.rows:
@@ -149,8 +118,8 @@ def row_specs(cfg: EvalConfig) -> list[RowSpec]:
             specs.append(RowSpec(name, None, None))
             continue
         variant = "ef2" if name == "ef2+refine" else name
-        depth = explicit[variant] or wdir / f"depth_{variant}.pt"
-        refine = (cfg.ckpt_refine or wdir / "refine_ef2.pt") if name == "ef2+refine" else None
+        depth = explicit[variant] or checkpoint_path("depth", variant, cfg.weights_dir)
+        refine = (cfg.ckpt_refine or checkpoint_path("refine", "ef2", cfg.weights_dir)) if name == "ef2+refine" else None
         spec = RowSpec(name, depth, refine)
         if explicit[variant] is None and not depth.is_file():
             spec.skipped = f"no checkpoint at {depth} (pass --ckpt-{variant})"
@@ -198,22 +167,11 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 
 def _evaluate(cfg: EvalConfig) -> dict:
-    from .data import available_sequences, open_sequence
+    from .data import open_sequence
     from .diagnostics import label_points, point_errors
     from .pipeline import Pipeline, PipelineConfig
 
-    root, seq_id = cfg.data_root, cfg.sequence
-    if root is None:
-        if seq_id is not None:
-            raise ConfigError("--sequence given without --data-root")
-        from .data.synth import default_sequence
-
-        root, seq_id = default_sequence()
-    if seq_id is None:
-        ids = available_sequences(root)
-        if len(ids) != 1:
-            raise ConfigError(f"--sequence is needed for {root} (sequences: {', '.join(ids) or 'none found'})")
-        seq_id = ids[0]
+    root, seq_id = resolve_sequence(cfg)
     seq = open_sequence(root, seq_id)
     frames = parse_frames(cfg.frames, len(seq))
     cloud_cfg = CloudEvalConfig(num_points=cfg.emd_points, emd_draws=cfg.emd_draws)
@@ -308,7 +266,8 @@ def _evaluate(cfg: EvalConfig) -> dict:
         "data_root": str(root),
         "layout": seq.layout,
         "synthetic": bool(seq.is_synthetic),
-        "frames": [frames.start, frames.stop],
+        "frames": [frames[0], frames[-1] + 1],
+        "frame_selection": cfg.frames or ":",
         "num_frames": len(frames),
         "num_evaluated": len(frames) - skips.count,
         "num_skipped": skips.count,
@@ -337,7 +296,7 @@ def markdown(result: dict) -> str:
     """The tables of ``result`` as Markdown."""
     rows = result["rows"]
     lines = [f"# Ablation on {result['sequence']} ({result['layout']}"
-             f"{', synthetic' if result['synthetic'] else ''}), frames {result['frames'][0]}:{result['frames'][1]} "
+             f"{', synthetic' if result['synthetic'] else ''}), frames {result.get('frame_selection') or '{}:{}'.format(*result['frames'])} "
              f"({result['num_frames']} frames{_skipped_text(result)})", ""]
     cp = result["cloud_protocol"]
     lines.append(f"3D protocol: crop x {cp['x_min_m']:g}..{cp['x_max_m']:g} m, |y| <= {cp['y_abs_max_m']:g} m, "

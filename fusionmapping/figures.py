@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 import re
 import sys
 import time
@@ -40,7 +39,8 @@ from typing import TYPE_CHECKING, Any, Literal, Sequence as Seq
 import numpy as np
 
 from .data.readable import FrameSkips
-from .errors import ConfigError, DataError, bad_frame_spec, frame_out_of_range, no_frame_selected
+from .data.selection import SequenceFramesArgs, open_selected, parse_frames
+from .errors import ConfigError, DataError
 from .geometry import project, transform_points
 from .io import atomic_write_bytes, atomic_write_json, check_output_dir
 
@@ -66,7 +66,7 @@ PALETTE: dict[str, str] = {
     "misaligned": "#e41a9c",  # misaligned points
     "trajectory": "#bcbd22",  # sensor trajectory
 }
-"""One colour per layer, shared by every figure (and by fm_viewer's rerun recordings)."""
+"""One colour per layer (``#rrggbb``), shared by every figure and by fm_viewer's rerun recordings."""
 
 LABELS: dict[str, str] = {
     "gt": r"Map$_t$ (LiDAR reference)",
@@ -115,9 +115,11 @@ def decimate(points: np.ndarray, max_points: int) -> np.ndarray:
     return points[np.linspace(0, len(points) - 1, max_points).astype(np.int64)]
 
 
-def boundary_polylines(values: np.ndarray, segment_id: np.ndarray) -> list[np.ndarray]:
-    """Consecutive finite rows with the same segment id >= 0, as (K >= 2, D) polylines."""
-    values = np.asarray(values, dtype=np.float64)
+def boundary_polylines(values: np.ndarray, segment_id: np.ndarray, dtype: type = np.float64) -> list[np.ndarray]:
+    """(N, D) boundary points (3D-Mask ``lower_uv``, ``upper_velo``, ...) with (N,) ``segment_id``
+    -> polylines: runs of consecutive finite rows with the same segment id >= 0, each (K >= 2, D)
+    in ``dtype``. Figures and fm_viewer's recordings draw the 3D-Mask boundaries with it."""
+    values = np.asarray(values, dtype=dtype)
     seg = np.asarray(segment_id)
     ok = np.isfinite(values).all(axis=1) & (seg >= 0)
     lines, start = [], None
@@ -516,19 +518,15 @@ def save_figure(fig: "Figure", out_dir: str | Path, stem: str, *, formats: Seq[s
 
 # -- command line ------------------------------------------------------------------------------
 @dataclass
-class FiguresConfig:
+class FiguresConfig(SequenceFramesArgs):
     """Write the paper's kinds of figures (PNG + PDF) for chosen frames and variants.
 
     Example: fusionmapping figures --frames 12,40 --out figures/ --variants none ef2+refine laser-only
     """
 
-    data_root: Path | None = None
-    """Folder holding the sequence (as for ``fusionmapping info``). Default: $KITTI_ROOT when
-    --sequence is given, else the embedded synthetic sequence."""
-    sequence: str | None = None
-    """Sequence id (05, 2011_09_26_drive_0001_sync, ...); default: the embedded synthetic one."""
-    frames: str = "12,40"
-    """Frames to draw: comma-separated indices and A:B ranges (end exclusive), e.g. 12,40 or 10:14."""
+    frames: str | None = "12,40"
+    """Frames to draw: A:B (end exclusive; A or B may be left out), A:B:S (every S-th) or single
+    indices, separated by commas, e.g. 12,40, 10:14 or 0:60:10."""
     out: Path = Path("figures")
     """Output folder (created; checked to be writable, with room for the figures, before any work)."""
     variants: tuple[str, ...] = ("none", "ef2+refine")
@@ -554,28 +552,6 @@ class FiguresConfig:
     """Compute EMD for the captions (the slow metric)."""
 
 
-def parse_frames(spec: str, num_frames: int) -> list[int]:
-    """``"12,40"`` / ``"10:14"`` / ``"3,10:12"`` -> sorted unique indices, checked against the sequence."""
-    out: list[int] = []
-    for part in filter(None, (p.strip() for p in spec.split(","))):
-        m = re.fullmatch(r"(-?\d*):(-?\d*)", part)
-        try:
-            if m:
-                a = int(m.group(1)) if m.group(1) else 0
-                b = int(m.group(2)) if m.group(2) else num_frames
-                out += list(range(*slice(a, b).indices(num_frames)))
-            else:
-                i = int(part)
-                if not -num_frames <= i < num_frames:
-                    raise frame_out_of_range("--frames", i, num_frames)
-                out.append(i % num_frames)
-        except ValueError:
-            raise bad_frame_spec("--frames", spec, "indices and A:B ranges (end exclusive), e.g. 12,40 or 10:14") from None
-    if not out:
-        raise no_frame_selected("--frames", spec, num_frames)
-    return sorted(set(out))
-
-
 def parse_variant(spec: str) -> tuple[str, bool]:
     """``"ef2+refine"`` -> ("ef2", True); ``"none"`` -> ("none", False)."""
     base, _, suffix = spec.partition("+")
@@ -588,16 +564,16 @@ def parse_variant(spec: str) -> tuple[str, bool]:
 
 def build_pipeline(spec: str, *, checkpoints_dir: Path | None = None, config=None):
     """The Pipeline of a variant spec, with checkpoints from ``checkpoints_dir`` (or shipped)."""
-    from .pipeline import LASER_ONLY, WEIGHTS_DIR, Pipeline, PipelineConfig
+    from .checkpoint_paths import checkpoint_path
+    from .pipeline import LASER_ONLY, Pipeline, PipelineConfig
 
     base, refine = parse_variant(spec)
-    folder = Path(checkpoints_dir) if checkpoints_dir is not None else WEIGHTS_DIR
     config = config or PipelineConfig()
-    depth = None if base == LASER_ONLY else folder / f"depth_{base}.pt"
+    depth = None if base == LASER_ONLY else checkpoint_path("depth", base, checkpoints_dir)
     ref = None
     if refine:
-        ref = folder / f"refine_{base}.pt"
-        if not ref.is_file() and base != "ef2" and (folder / "refine_ef2.pt").is_file():
+        ref = checkpoint_path("refine", base, checkpoints_dir)
+        if not ref.is_file() and base != "ef2" and checkpoint_path("refine", "ef2", checkpoints_dir).is_file():
             raise ConfigError(f"{ref}: no F_refine checkpoint for variant {base!r} (there is one for ef2)")
         if not ref.is_file():
             raise ConfigError(f"{ref}: no F_refine checkpoint for variant {base!r}")
@@ -605,27 +581,6 @@ def build_pipeline(spec: str, *, checkpoints_dir: Path | None = None, config=Non
         raise ConfigError(f"{depth}: no depth checkpoint for variant {base!r} "
                           f"(train one with `fusionmapping train-depth` or pass --checkpoints-dir)")
     return Pipeline.from_checkpoints(depth_ckpt=depth, refine_ckpt=ref, config=config)
-
-
-def _open(cfg: FiguresConfig) -> "Sequence":
-    from .data import open_sequence
-
-    if cfg.data_root is None and cfg.sequence is None:
-        from .data.synth import default_sequence
-
-        root, seq = default_sequence()
-        return open_sequence(root, seq)
-    root = cfg.data_root or (Path(os.environ["KITTI_ROOT"]) if os.environ.get("KITTI_ROOT") else None)
-    if root is None:
-        raise ConfigError("--sequence given without --data-root (and $KITTI_ROOT is not set)")
-    if cfg.sequence is None:
-        from .data import available_sequences
-
-        ids = available_sequences(root)
-        if len(ids) != 1:
-            raise ConfigError(f"--sequence is needed for {root} (sequences: {', '.join(ids) or 'none found'})")
-        return open_sequence(root, ids[0])
-    return open_sequence(root, cfg.sequence)
 
 
 def _stem(kind: str, what: str, seq: str, frame: int | None = None, variant: str | None = None) -> str:
@@ -696,7 +651,7 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
 
     for v in cfg.variants:
         parse_variant(v)
-    seq = _open(cfg)
+    seq = open_selected(cfg)
     frames = parse_frames(cfg.frames, len(seq))
     check_output_dir(cfg.out, need_bytes=_estimated_bytes(len(frames), len(cfg.variants), cfg.formats),
                      what="figures folder")
@@ -753,4 +708,4 @@ def _load_frames(seq: "Sequence", frames: list[int]) -> tuple[list[int], dict[in
 
 __all__ = ["FIGURE_KINDS", "LABELS", "PALETTE", "FiguresConfig", "Style", "build_pipeline", "figure_grid",
            "figure_gt_vs_prediction", "figure_mask", "figure_problem", "figure_refinement", "main",
-           "parse_frames", "parse_variant", "point_clusters", "save_figure", "write_figures"]
+           "parse_variant", "point_clusters", "save_figure", "write_figures"]

@@ -48,11 +48,11 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from .data.types import Calibration
+from .defaults import MAX_DEPTH_M
 from .geometry import project, transform_points
 from .knn import KnnIndex
 
 MIN_DEPTH_M = 1e-3
-MAX_DEPTH_M = 80.0
 
 
 @dataclass

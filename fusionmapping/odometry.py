@@ -38,6 +38,7 @@ from .errors import ConfigError, DataError
 from .geometry import invert_T
 from .io import atomic_write, cache_dir, check_output_file
 from .data.readable import FrameSkips
+from .data.selection import SequenceArgs, open_selected
 from .data.types import Sequence
 
 logger = logging.getLogger(__name__)
@@ -533,7 +534,7 @@ def ate_m(poses_gt: np.ndarray, poses_est: np.ndarray) -> float:
 # ---- CLI ----------------------------------------------------------------------------------------
 
 @dataclass
-class OdometryCommand:
+class OdometryCommand(SequenceArgs):
     """Run kiss-icp LiDAR odometry over a sequence's 3D scans (cached in the user cache).
 
     Settings left unset come from the sequence's platform preset (real KITTI: kiss-icp's
@@ -542,12 +543,6 @@ class OdometryCommand:
     Example: fusionmapping odometry --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
     """
 
-    data_root: Path | None = None
-    """Folder holding the sequence (as for ``fusionmapping info``). Default: the embedded
-    synthetic sequence."""
-    sequence: str | None = None
-    """Sequence id (05, 2011_09_26_drive_0001_sync, ...); may be left out when the data root
-    holds exactly one sequence."""
     json: bool = False
     """Print one JSON object instead of a human summary."""
     cache: bool = True
@@ -556,26 +551,6 @@ class OdometryCommand:
     """Also write the camera-2 poses (KITTI format: 12 numbers per line, camera-to-world)."""
     odometry: Annotated[OdometryConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=OdometryConfig)
     """kiss-icp settings."""
-
-
-def _resolve(data_root: Path | None, sequence: str | None) -> tuple[Path, str]:
-    from .data import available_sequences
-
-    if data_root is None:
-        if sequence is not None:
-            raise ConfigError("--sequence given without --data-root")
-        try:
-            from .data.synth import default_sequence
-        except ImportError as e:
-            raise ConfigError(f"no --data-root given and the synthetic default is unavailable ({e})") from None
-        root, seq = default_sequence()
-        return Path(root), seq
-    if sequence is not None:
-        return data_root, sequence
-    ids = available_sequences(data_root)
-    if len(ids) != 1:
-        raise ConfigError(f"--sequence is needed for {data_root} (sequences: {', '.join(ids) or 'none found'})")
-    return data_root, ids[0]
 
 
 def summarise(sequence: Sequence, result: OdometryResult) -> dict:
@@ -620,15 +595,12 @@ def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
 
 
 def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
-    from .data import open_sequence
-
     cmd = tyro.cli(OdometryCommand, args=argv, prog=prog)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
     if cmd.poses_out is not None:
         check_output_file(cmd.poses_out, need_bytes=1_000_000, what="poses file")
-    root, seq_id = _resolve(cmd.data_root, cmd.sequence)
-    seq = open_sequence(root, seq_id)
+    seq = open_selected(cmd)
     result = load_or_run_odometry(seq, cmd.odometry, use_cache=cmd.cache, progress=len(seq) > 20)
     report = summarise(seq, result)
     if cmd.poses_out is not None:

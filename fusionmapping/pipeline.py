@@ -2,7 +2,7 @@
 
 One object for the viewer, the recorder, the figures and the evaluation::
 
-    pipe = Pipeline.from_checkpoints(depth_ckpt="weights/depth_ef2.pt", refine_ckpt="weights/refine_ef2.pt")
+    pipe = Pipeline.from_checkpoints(depth_ckpt="shipped", refine_ckpt="shipped")
     result = pipe.process(sequence, index)       # FusionResult
     save_bin("pl.bin", result.pl_tilde_velo)     # KITTI .bin (x, y, z, intensity)
 
@@ -48,15 +48,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .data.laser import LaserConfig, extract_laser_scan
+from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
-from .defaults import PSEUDO_LIDAR_STRIDE
+from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError
 from .geometry import backproject_pixels, transform_points
 from .io import atomic_write
+from .checkpoint_paths import WEIGHTS_DIR, checkpoint_path
 from .knn import KnnIndex
 from .metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
 from .odometry import OdometryConfig, load_or_run_odometry
@@ -64,20 +65,17 @@ from .result import FrameMetrics, FusionResult
 
 logger = logging.getLogger(__name__)
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-"""Shipped checkpoints: ``depth_<variant>.pt`` and ``refine_ef2.pt``."""
-
 LASER_ONLY = "laser-only"
 
 
 def default_depth_checkpoint(variant: str) -> Path:
     """Path of the shipped depth checkpoint of a fusion variant."""
-    return WEIGHTS_DIR / f"depth_{variant}.pt"
+    return checkpoint_path("depth", variant)
 
 
 def default_refine_checkpoint(variant: str = "ef2") -> Path:
     """Path of the shipped F_refine checkpoint trained behind ``variant``."""
-    return WEIGHTS_DIR / f"refine_{variant}.pt"
+    return checkpoint_path("refine", variant)
 
 
 @dataclass(frozen=True)
@@ -94,7 +92,7 @@ class PipelineConfig:
     stride: int = PSEUDO_LIDAR_STRIDE
     """Back-project every ``stride``-th pixel in u and v (1 = every pixel); the default, 4, is
     :data:`fusionmapping.defaults.PSEUDO_LIDAR_STRIDE` (why 4: see there)."""
-    max_depth_m: float = 80.0
+    max_depth_m: float = MAX_DEPTH_M
     """Pseudo-LiDAR points deeper than this are dropped (KITTI's evaluation cap)."""
     min_depth_m: float = 0.5
     """... and shallower than this."""
@@ -127,7 +125,7 @@ class PipelineConfig:
 
 
 def laser_only_depth(mask: Mask3D, calib: Calibration, ground_z_velo_m: float, *,
-                     max_depth_m: float = 80.0) -> np.ndarray:
+                     max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
     """A network-free depth image from the 3D-Mask and a ground plane ("laser-only" baseline).
 
     The world is modelled as a flat ground at ``z_velo = ground_z_velo_m`` plus, in every image
@@ -176,7 +174,7 @@ def lift_pixels(uv: np.ndarray, depth_m: np.ndarray, calib: Calibration) -> np.n
 
 
 def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 1, min_depth_m: float = 0.5,
-                      max_depth_m: float = 80.0) -> tuple[np.ndarray, np.ndarray]:
+                      max_depth_m: float = MAX_DEPTH_M) -> tuple[np.ndarray, np.ndarray]:
     """hat PL_t from a depth image: ``(points_velo (N, 3) float32, uv (N, 2) int32)``.
 
     Pixels on a ``stride`` grid with ``min_depth_m < depth <= max_depth_m`` are lifted with the
@@ -297,8 +295,6 @@ class Pipeline:
     def laser_config(self, sequence: Sequence) -> LaserConfig:
         if self.config.laser is not None:
             return self.config.laser
-        from .datasets import laser_config_for
-
         return laser_config_for(sequence)
 
     def laser_scan(self, frame: Frame, sequence: Sequence, notes: list[str]) -> LaserScan:
@@ -318,7 +314,7 @@ class Pipeline:
             return float(cfg.ground_z_velo_m)
         if np.isfinite(laser.plane_z_velo_m):
             return float(laser.plane_z_velo_m - cfg.laser_height_m)
-        return -1.73
+        return KITTI_GROUND_Z_VELO_M
 
     def predict_depth(self, frame: Frame, laser: LaserScan) -> np.ndarray:
         """F_est at network resolution, upsampled (bilinear in disparity) to the image: (H, W) metres."""

@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fusionmapping.data import open_sequence
+from fusionmapping.defaults import MAX_DEPTH_M
 from fusionmapping.metrics import CloudEvalConfig, cloud_metrics
 from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth, lift_pixels
 
@@ -61,7 +62,7 @@ def main() -> int:
         if lm is None:
             continue
         m, calib, pred, gt = lm.points_velo, f.calib, r.depth_m, f.gt_depth_m
-        gt_ok = (gt > 0.5) & (gt <= 80.0)
+        gt_ok = (gt > 0.5) & (gt <= MAX_DEPTH_M)
         kind = np.where(f.gt_surface_id >= 0, kinds[np.clip(f.gt_surface_id, 0, len(kinds) - 1)], "sky")
         ground = gt_ok & np.isin(kind, list(GROUND_KINDS))
         score("ef2 (hat PL_t)", r.pl_hat_velo, m, calib)
@@ -74,7 +75,7 @@ def main() -> int:
             score(f"GT depth in {name}", backproject_depth(hybrid, calib, stride=stride)[0], m, calib)
         # the true position of each hat point: its pixel at the ground-truth depth
         g = gt[r.pl_uv[:, 1], r.pl_uv[:, 0]]
-        ok = (g > 0.5) & (g <= 80.0)
+        ok = (g > 0.5) & (g <= MAX_DEPTH_M)
         true_pts = lift_pixels(r.pl_uv, np.where(ok, g, 1.0), calib)
         delta = np.where(ok[:, None], true_pts - r.pl_hat_velo, 0.0)
         for c in (0.5, 1.0, 2.0, 5.0):

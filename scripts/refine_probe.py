@@ -17,6 +17,7 @@ import argparse
 import numpy as np
 
 from fusionmapping.data import open_sequence
+from fusionmapping.defaults import MAX_DEPTH_M
 from fusionmapping.metrics import CloudEvalConfig
 from fusionmapping.pipeline import Pipeline, PipelineConfig, lift_pixels
 
@@ -47,7 +48,7 @@ def main() -> int:
         if r.frame.gt_depth_m is not None:
             # distance of each point to its true position: its pixel at the ground-truth depth
             g = r.frame.gt_depth_m[r.pl_uv[:, 1], r.pl_uv[:, 0]]
-            ok = (g > 0.5) & (g <= 80.0)
+            ok = (g > 0.5) & (g <= MAX_DEPTH_M)
             true = lift_pixels(r.pl_uv[ok], g[ok], r.frame.calib)
             dh.append(np.linalg.norm(r.pl_hat_velo[ok] - true, axis=1).mean())
             dt.append(np.linalg.norm(r.pl_tilde_velo[ok] - true, axis=1).mean())

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from fusionmapping.checkpoint import load_checkpoint
+from fusionmapping.checkpoint_paths import checkpoint_path
 from fusionmapping.cli import main as cli_main
 from fusionmapping.errors import ConfigError
 from fusionmapping.evaluate import ROWS, EvalConfig, evaluate, markdown, parse_frames
@@ -29,16 +30,17 @@ def weights(tmp_path_factory):
     torch.manual_seed(0)
     for fusion in ("none", "ef1", "ef2", "ef3"):
         FusionDepthNet(DepthNetConfig(fusion=fusion, width_mult=0.25, height=64, width=208)).save_checkpoint(
-            d / f"depth_{fusion}.pt", step=2)
+            checkpoint_path("depth", fusion, d), step=2)
     return d
 
 
 def test_parse_frames():
-    assert parse_frames(None, 5) == range(5)
-    assert parse_frames("1:3", 5) == range(1, 3)
-    assert parse_frames(":2", 5) == range(0, 2) and parse_frames("3:", 5) == range(3, 5)
-    assert parse_frames("-2:", 5) == range(3, 5)
-    for bad in ("3", "a:b", "4:2", "0:9", "1:2:3"):
+    assert parse_frames(None, 5) == [0, 1, 2, 3, 4]
+    assert parse_frames("1:3", 5) == [1, 2]
+    assert parse_frames(":2", 5) == [0, 1] and parse_frames("3:", 5) == [3, 4]
+    assert parse_frames("-2:", 5) == [3, 4]
+    assert parse_frames("0:5:2", 5) == [0, 2, 4] and parse_frames("4,1", 5) == [1, 4]
+    for bad in ("a:b", "4:2", "0:9", "1:2:0", "1:2:3:4", "5", ""):
         with pytest.raises(ConfigError):
             parse_frames(bad, 5)
 

@@ -190,7 +190,8 @@ def test_figures_cli_writes_png_and_pdf_with_descriptive_names(setup, tmp_path):
 
 def test_frame_and_variant_specs_are_checked():
     from fusionmapping.errors import ConfigError
-    from fusionmapping.figures import parse_frames, parse_variant
+    from fusionmapping.data.selection import parse_frames
+    from fusionmapping.figures import parse_variant
 
     assert parse_frames("12,40", 60) == [12, 40]
     assert parse_frames("3,10:12,-1", 60) == [3, 10, 11, 59]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from fusionmapping.checkpoint_paths import checkpoint_path
 from fusionmapping.data.laser import LaserConfig
 from fusionmapping.errors import CheckpointError
 from fusionmapping.geometry import project, transform_points
@@ -30,7 +31,7 @@ def ckpts(tmp_path_factory):
     torch.manual_seed(0)
     for fusion in ("ef1", "ef2"):
         FusionDepthNet(DepthNetConfig(fusion=fusion, width_mult=0.25, height=64, width=208)).save_checkpoint(
-            d / f"depth_{fusion}.pt")
+            checkpoint_path("depth", fusion, d))
     net = RefineNet(RefineConfig(hidden_xy=(16,), hidden_z=(16,)))
     with torch.no_grad():
         net.mlp_xy[-1].bias.fill_(0.5)      # a visible, known refinement: tanh(0.5) * 2 m in x and y
@@ -175,9 +176,9 @@ def test_export_bin_and_ply(tmp_path):
 
 
 def test_shipped_default_names_the_missing_file(monkeypatch, tmp_path):
-    import fusionmapping.pipeline as pl
+    import fusionmapping.checkpoint_paths as cp
 
-    monkeypatch.setattr(pl, "WEIGHTS_DIR", tmp_path)
+    monkeypatch.setattr(cp, "WEIGHTS_DIR", tmp_path)
     with pytest.raises(CheckpointError, match=r"depth_ef1\.pt.*laser-only"):
         Pipeline.from_checkpoints(config=PipelineConfig(expected_variant="ef1"))
 

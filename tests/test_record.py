@@ -235,23 +235,26 @@ def test_record_cli_bad_input_names_the_problem(seq_root, tmp_path):
     assert not any(p.name != "latest" and (p / "session.rrd").exists() for p in tmp_path.iterdir() if p.is_dir())
 
 
-def test_rerun_colours_match_the_figure_palette():
-    from fusionmapping.figures import PALETTE
+def test_rerun_colours_are_the_figure_palette():
+    import fusionmapping as fm
 
     from fm_viewer.rr_log import COLORS_RGB
 
-    assert set(COLORS_RGB) == set(PALETTE)
-    for k, hexv in PALETTE.items():
+    assert set(COLORS_RGB) == set(fm.PALETTE)
+    for k, hexv in fm.PALETTE.items():
         assert COLORS_RGB[k] == tuple(int(hexv[i:i + 2], 16) for i in (1, 3, 5)), k
 
 
-def test_boundary_strips_split_on_segments_and_gaps():
-    from fm_viewer.rr_log import boundary_strips, point_classes
+def test_boundary_polylines_split_on_segments_and_gaps():
+    import fusionmapping as fm
+
+    from fm_viewer.rr_log import point_classes
 
     uv = np.array([[0, 0], [1, 0], [2, 0], [np.nan, np.nan], [4, 0], [5, 0], [6, 0], [7, 0]], np.float32)
     seg = np.array([0, 0, 0, 0, 0, 1, 1, -1])
-    strips = boundary_strips(uv, seg)
+    strips = fm.boundary_polylines(uv, seg, np.float32)
     assert [s[:, 0].tolist() for s in strips] == [[0, 1, 2], [5, 6]]  # [4] alone is no line; 7 is off-camera
+    assert all(s.dtype == np.float32 for s in strips)
     cls = point_classes(np.array([0, 1, 0, 1], bool), np.array([0, 0, 1, 1], bool))
     assert cls.tolist() == [0, 1, 2, 3]
 

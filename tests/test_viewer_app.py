@@ -133,7 +133,7 @@ def test_live_labels_counts_and_point_cap(model_app):
     sent = sum(len(app.scene.shown[k][0]) for k in ("pl_hat", "long_tail", "misaligned") if k in app.scene.shown)
     assert sent == 1000 and len(app.scene.clouds["map"].points) == 1000
     app._set(lambda s: (setattr(s, "max_points", 200_000), setattr(s, "refine", True)))
-    app.set_thresholds(app._default_thresholds())
+    app.set_thresholds(Thresholds())
     _drawn(app)
 
 

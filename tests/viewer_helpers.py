@@ -36,6 +36,7 @@ def tiny_checkpoints(base: Path) -> Path:
     """depth_none.pt, depth_ef2.pt and refine_ef2.pt (64x192 networks) under ``base``."""
     import torch
 
+    from fusionmapping.checkpoint_paths import checkpoint_path
     from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
     from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
 
@@ -46,7 +47,7 @@ def tiny_checkpoints(base: Path) -> Path:
     torch.manual_seed(0)
     for variant in ("none", "ef2"):
         net = FusionDepthNet(DepthNetConfig(fusion=variant, width_mult=0.125, height=64, width=192))
-        net.save_checkpoint(out / f"depth_{variant}.pt")
+        net.save_checkpoint(checkpoint_path("depth", variant, out))
     cfg = RefineConfig()
     ref = RefineNet(cfg)
     with torch.no_grad():   # tanh(b) * max_offset_z = REFINE_DZ_M, every point lifted by it

@@ -22,6 +22,9 @@ from .types import LaserScan
 
 logger = logging.getLogger(__name__)
 
+KITTI_GROUND_Z_VELO_M = -1.73
+"""Ground height in KITTI's Velodyne frame (metres): the HDL-64E sits 1.73 m above the road."""
+
 
 @dataclass(frozen=True)
 class LaserConfig:
@@ -29,7 +32,7 @@ class LaserConfig:
 
     laser_height_m: float = 1.2
     """Height of the laser plane above the ground (paper: 1.2 m)."""
-    ground_z_velo_m: float | None = -1.73
+    ground_z_velo_m: float | None = KITTI_GROUND_Z_VELO_M
     """Ground height in the LiDAR frame (KITTI HDL-64: 1.73 m below the sensor); ``None`` fits
     a ground plane to each scan instead."""
     band_m: float = 0.1

@@ -54,6 +54,7 @@ from ..errors import ConfigError, DataError
 from ..geometry import invert_T, make_T
 from ..io import atomic_write_bytes, cache_dir
 from . import synth_scene as ss
+from .laser import KITTI_GROUND_Z_VELO_M
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +138,7 @@ class _Preset:
 
 PRESETS: dict[str, _Preset] = {
     # KITTI: cameras 1.65 m, Velodyne 1.73 m above the ground, cameras 0.27 m ahead of it.
-    "urban": _Preset(HDL64, 1.73, 1.65, 0.27, 10.0, 80.0),
+    "urban": _Preset(HDL64, -KITTI_GROUND_Z_VELO_M, 1.65, 0.27, 10.0, 80.0),
     # A small wheeled robot: VLP-16 at 0.85 m, camera at 0.70 m, 1 m/s.
     "indoor": _Preset(VLP16, 0.85, 0.70, 0.15, 1.0, 30.0),
 }
