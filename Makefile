@@ -5,15 +5,22 @@ export RERUN_TELEMETRY_ENABLED := false
 export PYTHONUNBUFFERED := 1
 export OMP_WAIT_POLICY := PASSIVE
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-fast lint bench clean
 setup:
 	@bash scripts/setup.sh
 
 demo: setup
 	$(VENV)/bin/fm-viewer
 
-test: setup
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: lint
 	$(PY) -m pytest -q
+
+# the unit tier: no slow, browser or real-KITTI tests
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow and not browser and not kitti"
 
 bench: setup
 	$(VENV)/bin/fusionmapping bench

@@ -277,10 +277,12 @@ class FrameLogger:
         rec.log(RGB, rr.Image(np.ascontiguousarray(frame.image)).compress(jpeg_quality=opt.jpeg_quality))
         mask = result.mask
         rec.log(MASK_IMAGE, rr.SegmentationImage((np.asarray(mask.depth_m) > 0).astype(np.uint8), opacity=0.45))
-        rec.log(MASK_LOWER_2D, rr.LineStrips2D(fm.boundary_polylines(mask.lower_uv, mask.segment_id, np.float32), colors=c["mask_lower"], radii=1.5))
-        rec.log(MASK_UPPER_2D, rr.LineStrips2D(fm.boundary_polylines(mask.upper_uv, mask.segment_id, np.float32), colors=c["mask_upper"], radii=1.5))
-        rec.log(MASK_LOWER_3D, rr.LineStrips3D(fm.boundary_polylines(mask.lower_velo, mask.segment_id, np.float32), colors=c["mask_lower"], radii=0.03))
-        rec.log(MASK_UPPER_3D, rr.LineStrips3D(fm.boundary_polylines(mask.upper_velo, mask.segment_id, np.float32), colors=c["mask_upper"], radii=0.03))
+        strips = {name: fm.boundary_polylines(getattr(mask, name), mask.segment_id, np.float32)
+                  for name in ("lower_uv", "upper_uv", "lower_velo", "upper_velo")}
+        rec.log(MASK_LOWER_2D, rr.LineStrips2D(strips["lower_uv"], colors=c["mask_lower"], radii=1.5))
+        rec.log(MASK_UPPER_2D, rr.LineStrips2D(strips["upper_uv"], colors=c["mask_upper"], radii=1.5))
+        rec.log(MASK_LOWER_3D, rr.LineStrips3D(strips["lower_velo"], colors=c["mask_lower"], radii=0.03))
+        rec.log(MASK_UPPER_3D, rr.LineStrips3D(strips["upper_velo"], colors=c["mask_upper"], radii=0.03))
         rec.log(DEPTH, depth_archetype(result.depth_m, opt.depth_encoding))
 
         # 3D layers

@@ -296,13 +296,15 @@ def markdown(result: dict) -> str:
     """The tables of ``result`` as Markdown."""
     rows = result["rows"]
     lines = [f"# Ablation on {result['sequence']} ({result['layout']}"
-             f"{', synthetic' if result['synthetic'] else ''}), frames {result.get('frame_selection') or '{}:{}'.format(*result['frames'])} "
+             f"{', synthetic' if result['synthetic'] else ''}), "
+             f"frames {result.get('frame_selection') or '{}:{}'.format(*result['frames'])} "
              f"({result['num_frames']} frames{_skipped_text(result)})", ""]
     cp = result["cloud_protocol"]
     lines.append(f"3D protocol: crop x {cp['x_min_m']:g}..{cp['x_max_m']:g} m, |y| <= {cp['y_abs_max_m']:g} m, "
                  f"z {cp['z_min_m']:g}..{cp['z_max_m']:g} m{' + camera frustum' if cp['frustum'] else ''}; "
                  f"EMD exact on {cp['num_points']} points after {cp['emd_voxel_m']} m voxels, mean of "
-                 f"{cp['emd_draws']} draws (mean matched distance, m); EFS = PCL fitness score (m^2). Map_t poses: {result['pose_source']}.")
+                 f"{cp['emd_draws']} draws (mean matched distance, m); EFS = PCL fitness score (m^2). "
+                 f"Map_t poses: {result['pose_source']}.")
     lines.append("")
     head = "| row | AbsRel | SqRel | RMSE | RMSE log | d<1.25 | d<1.25^2 | d<1.25^3 |"
     sep = "|---|" + "---|" * 7

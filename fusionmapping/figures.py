@@ -215,6 +215,12 @@ def _scatter(ax: "Axes", a: np.ndarray, b: np.ndarray, key: str, style: Style, *
                    linewidths=0, zorder=zorder, rasterized=True)
 
 
+def _side_coords(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x, z) of (N, 3) Velodyne points: the side view's axes (forward, up)."""
+    q = np.asarray(p).reshape(-1, 3)
+    return q[:, 0], q[:, 2]
+
+
 def _bev_coords(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bird's-eye plot coordinates: lateral (right positive, = -y) and forward (x)."""
     p = np.asarray(p).reshape(-1, 3)
@@ -286,7 +292,7 @@ def _draw_cloud_panel(ax: "Axes", result: "FusionResult", style: Style, *, stage
     """One bird's-eye or side panel: reference (red), prediction, optional highlights and circles."""
     gt, _ = _map_points(result)
     pred, key = _prediction(result, stage)
-    coords = _bev_coords if view == "bev" else (lambda p: (np.asarray(p).reshape(-1, 3)[:, 0], np.asarray(p).reshape(-1, 3)[:, 2]))
+    coords = _bev_coords if view == "bev" else _side_coords
     if show_gt:
         _scatter(ax, *coords(decimate(_front(gt, style), style.max_points)), "gt", style, alpha=0.55, zorder=1)
     _scatter(ax, *coords(decimate(_front(pred, style), style.max_points)), key, style, zorder=2)

@@ -54,7 +54,7 @@ from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
 from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
-from .errors import CheckpointError, ConfigError
+from .errors import CheckpointError, ConfigError, DataError
 from .geometry import backproject_pixels, transform_points
 from .io import atomic_write
 from .checkpoint_paths import WEIGHTS_DIR, checkpoint_path
@@ -354,7 +354,7 @@ class Pipeline:
             try:
                 poses = load_or_run_odometry(sequence, self.config.odometry).poses_world_velo
                 source = "kiss-icp"
-            except Exception as e:  # noqa: BLE001 - a missing map is a fallback, not a crash
+            except (DataError, OSError) as e:   # unreadable or unsuitable data: no Map_t, a note
                 note = f"LiDAR odometry failed ({type(e).__name__}: {e}): no Map_t"
                 logger.warning(note)
         self._poses[key] = (poses, source, note)
@@ -369,7 +369,7 @@ class Pipeline:
         try:
             lm = build_local_map(sequence, index, poses, cfg, pose_source=source,
                                  load_points=lambda k: self._load_scan(sequence, k))
-        except Exception as e:  # noqa: BLE001 - a missing map is a fallback, not a crash
+        except (DataError, OSError) as e:   # unreadable or unsuitable data: no Map_t, a note
             notes.append(f"Map_t could not be built ({type(e).__name__}: {e})")
             return None
         notes += [f"Map_t: scan {k} left out, it cannot be read ({why})" for k, why in lm.skipped]

@@ -146,12 +146,12 @@ def _labels(name: str) -> list[dict]:
 
 def _in_3d_box(points_rect0: np.ndarray, lab: dict) -> np.ndarray:
     """KITTI label convention: location = bottom centre in rectified cam0, y down, yaw ry about y."""
-    h, w, l = lab["hwl"]
+    h, w, length = lab["hwl"]
     d = points_rect0 - lab["loc"]
     c, s = np.cos(lab["ry"]), np.sin(lab["ry"])
     bx = c * d[:, 0] - s * d[:, 2]
     bz = s * d[:, 0] + c * d[:, 2]
-    return (np.abs(bx) < l / 2) & (np.abs(bz) < w / 2) & (d[:, 1] < 0) & (d[:, 1] > -h)
+    return (np.abs(bx) < length / 2) & (np.abs(bz) < w / 2) & (d[:, 1] < 0) & (d[:, 1] > -h)
 
 
 def _iou(a, b) -> float:

@@ -200,3 +200,25 @@ def test_bench_pipeline_rows_run_and_report_where_the_time_goes(seq):
         assert set(r.breakdown_ms) == stages
         assert sum(r.breakdown_ms.values()) <= r.median_ms * 1.5     # medians of parts ~ the total
     assert "| pipeline_shipped |" in bench.format_table(list(rows.values()))
+
+
+def test_only_data_errors_become_a_no_map_note(monkeypatch):
+    """An unreadable sequence costs Map_t (a note); a programming error is raised, not hidden."""
+    from types import SimpleNamespace
+
+    import fusionmapping.pipeline as pl
+    from fusionmapping.errors import DataError
+
+    seq = SimpleNamespace(root="r", name="s")
+
+    def broken(exc):
+        def run(*a, **k):
+            raise exc
+        return run
+
+    monkeypatch.setattr(pl, "load_or_run_odometry", broken(DataError("r/s", "too few frames")))
+    poses, _, note = Pipeline(None, None).poses_world_velo(seq)
+    assert poses is None and "too few frames" in note and "no Map_t" in note
+    monkeypatch.setattr(pl, "load_or_run_odometry", broken(TypeError("a bug")))
+    with pytest.raises(TypeError, match="a bug"):
+        Pipeline(None, None).poses_world_velo(seq)

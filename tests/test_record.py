@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 import pytest
 
-from _session_data import initialised_refine_checkpoint, laser_only_pipeline, read_component, read_points, read_rrd, rerun_cli, small_sequence
+from _session_data import (initialised_refine_checkpoint, laser_only_pipeline, read_component, read_points, read_rrd,
+                           rerun_cli, small_sequence)
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -58,7 +58,6 @@ def model_app(synth, ckpts, tmp_path_factory):
     app = _app(tmp, variant="ef2", checkpoints=ckpts, max_points=200_000, store_points=200_000)
     assert app.open(synth, SEQ_ID)
     _drawn(app)
-    op = app.opened
     assert _wait(lambda: all_computed(app), 180)
     yield app
     app.stop()
@@ -214,13 +213,17 @@ def test_points_stay_precise_far_from_the_origin(synth, tmp_path):
         far = np.tile(np.eye(4), (NUM_FRAMES, 1, 1))
         far[:, :3, 3] = [5123.456, -3210.987, 12.345]
         app._set(lambda s: setattr(s, "follow", False))
-        with app._draw_lock, app.server.atomic():
-            app.scene.draw(bundle, None, op.state, far)
-        np.testing.assert_allclose(app.scene.ego.position, far[key.index, :3, 3], rtol=0, atol=1e-9)
-        laser = app.scene.clouds["laser"].points
+        # the render loop redraws with the sequence's own poses whenever the state changes: read
+        # what this draw left while holding the draw lock, so that no redraw comes in between
+        with app._draw_lock:
+            with app.server.atomic():
+                app.scene.draw(bundle, None, op.state, far)
+            ego = np.array(app.scene.ego.position, dtype=np.float64)
+            laser = np.array(app.scene.clouds["laser"].points)
+        np.testing.assert_allclose(ego, far[key.index, :3, 3], rtol=0, atol=1e-9)
         assert laser.dtype == np.float32
         np.testing.assert_array_equal(laser, bundle.scene.laser_velo)          # exact, not rounded
-        assert np.float16(5123.456) != np.float32(5123.456)                   # what float16 would do
+        assert np.abs(laser).max() < 1000.0        # ego-centred: the 5 km offset is in the pose only
     finally:
         app.stop()
 

@@ -141,7 +141,8 @@ class KittiOdometrySequence(KittiSequence):
                 suffix = ".bin" if folder == "laser_2d" else ".png"
                 stems = [p.stem for p in list_files(d, (suffix,))]
                 if stems != [p.stem for p in self.scan_files]:
-                    raise DataError(d, f"{len(stems)} files but the sequence has {n} frames (or their names differ from velodyne/)")
+                    raise DataError(d, f"{len(stems)} files but the sequence has {n} frames "
+                                       "(or their names differ from velodyne/)")
                 self._gt_dirs[folder] = d
         if "laser_2d" in self._gt_dirs:
             meta = self.synth_meta or {}

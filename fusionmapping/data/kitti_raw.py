@@ -126,7 +126,8 @@ class KittiRawSequence(KittiSequence):
                 self.timestamps_source = f"{sub}/timestamps.txt"
                 break
         else:
-            warn_once(str(drive_dir), f"{drive_dir}: no velodyne_points/timestamps.txt or image_02/timestamps.txt; assuming frames at 10 Hz")
+            warn_once(str(drive_dir), f"{drive_dir}: no velodyne_points/timestamps.txt or image_02/timestamps.txt; "
+                                      "assuming frames at 10 Hz")
 
         self._poses = None
         self.poses_source = None

@@ -119,9 +119,10 @@ def fit_ground_z_velo(points_velo: np.ndarray, *, max_range_m: float = 40.0,
     """Height of the ground under the sensor, from RANSAC plane fits (Open3D ``segment_plane``).
 
     Peels off up to ``num_planes`` planes from (a deterministic subsample of at most
-    ``max_points``) points below the sensor in the lowest 40% of heights (+0.3 m), keeps those that are near-horizontal (normal within
-    ``max_tilt_deg`` of +z) and below the sensor, and takes the one with the most inliers (a car
-    roof or a kerb is a smaller horizontal plane than the road) if it holds at least
+    ``max_points``) points below the sensor in the lowest 40% of heights (+0.3 m), keeps those
+    that are near-horizontal (normal within ``max_tilt_deg`` of +z) and below the sensor, and
+    takes the one with the most inliers (a car roof or a kerb is a smaller horizontal plane than
+    the road) if it holds at least
     ``min_inlier_frac`` of the candidates. That plane is refined by least squares on all points
     within the threshold of it and evaluated at ``(x, y) = (0, 0)``. Returns ``None`` when no
     such plane exists.

@@ -422,7 +422,7 @@ class Renderer:
         else:
             lights = [((0.3, 0.2, 0.93), 0.35), ((-0.55, 0.7, 0.45), 0.25)]
             self.ambient = np.float32(0.48)
-        self.lights = [((np.asarray(l) / np.linalg.norm(l)).astype(np.float32), np.float32(k)) for l, k in lights]
+        self.lights = [((np.asarray(d) / np.linalg.norm(d)).astype(np.float32), np.float32(k)) for d, k in lights]
 
         # 3D LiDAR: unit beam directions in the Velodyne frame, beam-major (top beam first),
         # azimuth from +x counter-clockwise.
@@ -430,7 +430,8 @@ class Renderer:
         el = np.deg2rad(np.asarray(spec.elevations_deg))
         az = np.deg2rad(np.arange(spec.columns) * spec.azimuth_resolution_deg)
         E, A = np.meshgrid(el, az, indexing="ij")
-        self.lidar_dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3).astype(np.float32)
+        self.lidar_dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1)
+        self.lidar_dirs = self.lidar_dirs.reshape(-1, 3).astype(np.float32)
         self.lidar_dirs_cols = [np.ascontiguousarray(self.lidar_dirs[:, k]) for k in range(3)]
         self.lidar_spec = spec
 
@@ -438,7 +439,8 @@ class Renderer:
         res = np.deg2rad(config.laser_resolution_deg)
         nb = int(round(360.0 / config.laser_resolution_deg))
         self.laser_angles = (-np.pi + (np.arange(nb) + 0.5) * res).astype(np.float32)
-        self.laser_dirs = np.stack([np.cos(self.laser_angles), np.sin(self.laser_angles), np.zeros(nb, np.float32)], -1).astype(np.float32)
+        self.laser_dirs = np.stack([np.cos(self.laser_angles), np.sin(self.laser_angles), np.zeros(nb, np.float32)],
+                                   -1).astype(np.float32)
         self.laser_plane_z_velo = config.laser_height_m - config.preset.lidar_height_m
         self.laser_max = config.laser_max_range_m or config.preset.laser_max_range_m
 
@@ -877,7 +879,8 @@ def synth_meta(config: SynthConfig, calib: SynthCalib, scene) -> dict:
         },
         "depth_png_scale": 256.0,
         "depth_max_m": 65535.0 / 256.0,
-        "laser_2d_format": "float32 (B, 3): angle_rad (bin centre, CCW from +x, [-pi, pi)), horizontal range_m (inf = no return), surface id (-1 = none)",
+        "laser_2d_format": ("float32 (B, 3): angle_rad (bin centre, CCW from +x, [-pi, pi)), "
+                            "horizontal range_m (inf = no return), surface id (-1 = none)"),
         "surface_2_format": "uint16 PNG: surface id + 1, 0 = sky / no surface",
         "surface_kinds": [s.kind for s in scene.mesh.surfaces],
         "scene_info": scene.info,

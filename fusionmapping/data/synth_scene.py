@@ -723,9 +723,9 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
     dash0 = s_lo + rng.uniform(0, 9.0)
     for s0 in np.arange(dash0, s_hi - 3.0, 9.0):  # 3 m dashes, 6 m gaps on the centre line
         ss = np.linspace(s0, s0 + 3.0, 4)
-        l = np.c_[path.offset(ss, -0.07), np.full(4, 0.004)]
-        r = np.c_[path.offset(ss, 0.07), np.full(4, 0.004)]
-        b.strip(l, r, "lane_marking", marking)
+        left = np.c_[path.offset(ss, -0.07), np.full(4, 0.004)]
+        right = np.c_[path.offset(ss, 0.07), np.full(4, 0.004)]
+        b.strip(left, right, "lane_marking", marking)
 
     counts = {"buildings": 0, "cars": 0, "trees": 0, "poles": 0, "signs": 0, "fences": 0}
 
@@ -921,7 +921,8 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
                         b.cylinder(c, 0.3, KERB_M, 1.0, "metal", fid, segments=10)
                     else:
                         b.box(c, h, (1.8, 0.5, 0.45), KERB_M, "wood", fid)
-                        b.box(c + side * 0.22 * np.array([-np.sin(h), np.cos(h)]), h, (1.8, 0.06, 0.5), KERB_M + 0.45, "wood", fid)
+                        b.box(c + side * 0.22 * np.array([-np.sin(h), np.cos(h)]), h, (1.8, 0.06, 0.5), KERB_M + 0.45,
+                              "wood", fid)
                     occupied.append(c)
                     counts["furniture"] = counts.get("furniture", 0) + 1
             s0 += rng.uniform(6.0, 18.0)
@@ -1290,7 +1291,8 @@ def build_indoor(rng: np.random.Generator, num_frames: int, dt: float, *, speed_
 
     # ceiling beams across the corridors (downstand beams, irregularly spaced), service bulkheads
     # along one wall of each corridor in sections, and lamps along the corridor centre
-    corridors = [((0.0, 0.0), (Lx, c), 0), ((0.0, Ly - c), (Lx, Ytop), 0), ((0.0, c), (c, Ly - c), 1), ((Lx - c, c), (Lx, Ly - c), 1)]
+    corridors = [((0.0, 0.0), (Lx, c), 0), ((0.0, Ly - c), (Lx, Ytop), 0),
+                 ((0.0, c), (c, Ly - c), 1), ((Lx - c, c), (Lx, Ly - c), 1)]
     for lo, hi, axis in corridors:
         a0, a1 = (lo[axis], hi[axis])
         a = a0 + rng.uniform(1.0, 3.0)
