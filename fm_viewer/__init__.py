@@ -11,9 +11,11 @@ Library use::
     app.open(data_root, "00")
     print(app.url); app.serve_forever()
 
-Modules: ``app`` (wiring, threads, GUI), ``state`` (pure state logic), ``scene`` (3D layers),
-``panels`` (2D panels), ``frames`` (what a frame looks like to the viewer), ``worker``
-(background precompute + LRU cache), ``bench`` (``python -m fm_viewer.bench``). fm_viewer
+Modules: ``app`` (threads, the opened sequence, drawing), ``gui`` (the side panel, one module
+per folder or tab), ``config`` (``AppConfig``, the pipelines it loads), ``state`` (pure state
+logic), ``scene`` (3D layers), ``panels`` (2D panel images), ``frames`` (what a frame looks like
+to the viewer), ``worker`` (background precompute + LRU cache), ``bench``
+(``python -m fm_viewer.bench``). fm_viewer
 reaches fusionmapping only through its public API (``import fusionmapping as fm``).
 
 Names are imported lazily so that ``import fm_viewer`` (e.g. for ``fm-viewer replay``) loads
@@ -26,7 +28,7 @@ from typing import Any
 
 __all__ = ["AppConfig", "ViewerApp", "ViewerState"]
 
-_LAZY = {"AppConfig": "fm_viewer.app", "ViewerApp": "fm_viewer.app", "ViewerState": "fm_viewer.state"}
+_LAZY = {"AppConfig": "fm_viewer.config", "ViewerApp": "fm_viewer.app", "ViewerState": "fm_viewer.state"}
 
 
 def __getattr__(name: str) -> Any:

@@ -181,7 +181,7 @@ def run(cfg: BenchConfig) -> BenchResult:
         res.points_per_cloud = shown
         # 3. playback over the cached frames (looping inside 0..n-1 via a shorter sequence view)
         for label, fps, speed in ((f"{cfg.fps:g} fps", cfg.fps, 1.0), ("fastest (60 fps x4)", 60.0, 4.0)):
-            app._set(lambda s: (setattr(s.playback, "base_fps", fps), setattr(s.playback, "speed", speed),
+            app.update_state(lambda s: (setattr(s.playback, "base_fps", fps), setattr(s.playback, "speed", speed),
                                 setattr(s.playback, "loop", True), setattr(s.playback, "num_frames", n)))
             app.set_frame(0)
             _wait(lambda: app.drawn_key == st.key(0), 30)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import fusionmapping as fm
 
-from .app import AppConfig
+from .config import AppConfig
 
 SUBCOMMANDS = {"record": "fm_viewer.record", "replay": "fm_viewer.replay"}
 

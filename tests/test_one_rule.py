@@ -91,7 +91,7 @@ def test_depth_cap_has_one_value():
 def test_checkpoint_names_come_from_one_function(tmp_path):
     from fusionmapping.evaluate import EvalConfig, row_specs
 
-    from fm_viewer.app import available_variants
+    from fm_viewer.config import available_variants
     from fm_viewer.record import RecordConfig, default_variant
 
     assert fm.checkpoint_path("depth", "ef2") == fm.WEIGHTS_DIR / "depth_ef2.pt"

@@ -429,14 +429,14 @@ def test_viewer_shows_a_note_for_a_bad_frame_clears_its_panels_and_logs_one_line
             assert app.open(root, DRIVE), app.errors                 # frames 0-3 and 5 can be seen
             app.set_frame(3)
             assert app.wait_drawn(app.opened.state.key(), 120), app.errors
-            good_panel = bytes(app.gui_img._data)
+            good_panel = bytes(app.images_gui.img._data)
             app.set_frame(4)
             assert app.wait_drawn(app.opened.state.key(), 120), app.errors
         assert "0000000004.bin" in app.errors["frame"] and "not a multiple of 16" in app.errors["frame"]
-        assert "0000000004.bin" in app.gui_errors.content and app.gui_errors.visible
-        assert bytes(app.gui_img._data) != good_panel                # not the previous frame's picture
-        assert bytes(app.gui_depth._data) == bytes(app.gui_img._data) == bytes(app.gui_err._data)
-        assert "0000000004.bin" in app.gui_model_notes.content
+        assert "0000000004.bin" in app.status_gui.errors_md.content and app.status_gui.errors_md.visible
+        assert bytes(app.images_gui.img._data) != good_panel                # not the previous frame's picture
+        assert bytes(app.images_gui.depth._data) == bytes(app.images_gui.img._data) == bytes(app.images_gui.err._data)
+        assert "0000000004.bin" in app.model_gui.notes.content
         assert not app.scene.clouds["laser"].visible
         failures = [r for r in caplog.records if "0000000004.bin" in r.getMessage()]
         assert failures and all("Traceback" not in r.getMessage() and r.exc_info is None for r in failures)

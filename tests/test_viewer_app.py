@@ -101,7 +101,7 @@ def test_live_labels_counts_and_point_cap(model_app):
     st = app.opened.state
     # at the pipeline's thresholds, on hat PL_t (refinement off) with every point shown, the
     # viewer's live labels are exactly the pipeline's
-    app._set(lambda s: setattr(s, "refine", False))
+    app.update_state(lambda s: setattr(s, "refine", False))
     key = _drawn(app)
     assert not key.refine
     m = app.opened.worker.get(key).model
@@ -118,7 +118,7 @@ def test_live_labels_counts_and_point_cap(model_app):
     shown_rows = np.concatenate([app.scene.shown[k][2] for k in ("pl_hat", "long_tail", "misaligned")
                                  if k in app.scene.shown])
     assert len(np.unique(shown_rows)) == len(m.hat.points_velo)
-    assert f"long-tail: **{n_lt}**" in app.gui_counts.content
+    assert f"long-tail: **{n_lt}**" in app.diagnostics_gui.counts.content
     app.set_thresholds(Thresholds(error_abs_m=50.0, error_rel=0.0, band_rel_residual=st.thresholds.band_rel_residual))
     _drawn(app)
     assert not app.scene.clouds["long_tail"].visible and not app.scene.clouds["misaligned"].visible
@@ -127,11 +127,11 @@ def test_live_labels_counts_and_point_cap(model_app):
     grown = len(app.scene.clouds["long_tail"].points) + len(app.scene.clouds["misaligned"].points)
     assert grown >= n_lt + n_mis and grown > 0     # a lower threshold labels at least as many
     # the point cap applies to what is sent, live
-    app._set(lambda s: setattr(s, "max_points", 1000))
+    app.update_state(lambda s: setattr(s, "max_points", 1000))
     _drawn(app)
     sent = sum(len(app.scene.shown[k][0]) for k in ("pl_hat", "long_tail", "misaligned") if k in app.scene.shown)
     assert sent == 1000 and len(app.scene.clouds["map"].points) == 1000
-    app._set(lambda s: (setattr(s, "max_points", 200_000), setattr(s, "refine", True)))
+    app.update_state(lambda s: (setattr(s, "max_points", 200_000), setattr(s, "refine", True)))
     app.set_thresholds(Thresholds())
     _drawn(app)
 
@@ -139,20 +139,20 @@ def test_live_labels_counts_and_point_cap(model_app):
 @pytest.mark.slow
 def test_ab_mode_draws_the_second_variant(model_app):
     app = model_app
-    app._set(lambda s: (setattr(s, "ab_mode", True), setattr(s, "variant_b", "none")))
+    app.update_state(lambda s: (setattr(s, "ab_mode", True), setattr(s, "variant_b", "none")))
     op = app.opened
     key_b = op.state.key(variant="none")
     assert _wait(lambda: op.worker.ready(key_b), 120)
     _drawn(app)
     assert app.wait_drawn(op.state.key(), 30)
-    assert _wait(lambda: app.scene.clouds["pl_b"].visible and "B: none" in app.gui_metrics.content, 20)
+    assert _wait(lambda: app.scene.clouds["pl_b"].visible and "B: none" in app.metrics_gui.table.content, 20)
     b = op.worker.get(key_b)
     assert b.model.variant == "none"
     np.testing.assert_array_equal(app.scene.clouds["pl_b"].points, b.model.tilde.points_velo
                                   if b.model.tilde is not None else b.model.hat.points_velo)
     assert not np.array_equal(app.scene.clouds["pl_b"].points, app.scene.clouds["pl_hat"].points)
-    assert "B: none" in app.gui_metrics.content and "A: ef2" in app.gui_metrics.content
-    app._set(lambda s: setattr(s, "ab_mode", False))
+    assert "B: none" in app.metrics_gui.table.content and "A: ef2" in app.metrics_gui.table.content
+    app.update_state(lambda s: setattr(s, "ab_mode", False))
     _drawn(app)
     assert not app.scene.clouds["pl_b"].visible
 
@@ -166,18 +166,18 @@ def test_pick_reads_pixel_depth_error_label_and_marks_the_panel(model_app):
     i = int(np.argmax(pts[:, 2]))                      # the highest point: nothing in front of it
     target = pts[i].astype(np.float64)
     origin = target + np.array([-6.0, 1.0, 4.0])
-    before = bytes(app.gui_img._data)
+    before = bytes(app.images_gui.img._data)
     res = app.pick(tuple(origin), tuple(target - origin))
     assert res is not None and res.layer == "pl_tilde" and res.frame == key.index
     np.testing.assert_allclose(res.point_velo, target, atol=1e-5)
     assert res.pixel_uv == tuple(int(x) for x in cloud.uv[i])
     assert res.depth_m == pytest.approx(float(cloud.depth_m[i]))
     assert res.label in ("long-tail", "misaligned", "ok")
-    assert f"({res.pixel_uv[0]}, {res.pixel_uv[1]})" in app.gui_pick.content
+    assert f"({res.pixel_uv[0]}, {res.pixel_uv[1]})" in app.inspect_gui.result.content
     _drawn(app)
     assert app.scene.pick_marker.visible
     np.testing.assert_allclose(app.scene.pick_marker.position, target, atol=1e-5)
-    assert bytes(app.gui_img._data) != before          # the pixel is marked in the 2D panel
+    assert bytes(app.images_gui.img._data) != before          # the pixel is marked in the 2D panel
     assert app.pick((0.0, 0.0, 100.0), (0.0, 0.0, 1.0)) is None   # a ray into the sky picks nothing
 
 
@@ -199,7 +199,7 @@ def test_record_control_writes_a_session_with_the_bookmarks(model_app, monkeypat
     assert run["status"] == "complete" and run["num_frames"] == NUM_FRAMES
     assert {"frame": 1, "note": "look here"} in run["bookmarks"]
     assert (sessions[0] / "session.rrd").stat().st_size > 0
-    assert "recorded" in app.gui_record_md.content
+    assert "recorded" in app.bookmarks_gui.record_md.content
 
 
 def test_points_stay_precise_far_from_the_origin(synth, tmp_path):
@@ -212,7 +212,7 @@ def test_points_stay_precise_far_from_the_origin(synth, tmp_path):
         bundle = op.worker.get(key)
         far = np.tile(np.eye(4), (NUM_FRAMES, 1, 1))
         far[:, :3, 3] = [5123.456, -3210.987, 12.345]
-        app._set(lambda s: setattr(s, "follow", False))
+        app.update_state(lambda s: setattr(s, "follow", False))
         # the render loop redraws with the sequence's own poses whenever the state changes: read
         # what this draw left while holding the draw lock, so that no redraw comes in between
         with app._draw_lock:
@@ -278,10 +278,10 @@ def test_failures_are_shown_and_the_server_keeps_serving(synth, ckpts, tmp_path)
         _drawn(app)
         assert "depth_ef2.pt" in app.errors["model"]
         assert app.scene.clouds["laser"].visible and not app.scene.clouds["pl_hat"].visible
-        assert app.gui_errors.visible and "depth_ef2.pt" in app.gui_errors.content
+        assert app.status_gui.errors_md.visible and "depth_ef2.pt" in app.status_gui.errors_md.content
         # a frame that fails mid-playback: shown, and playback goes on past it
         app.set_variant("none")
-        app._set(lambda s: setattr(s.playback, "loop", False))
+        app.update_state(lambda s: setattr(s.playback, "loop", False))
         app.toggle_play(True)
         assert _wait(lambda: app.opened.state.playback.frame == NUM_FRAMES - 1, 120), app.errors
         assert _wait(lambda: not app.opened.state.playback.playing, 10)
@@ -291,7 +291,7 @@ def test_failures_are_shown_and_the_server_keeps_serving(synth, ckpts, tmp_path)
         assert failure is not None and "000002.png" in failure.message
         assert "frame" not in app.errors or "000002" in seen   # cleared once a good frame is drawn
         assert "(2)" in app.errors["failed frames"] and "000002.png" in app.errors["failed frames"]  # stays
-        assert "000002.png" in app.gui_errors.content
+        assert "000002.png" in app.status_gui.errors_md.content
         with urllib.request.urlopen(app.url, timeout=10) as r:
             assert r.status == 200
     finally:
@@ -315,15 +315,15 @@ def test_bookmarks_are_saved_and_listed_again(synth, tmp_path):
         assert app.open(synth, SEQ_ID)
         app.set_frame(3)
         app.add_bookmark("car smeared into the wall")
-        assert app.gui_bm_list.options == ("3: car smeared into the wall",)
+        assert app.bookmarks_gui.choice.options == ("3: car smeared into the wall",)
     finally:
         app.stop()
     app = _app(tmp_path, variant=NO_MODEL)
     try:
         assert app.open(synth, SEQ_ID)
-        assert app.gui_bm_list.options == ("3: car smeared into the wall",)
-        app.gui_bm_list.value = "3: car smeared into the wall"
-        app._jump_to_selected_bookmark()
+        assert app.bookmarks_gui.choice.options == ("3: car smeared into the wall",)
+        app.bookmarks_gui.choice.value = "3: car smeared into the wall"
+        app.go_to_frame(app.bookmarks_gui.selected_frame())
         assert app.opened.state.playback.frame == 3
     finally:
         app.stop()

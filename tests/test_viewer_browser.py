@@ -144,7 +144,7 @@ def test_page_loads_connects_and_shows_the_frame(app, page):
 
 def test_moving_the_slider_changes_the_frame(app, page):
     op = app.opened
-    app.gui_frame.value = 0
+    app.playback_gui.frame.value = 0
     assert app.wait_drawn(op.state.key(0), 20)
     _home(app, page)
     before = _shot(page, "slider_before", SCENE_CLIP)
@@ -154,7 +154,7 @@ def test_moving_the_slider_changes_the_frame(app, page):
     page.keyboard.press("ArrowRight")
     assert _wait(lambda: op.state.playback.frame == 2, 20)
     assert app.wait_drawn(op.state.key(2), 30)
-    assert int(app.gui_frame.value) == 2 and thumb.get_attribute("aria-valuenow") == "2"
+    assert int(app.playback_gui.frame.value) == 2 and thumb.get_attribute("aria-valuenow") == "2"
     _home(app, page)   # arrow keys may also nudge viser's camera: compare at the same view
     after = _shot(page, "slider_after", SCENE_CLIP)
     assert _differs(before, after), "the 3D view did not change with the frame"
