@@ -21,7 +21,7 @@ from .errors import FusionMappingError
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("fusionmapping.commands", "Describe a sequence (layout, frames, calibration) as JSON."),
     "synth": ("fusionmapping.data.synth", "Generate a synthetic sequence in KITTI odometry layout."),
-    "odometry": ("fusionmapping.odometry", "Run kiss-icp LiDAR odometry over a sequence (cached)."),
+    "odometry": ("fusionmapping.odometry_cli", "Run kiss-icp LiDAR odometry over a sequence (cached)."),
     "bench": ("fusionmapping.bench", "Per-stage timings, printed as a table (or --json)."),
     "train-depth": ("fusionmapping.train", "Train the depth network F_est (self-supervised)."),
     "train-refine": ("fusionmapping.train_refine", "Train the refinement network F_refine."),

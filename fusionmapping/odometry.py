@@ -2,50 +2,36 @@
 
 The paper replaces Monodepth2's pose network with LiDAR odometry (Section III-A). kiss-icp
 registers each scan against its local voxel map and returns ``T_odom_velo_t``; we re-anchor the
-trajectory so that world = the first LiDAR pose (DESIGN.md "Conventions") and derive camera
+trajectory so that world = the first LiDAR pose (the README's frame conventions) and derive camera
 poses with the calibration::
 
     T_world_cam2_t = T_world_velo_t @ inv(T_cam2_velo)
 
-Running kiss-icp over a long sequence takes a while, so results are cached in
-``cache_dir()/odometry/`` (never inside the data root), keyed by the resolved sequence path, its
-scan files' sizes and mtimes, the calibration and the config. A cache file that fails any check
-(unreadable, wrong key, wrong shape, non-finite or non-rigid poses) is logged and rebuilt.
-
-``fusionmapping odometry`` prints the frame count, the registration rate, whether the cache was
-used and, where ground-truth poses exist, KITTI-style drift (translational %, rotational deg/m
-over fixed path lengths, as in the KITTI odometry devkit) and ATE.
+Runs are cached in ``cache_dir()/odometry/`` (:mod:`fusionmapping.odometry_cache`, never inside
+the data root). Drift and ATE against ground truth are in :mod:`fusionmapping.odometry_metrics`,
+the ``fusionmapping odometry`` command in :mod:`fusionmapping.odometry_cli`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
-import re
 import sys
 import time
-import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import numpy as np
-import tyro
 
 from .errors import ConfigError, DataError
 from .geometry import invert_T
-from .io import atomic_write, cache_dir, check_output_file
 from .data.readable import FrameSkips
-from .data.selection import SequenceArgs, open_selected
 from .data.types import Sequence
+from .odometry_cache import cache_key, cache_path_for, read_cache, write_cache
 
 logger = logging.getLogger(__name__)
 
-CACHE_VERSION = 1
-KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
-SHORT_LENGTHS_M = (5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
 
 
 DEFAULT_MAX_RANGE_M = 100.0
@@ -322,96 +308,6 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
     return poses, times
 
 
-# ---- cache --------------------------------------------------------------------------------------
-
-def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
-    """sha256 of what the poses depend on, or None for a sequence without scan files on disk.
-
-    Inputs: the resolved scan folder, frame count, every scan file's name, size and mtime, the
-    calibration, the config and the kiss-icp version.
-    """
-    files = getattr(sequence, "scan_files", None)
-    if not files:
-        return None
-    try:
-        import kiss_icp
-
-        kiss_version = getattr(kiss_icp, "__version__", "?")
-    except ImportError:  # pragma: no cover - kiss-icp is a dependency
-        kiss_version = "?"
-    h = hashlib.sha256()
-    head = {
-        "cache_version": CACHE_VERSION,
-        "kiss_icp": kiss_version,
-        "layout": sequence.layout,
-        "name": sequence.name,
-        "scan_dir": str(Path(files[0]).resolve().parent),
-        "num_frames": len(sequence),
-        "synthetic": bool(sequence.is_synthetic),
-        "config": {k: v for k, v in asdict(config.resolved(sequence)).items() if k != "preset"},
-        "T_cam2_velo": np.round(sequence.calib.T_cam2_velo, 12).tolist(),
-    }
-    h.update(json.dumps(head, sort_keys=True).encode())
-    for f in files:
-        st = Path(f).stat()
-        h.update(f"{Path(f).name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()
-
-
-def cache_path_for(sequence: Sequence, key: str) -> Path:
-    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{sequence.layout}-{sequence.name}")[:80]
-    return cache_dir() / "odometry" / f"{safe}-{key[:16]}.npz"
-
-
-def _rigid_ok(T: np.ndarray, tol: float = 1e-5) -> bool:
-    R = T[:, :3, :3]
-    ortho = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max() <= tol
-    bottom = np.allclose(T[:, 3], [0.0, 0.0, 0.0, 1.0])
-    return bool(ortho and bottom and np.all(np.linalg.det(R) > 0))
-
-
-def _read_cache(path: Path, key: str, n: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, str]]] | None:
-    """(poses_world_velo, frame_time_s, skipped scans) from a cache file, or None (logged) if it
-    is not valid."""
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            stored_key = str(z["key"])
-            poses = np.array(z["poses_world_velo"], dtype=np.float64)
-            times = np.array(z["frame_time_s"], dtype=np.float64)
-            version = int(z["cache_version"])
-            skipped = [(int(i), str(r)) for i, r in json.loads(str(z["skipped"]))] if "skipped" in z.files else []
-    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
-        logger.warning("odometry cache %s is unreadable (%s); recomputing", path, e)
-        return None
-    problem = None
-    if version != CACHE_VERSION:
-        problem = f"cache version {version}, expected {CACHE_VERSION}"
-    elif stored_key != key:
-        problem = "stored key does not match the sequence and config"
-    elif poses.shape != (n, 4, 4) or times.shape != (n,):
-        problem = f"holds {poses.shape} poses / {times.shape} times for a {n}-frame sequence"
-    elif not (np.isfinite(poses).all() and np.isfinite(times).all()):
-        problem = "non-finite values"
-    elif not _rigid_ok(poses):
-        problem = "poses are not rigid transforms"
-    elif not np.allclose(poses[0], np.eye(4), atol=1e-9):
-        problem = "first pose is not the identity"
-    if problem:
-        logger.warning("odometry cache %s is invalid (%s); recomputing", path, problem)
-        return None
-    return poses, times, skipped
-
-
-def _write_cache(path: Path, key: str, poses: np.ndarray, times: np.ndarray,
-                 config: OdometryConfig, skipped: list[tuple[int, str]] = ()) -> None:
-    with atomic_write(path, "wb") as f:
-        np.savez(f, key=np.array(key), poses_world_velo=poses, frame_time_s=times,
-                 cache_version=np.array(CACHE_VERSION), config=np.array(json.dumps(asdict(config))),
-                 skipped=np.array(json.dumps([list(x) for x in skipped])))
-
-
 def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
                          use_cache: bool = True, progress: bool = False) -> OdometryResult:
     """kiss-icp poses for ``sequence``: from the cache when a valid entry exists, else computed
@@ -428,7 +324,7 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
     if key is None:
         logger.info("odometry: sequence %s has no scan files on disk; not cached", sequence.name)
     if path is not None and use_cache:
-        hit = _read_cache(path, key, n)
+        hit = read_cache(path, key, n)
         if hit is not None:
             poses, times, skipped = hit
             FrameSkips("odometry (cached)", sequence.name).extend(skipped)   # one warning line each
@@ -438,189 +334,8 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
     poses, times = run_odometry(sequence, config, progress=progress, skips=skips)
     if path is not None:
         try:
-            _write_cache(path, key, poses, times, config, skips.skipped)
+            write_cache(path, key, poses, times, config, skips.skipped)
         except OSError as e:
             logger.warning("odometry: could not write the cache %s (%s)", path, e)
     return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=False, key=key or "",
                           config=config, cache_path=path, skipped=list(skips.skipped))
-
-
-# ---- evaluation ---------------------------------------------------------------------------------
-
-def _angle_rad(R: np.ndarray) -> float:
-    """Rotation angle of R, accurate near 0 (``arccos`` of the trace loses half the digits there)."""
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return float(math.atan2(0.5 * np.linalg.norm(v), 0.5 * (np.trace(R) - 1.0)))
-
-
-def path_distances_m(poses: np.ndarray) -> np.ndarray:
-    """(N,) cumulative distance travelled along the trajectory (KITTI devkit ``trajectoryDistances``)."""
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    return np.r_[0.0, np.cumsum(steps)]
-
-
-def default_segment_lengths(poses_gt: np.ndarray) -> tuple[float, ...]:
-    """KITTI's 100..800 m when the trajectory is long enough, else the 5..50 m lengths that fit."""
-    total = path_distances_m(poses_gt)[-1]
-    if total > KITTI_LENGTHS_M[-1]:
-        return KITTI_LENGTHS_M
-    fit = tuple(L for L in SHORT_LENGTHS_M if L < total)
-    if fit:
-        return fit
-    return (round(total / 2.0, 3),) if total > 0.5 else ()
-
-
-@dataclass
-class DriftErrors:
-    """KITTI devkit drift over fixed path lengths (``evaluate_odometry.cpp``)."""
-
-    trans_err_pct: float | None
-    """Mean translational error over all segments, percent of the segment length."""
-    rot_err_deg_per_m: float | None
-    """Mean rotational error over all segments, degrees per metre."""
-    lengths_m: tuple[float, ...] = ()
-    """Segment lengths used."""
-    num_segments: int = 0
-    step_frames: int = 1
-    """First frames were taken every ``step_frames`` frames (the devkit uses 10)."""
-    per_length: dict = field(default_factory=dict)
-    """length -> (trans %, rot deg/m, segments)."""
-
-
-def kitti_drift(poses_gt: np.ndarray, poses_est: np.ndarray, lengths_m: tuple[float, ...] | None = None,
-                *, step_frames: int = 1) -> DriftErrors:
-    """Translational (%) and rotational (deg/m) drift, the KITTI devkit way.
-
-    For every first frame (every ``step_frames``) and every length L: the last frame is the first
-    whose path distance exceeds the first's by L; the error is
-    ``inv(inv(E_f) E_l) @ (inv(G_f) G_l)``, its translation norm and rotation angle divided by L.
-    """
-    if poses_gt.shape != poses_est.shape:
-        raise ValueError(f"gt {poses_gt.shape} and estimate {poses_est.shape} differ")
-    lengths = default_segment_lengths(poses_gt) if lengths_m is None else tuple(lengths_m)
-    dist = path_distances_m(poses_gt)
-    t_all, r_all = [], []
-    per: dict = {}
-    for L in lengths:
-        t_l, r_l = [], []
-        for first in range(0, len(poses_gt), step_frames):
-            ahead = np.flatnonzero(dist > dist[first] + L)
-            if len(ahead) == 0:
-                break
-            last = int(ahead[0])
-            d_gt = invert_T(poses_gt[first]) @ poses_gt[last]
-            d_est = invert_T(poses_est[first]) @ poses_est[last]
-            err = invert_T(d_est) @ d_gt
-            t_l.append(np.linalg.norm(err[:3, 3]) / L)
-            r_l.append(_angle_rad(err[:3, :3]) / L)
-        if t_l:
-            per[L] = (100.0 * float(np.mean(t_l)), math.degrees(float(np.mean(r_l))), len(t_l))
-            t_all += t_l
-            r_all += r_l
-    if not t_all:
-        return DriftErrors(None, None, lengths, 0, step_frames, per)
-    return DriftErrors(100.0 * float(np.mean(t_all)), math.degrees(float(np.mean(r_all))),
-                       lengths, len(t_all), step_frames, per)
-
-
-def ate_m(poses_gt: np.ndarray, poses_est: np.ndarray) -> float:
-    """Absolute trajectory error (RMSE of positions, metres) after aligning the first poses."""
-    align = poses_gt[0] @ invert_T(poses_est[0])
-    est = align[None] @ poses_est
-    d = est[:, :3, 3] - poses_gt[:, :3, 3]
-    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
-
-
-# ---- CLI ----------------------------------------------------------------------------------------
-
-@dataclass
-class OdometryCommand(SequenceArgs):
-    """Run kiss-icp LiDAR odometry over a sequence's 3D scans (cached in the user cache).
-
-    Settings left unset come from the sequence's platform preset (real KITTI: kiss-icp's
-    defaults; synthetic: ground/ceiling dropped; see fusionmapping.odometry.odometry_config_for).
-
-    Example: fusionmapping odometry --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
-    """
-
-    json: bool = False
-    """Print one JSON object instead of a human summary."""
-    cache: bool = True
-    """Reuse (and write) the pose cache; ``--no-cache`` recomputes and overwrites it."""
-    poses_out: Path | None = None
-    """Also write the camera-2 poses (KITTI format: 12 numbers per line, camera-to-world)."""
-    odometry: Annotated[OdometryConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=OdometryConfig)
-    """kiss-icp settings."""
-
-
-def summarise(sequence: Sequence, result: OdometryResult) -> dict:
-    """The JSON-ready report of ``fusionmapping odometry``."""
-    poses = result.poses_world_velo
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    out: dict = {
-        "sequence": sequence.name,
-        "layout": sequence.layout,
-        "num_frames": result.num_frames,
-        "hz": round(result.hz, 2),
-        "hz_median": round(result.hz_median, 2),
-        "cached": result.cached,
-        "cache_path": None if result.cache_path is None else str(result.cache_path),
-        "path_length_m": round(float(steps.sum()), 4),
-        "final_position_m": np.round(poses[-1, :3, 3], 4).tolist(),
-        "mean_step_m": round(float(steps.mean()), 5),
-        "config": asdict(result.config),
-        "gt_poses": False,
-        "num_skipped": len(result.skipped),
-        "skipped_frames": [{"index": i, "reason": r} for i, r in result.skipped],
-    }
-    gt = sequence.poses_world_velo
-    if gt is not None:
-        drift = kitti_drift(gt, poses)
-        out.update({
-            "gt_poses": True,
-            "gt_path_length_m": round(float(path_distances_m(gt)[-1]), 4),
-            "trans_err_pct": None if drift.trans_err_pct is None else round(drift.trans_err_pct, 4),
-            "rot_err_deg_per_m": None if drift.rot_err_deg_per_m is None else round(drift.rot_err_deg_per_m, 6),
-            "segment_lengths_m": list(drift.lengths_m),
-            "num_segments": drift.num_segments,
-            "ate_m": round(ate_m(gt, poses), 5),
-        })
-    return out
-
-
-def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
-    with atomic_write(path, "w") as f:
-        for T in poses:
-            f.write(" ".join(f"{v:.9e}" for v in T[:3].reshape(-1)) + "\n")
-
-
-def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
-    cmd = tyro.cli(OdometryCommand, args=argv, prog=prog)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
-    if cmd.poses_out is not None:
-        check_output_file(cmd.poses_out, need_bytes=1_000_000, what="poses file")
-    seq = open_selected(cmd)
-    result = load_or_run_odometry(seq, cmd.odometry, use_cache=cmd.cache, progress=len(seq) > 20)
-    report = summarise(seq, result)
-    if cmd.poses_out is not None:
-        write_kitti_poses(cmd.poses_out, result.poses_world_cam2)
-        report["poses_out"] = str(cmd.poses_out)
-    if cmd.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(f"{report['sequence']} ({report['layout']}): {report['num_frames']} frames, "
-              f"{report['hz']:.1f} Hz registration{' (cached run)' if report['cached'] else ''}, "
-              f"path {report['path_length_m']:.2f} m")
-        if report["gt_poses"]:
-            te, re_ = report["trans_err_pct"], report["rot_err_deg_per_m"]
-            print(f"  vs ground truth: translational {te if te is None else f'{te:.3f}'} %, "
-                  f"rotational {re_ if re_ is None else f'{re_:.5f}'} deg/m over "
-                  f"{report['segment_lengths_m']} m segments ({report['num_segments']}), "
-                  f"ATE {report['ate_m']:.4f} m")
-        if report["num_skipped"]:
-            shown = ", ".join(str(s["index"]) for s in report["skipped_frames"][:20])
-            print(f"  skipped {report['num_skipped']} unreadable frame(s) (poses predicted across the gap): {shown}")
-        if report["cache_path"]:
-            print(f"  cache: {report['cache_path']}")
-    return 0

@@ -17,15 +17,9 @@ from fusionmapping import cli
 from fusionmapping.data import open_sequence
 from fusionmapping.errors import DataError
 from fusionmapping.geometry import invert_T, make_T, rotation_about_z
-from fusionmapping.odometry import (
-    OdometryConfig,
-    ate_m,
-    cache_key,
-    kitti_drift,
-    load_or_run_odometry,
-    odometry_config_for,
-    run_odometry,
-)
+from fusionmapping.odometry import OdometryConfig, load_or_run_odometry, odometry_config_for, run_odometry
+from fusionmapping.odometry_cache import cache_key
+from fusionmapping.odometry_metrics import ate_m, kitti_drift
 from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, synth_sequence, velo_pose
 from kitti_fixtures import write_odometry
 

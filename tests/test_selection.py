@@ -16,7 +16,7 @@ def _command_configs() -> dict[str, type]:
     from fusionmapping.commands import InfoConfig
     from fusionmapping.evaluate import EvalConfig
     from fusionmapping.figures import FiguresConfig
-    from fusionmapping.odometry import OdometryCommand
+    from fusionmapping.odometry_cli import OdometryCommand
 
     from fm_viewer.bench import BenchConfig
     from fm_viewer.cli import ServeConfig
