@@ -4,7 +4,7 @@ One object for the viewer, the recorder, the figures and the evaluation::
 
     pipe = Pipeline.from_checkpoints(depth_ckpt="shipped", refine_ckpt="shipped")
     result = pipe.process(sequence, index)       # FusionResult
-    save_bin("pl.bin", result.pl_tilde_velo)     # KITTI .bin (x, y, z, intensity)
+    fm.save_bin("pl.bin", result.pl_tilde_velo)  # KITTI .bin (x, y, z, intensity): fusionmapping.cloud_io
 
 :meth:`Pipeline.process` reads as the table of contents of the paper's Fig. 2:
 
@@ -34,7 +34,6 @@ is empty: errors, labels and 3D metrics are left out), a frame near the start of
 
 from __future__ import annotations
 
-import itertools
 import logging
 import threading
 import time
@@ -56,7 +55,6 @@ from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError, DataError
 from .geometry import backproject_pixels, transform_points
-from .io import atomic_write
 from .checkpoint_paths import WEIGHTS_DIR, checkpoint_path
 from .knn import KnnIndex
 from .metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
@@ -497,200 +495,5 @@ class Pipeline:
             m.emd_tilde, m.efs_tilde = c.emd_m, c.efs_m2
 
 
-# -- export ----------------------------------------------------------------------------------------
-
-def _xyz(points: np.ndarray, dtype) -> np.ndarray:
-    a = np.asarray(points, dtype=dtype)
-    return a.reshape(-1, a.shape[-1])[:, :3] if a.size else np.zeros((0, 3), dtype)
-
-
-def save_bin(path: str | Path, points: np.ndarray, intensity: np.ndarray | None = None) -> Path:
-    """Write a cloud as a KITTI Velodyne ``.bin`` (float32 x, y, z, intensity), atomically.
-
-    ``intensity`` (N,) defaults to 0 (pseudo-LiDAR has no reflectance).
-    """
-    p = _xyz(points, np.float32)
-    inten = np.zeros(len(p), np.float32) if intensity is None else np.asarray(intensity, np.float32).reshape(-1)
-    if len(inten) != len(p):
-        raise ValueError(f"{len(p)} points but {len(inten)} intensities")
-    data = np.concatenate([p, inten[:, None]], axis=1).astype("<f4")
-    path = Path(path)
-    with atomic_write(path, "wb") as f:
-        f.write(data.tobytes())
-    return path
-
-
-def save_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
-    """Write a binary little-endian ``.ply`` (float x, y, z [+ uchar red, green, blue]), atomically.
-
-    ``colors`` is (N, 3) uint8 or float in [0, 1].
-    """
-    p = _xyz(points, "<f4")
-    n = len(p)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
-              "property float x", "property float y", "property float z"]
-    if colors is not None:
-        c = np.asarray(colors)
-        if c.shape != (n, 3):
-            raise ValueError(f"colors must be ({n}, 3), got {c.shape}")
-        if np.issubdtype(c.dtype, np.floating):
-            c = np.clip(np.round(c * 255.0), 0, 255)
-        c = c.astype(np.uint8)
-        header += ["property uchar red", "property uchar green", "property uchar blue"]
-        rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
-        rec["r"], rec["g"], rec["b"] = c[:, 0], c[:, 1], c[:, 2]
-    else:
-        rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
-    rec["x"], rec["y"], rec["z"] = p[:, 0], p[:, 1], p[:, 2]
-    header.append("end_header")
-    path = Path(path)
-    with atomic_write(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(rec.tobytes())
-    return path
-
-
-def read_bin(path: str | Path) -> np.ndarray:
-    """(N, 4) float32 of a KITTI ``.bin`` written by :func:`save_bin` (round-trip helper)."""
-    return np.fromfile(Path(path), dtype="<f4").reshape(-1, 4)
-
-
-
-
-# -- benchmark rows (registered by fusionmapping.bench) --------------------------------------------
-
-def _bench_nets(ctx, size: tuple[int, int] | None = None):
-    """(depth net, refine net, description) for the bench: the shipped ef2 weights at their own
-    resolution, or, when ``size`` differs, the same weights run at ``size`` (F_est is fully
-    convolutional: the cost is that of a network trained at ``size``, and its predictions, unlike
-    fresh weights', have the error distribution of a trained network, which the map searches'
-    cost depends on); a fresh ResNet-18 ef2 when nothing is shipped."""
-    from .checkpoint import load_checkpoint
-    from .models.depth import DepthNetConfig, FusionDepthNet
-    from .models.refine import load_refine_checkpoint
-
-    def make():
-        d_path, r_path = default_depth_checkpoint("ef2"), default_refine_checkpoint("ef2")
-        ckpt = load_checkpoint(d_path) if d_path.is_file() else None
-        h, w = size or ((ckpt.model_config["height"], ckpt.model_config["width"]) if ckpt else (192, 640))
-        cfg = DepthNetConfig.from_dict({**(ckpt.model_config if ckpt else {"fusion": "ef2"}), "height": h, "width": w})
-        depth = FusionDepthNet(cfg)
-        if ckpt is not None:
-            depth.load_state_dict(ckpt.model_state)
-            what = f"shipped {d_path.name}" + (f" run at {h}x{w}" if size else "")
-        else:
-            what = f"{cfg.fusion} {cfg.encoder} x{cfg.width_mult:g} at {h}x{w}, fresh weights"
-        depth = depth.eval().to(memory_format=torch.channels_last)
-        if r_path.is_file():
-            refine = load_refine_checkpoint(r_path)[0]
-            what += f" + shipped {r_path.name}"
-        else:
-            from .models.refine import RefineNet
-
-            refine = RefineNet().eval()
-            what += " + F_refine (default widths, fresh weights)"
-        return depth, refine, what
-
-    return ctx.memo(f"fm_nets_{size}", make)
-
-
-def _bench_hat(ctx) -> tuple[np.ndarray, np.ndarray, LaserScan]:
-    """Full-resolution hat PL_t (stride 1, laser-only depth: no network needed), its pixels and
-    the laser scan."""
-    def make():
-        pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
-        frame = ctx.frame()
-        laser = pipe.laser_scan(frame, ctx.sequence, [])
-        depth = laser_only_depth(build_mask(laser, frame.calib), frame.calib, pipe.ground_z_velo(ctx.sequence, laser))
-        return (*backproject_depth(depth, frame.calib, stride=1), laser)
-    return ctx.memo("fm_hat_full", make)
-
-
-def _bench_refine(ctx):
-    from .models.refine import refine_points
-
-    pl, uv, laser = _bench_hat(ctx)
-    refine = _bench_nets(ctx)[1]
-    return lambda: refine_points(refine, pl, laser.points_velo, laser_plane_z_m=laser.plane_z_velo_m,
-                                 pixel_uv=uv, stride=1)
-
-
-def _bench_pipeline(size: tuple[int, int] | None):
-    """A sweep: every call processes the next frame of a 10-frame window around the bench frame
-    (as the viewer and the recorder do), so per-sequence state (odometry, cached scans) is what a
-    real run has, not a re-run of one frame. ``size`` None: the shipped weights as they are."""
-    def setup(ctx):
-        depth, refine, _ = _bench_nets(ctx, size)
-        pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False))
-        n = len(ctx.sequence)
-        start = max(0, min(ctx.frame_index - 5, n - 10))
-        frames = itertools.cycle(range(start, min(n, start + 10)))
-        return lambda: pipe.process(ctx.sequence, next(frames))
-    return setup
-
-
-def _bench_cloud_metric(which: str):
-    def setup(ctx):
-        from .metrics import CloudEvalConfig, cloud_metrics, crop_cloud, efs_m2
-
-        pl, _, _ = _bench_hat(ctx)
-        lm = Pipeline.laser_only(PipelineConfig(compute_metrics=False)).local_map(ctx.sequence, ctx.frame_index, [])
-        if lm is None:
-            raise ConfigError("no Map_t for this frame (odometry unavailable)")
-        calib, cfg = ctx.frame().calib, CloudEvalConfig()
-        if which == "emd":
-            return lambda: cloud_metrics(pl, lm.points_velo, cfg, calib, compute_emd=True)
-        return lambda: efs_m2(crop_cloud(pl, cfg, calib), crop_cloud(lm.points_velo, cfg, calib))
-    return setup
-
-
-def _bench_map_errors(library: str):
-    """Nearest-Map_t errors of a stride-4 hat PL_t: index build + query, cKDTree vs pykdtree."""
-    def setup(ctx):
-        from .diagnostics import crop_map_to_view
-
-        def make():
-            pl, uv, _ = _bench_hat(ctx)
-            keep = (uv[:, 0] % 4 == 0) & (uv[:, 1] % 4 == 0)
-            lm = Pipeline.laser_only(PipelineConfig(compute_metrics=False)).local_map(ctx.sequence, ctx.frame_index, [])
-            if lm is None:
-                raise ConfigError("no Map_t for this frame (odometry unavailable)")
-            return pl[keep], crop_map_to_view(lm.points_velo, ctx.frame().calib)
-
-        pl, near = ctx.memo("fm_map_errors", make)
-        if library == "ckdtree":
-            from scipy.spatial import cKDTree
-
-            p64, m64 = pl.astype(np.float64), near.astype(np.float64)
-            return lambda: cKDTree(m64, balanced_tree=False, compact_nodes=False).query(p64, k=1, workers=-1)
-        return lambda: KnnIndex(near).query(pl, 1)
-    return setup
-
-
-def bench_stages() -> list[dict]:
-    """Benchmark rows of this module as keyword arguments of
-    :func:`fusionmapping.bench.register_stage` (``for kw in bench_stages(): register_stage(**kw)``)."""
-    return [
-        dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
-             description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
-        dict(name="pipeline_192x640", setup=_bench_pipeline((192, 640)), unit="frame",
-             description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 weights run there): "
-                         "load, laser, mask, F_est, back-projection (stride 4), F_refine, Map_t, diagnostics "
-                         "(no metrics)"),
-        dict(name="pipeline_shipped", setup=_bench_pipeline(None), unit="frame",
-             description="the same with the shipped ef2 + F_refine weights at their own resolution (what "
-                         "fm-viewer runs)"),
-        dict(name="map_errors_ckdtree", setup=_bench_map_errors("ckdtree"), unit="frame",
-             description="nearest Map_t point (in view) of a stride-4 hat PL_t: scipy cKDTree build + query"),
-        dict(name="map_errors_pykdtree", setup=_bench_map_errors("pykdtree"), unit="frame",
-             description="the same through fusionmapping.knn.KnnIndex (pykdtree, float32)"),
-        dict(name="emd_per_frame", setup=_bench_cloud_metric("emd"), unit="frame",
-             description="EMD + EFS of one full-resolution cloud vs Map_t (crop, 0.2 m voxels, 1024-point Hungarian)"),
-        dict(name="efs_per_frame", setup=_bench_cloud_metric("efs"), unit="frame",
-             description="EFS (PCL fitness score) of one full-resolution cloud vs Map_t (crop + KD-tree)"),
-    ]
-
-
-__all__ = ["LASER_ONLY", "WEIGHTS_DIR", "Pipeline", "PipelineConfig", "backproject_depth", "bench_stages", "lift_pixels",
-           "default_depth_checkpoint", "default_refine_checkpoint", "laser_only_depth", "read_bin",
-           "save_bin", "save_ply"]
+__all__ = ["LASER_ONLY", "WEIGHTS_DIR", "Pipeline", "PipelineConfig", "backproject_depth", "lift_pixels",
+           "default_depth_checkpoint", "default_refine_checkpoint", "laser_only_depth"]

@@ -12,7 +12,8 @@ from fusionmapping.errors import CheckpointError
 from fusionmapping.geometry import project, transform_points
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
-from fusionmapping.pipeline import Pipeline, PipelineConfig, read_bin, save_bin, save_ply
+from fusionmapping.cloud_io import read_bin, save_bin, save_ply
+from fusionmapping.pipeline import Pipeline, PipelineConfig
 
 
 @pytest.fixture(scope="module")
@@ -187,7 +188,7 @@ def test_bench_pipeline_rows_run_and_report_where_the_time_goes(seq):
     """The pipeline rows of `fusionmapping bench` (shipped weights, at their size and at 192x640)
     sweep real frames and break the time down by stage."""
     from fusionmapping import bench
-    from fusionmapping.pipeline import bench_stages
+    from fusionmapping.pipeline_bench import bench_stages
 
     for kw in bench_stages():
         bench.register_stage(**kw)
