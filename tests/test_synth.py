@@ -175,9 +175,8 @@ def test_same_seed_same_bytes_different_seed_different_bytes(urban, tmp_path):
 
 @pytest.fixture
 def parallel(monkeypatch):
-    """Worker processes even for tiny sequences, and ready before the first frame."""
+    """Worker processes even for tiny sequences."""
     monkeypatch.setattr(synth, "_PARALLEL_MIN_WORK", 0)
-    monkeypatch.setattr(synth, "_WAIT_FOR_WORKERS", True)
 
 
 def test_bytes_do_not_depend_on_the_number_of_processes(urban, tmp_path, parallel, monkeypatch):
@@ -193,31 +192,36 @@ def test_bytes_do_not_depend_on_the_number_of_processes(urban, tmp_path, paralle
     assert st.processes == 2 and sum(st.frames_per_process) == FRAMES
     assert min(st.frames_per_process) >= 1, st.frames_per_process  # both rendered frames
     assert _hash_tree(root) == _hash_tree(urban)  # urban: 5 small frames, one process
-    assert not list((root / "sequences").glob(".*"))  # no claims or temporary folders left
+    assert not list((root / "sequences").glob(".*"))  # no job file or temporary folders left
+    assert not (root / "sequences" / "00" / synth._JOB_FILE).exists()
     assert st.frames_s > 0 and st.total_s >= st.setup_s + st.frames_s
     assert st.frames_per_s == pytest.approx(FRAMES / st.frames_s)
 
 
+def dying_render_task(job_path: str, i: int):
+    """A worker task that takes its process down (a crash, an OOM kill) before writing anything."""
+    os._exit(3)
+
+
 def test_a_failing_worker_has_its_frames_rendered_by_the_parent(urban, tmp_path, parallel, monkeypatch, caplog):
-    # The worker claims the last frame, says it is ready, and dies without writing it.
-    monkeypatch.setattr(synth, "_WORKER_BOOT", (
-        "import pickle, sys; from fusionmapping.data import synth; job = pickle.load(sys.stdin.buffer); "
-        "assert synth._claim(job.claims_dir, job.num_frames - 1); print('ready', flush=True); sys.exit(3)"))
+    from fusionmapping.data import synth_frames
+
+    monkeypatch.setattr(synth_frames, "render_task", dying_render_task)
     cfg = synth.SynthConfig(**{"num_frames": FRAMES, **SMALL, "scene": "urban", "seed": 3})
     with caplog.at_level("WARNING", logger="fusionmapping.data.synth"):
         root, st = synth.generate_with_stats(cfg, tmp_path, workers=2)
     assert st.frames_per_process == (FRAMES, 0)
-    assert "exited with code 3" in caplog.text and "1 unfinished frames" in caplog.text
+    assert "a frame worker failed (BrokenProcessPool" in caplog.text and "unfinished frames here" in caplog.text
     assert _hash_tree(root) == _hash_tree(urban)
 
 
 def test_without_worker_processes_one_process_renders_everything(urban, tmp_path, parallel, monkeypatch, caplog):
-    import subprocess
+    import multiprocessing.context
 
     def no_processes(*a, **k):
         raise OSError("process limit reached")
 
-    monkeypatch.setattr(subprocess, "Popen", no_processes)
+    monkeypatch.setattr(multiprocessing.context.SpawnProcess, "start", no_processes)
     cfg = synth.SynthConfig(**{"num_frames": FRAMES, **SMALL, "scene": "urban", "seed": 3})
     with caplog.at_level("WARNING", logger="fusionmapping.data.synth"):
         root, st = synth.generate_with_stats(cfg, tmp_path, workers=2)
@@ -414,17 +418,21 @@ def test_indoor_path_stays_in_the_corridor_and_loops():
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatch, workers):
+    from fusionmapping.data import synth_frames
+
     if workers > 1:  # a worker process renders too; it is stopped before the folder is removed
         monkeypatch.setattr(synth, "_PARALLEL_MIN_WORK", 0)
-        monkeypatch.setattr(synth, "_WAIT_FOR_WORKERS", True)
     pools = []
-    real_init = synth._WorkerPool.__init__
+    real_render = synth_frames.FramePool.render
 
-    def recording_init(self, *a, **k):
-        real_init(self, *a, **k)
+    def render_once_started(self, *a, **k):   # the worker has started before this process renders
+        deadline = time.monotonic() + 120
+        while not self.pids and time.monotonic() < deadline:
+            time.sleep(0.05)
         pools.append(self)
+        return real_render(self, *a, **k)
 
-    monkeypatch.setattr(synth._WorkerPool, "__init__", recording_init)
+    monkeypatch.setattr(synth_frames.FramePool, "render", render_once_started)
     calls = {"n": 0}
     real = synth.Renderer.render
 
@@ -440,7 +448,11 @@ def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatc
     assert list((tmp_path / "sequences").iterdir()) == []
     assert list((tmp_path / "poses").iterdir()) == []
     assert len(pools) == (workers > 1)
-    assert all(proc.poll() is not None for pool in pools for proc in pool.procs)
+    for pool in pools:                    # the worker processes are gone (stopped and reaped)
+        assert pool.pids
+        for pid in pool.pids:
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
 
 
 def test_regenerating_replaces_a_synthetic_sequence_but_never_real_data(tmp_path):
