@@ -432,7 +432,7 @@ class RecordConfig(fm.SequenceFramesArgs):
     """Back-project every stride-th pixel into pseudo-LiDAR (default: the pipeline's, the
     stride F_refine is trained at)."""
     compute_emd: bool = True
-    """Compute EMD per frame (the slowest metric, ~0.4 s per cloud)."""
+    """Compute EMD per frame (the slowest metric)."""
     sessions_dir: Path = Path("sessions")
     """Where session folders and the `latest` link go."""
     name: str | None = None

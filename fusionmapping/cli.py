@@ -12,8 +12,8 @@ import importlib
 import os
 import sys
 
-# torch's OpenMP threads busy-wait by default; on a small or shared CPU that made two threads
-# 3-6x slower than one (measured in the F_est benchmark). Must be set before torch is imported.
+# torch's OpenMP threads busy-wait by default, which on a small or shared CPU makes several
+# threads slower than one. Must be set before torch is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from .errors import FusionMappingError

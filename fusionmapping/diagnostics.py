@@ -25,8 +25,7 @@ Depth-discontinuity band (:func:`discontinuity_band`, computed on the *predicted
     wide there too). Pixels with no depth (0) count as inverse depth 0 (infinitely far), so the
     edge against the sky is a discontinuity too. The pipeline computes the score on F_est's own
     output, at network resolution, and resizes it (bilinear) to the image: the image-size depth is
-    that output upsampled and holds nothing more, and the plane fits cost 6x less there (on the
-    bench frame the two bands agree on 99 % of the pixels).
+    that output upsampled and holds nothing more, and the plane fits are much cheaper there.
 
 Labels (:func:`label_points`)
     * **long tail**: erroneous point whose source pixel lies in the discontinuity band (it was
@@ -78,7 +77,7 @@ class DiagnosticsConfig:
     frustum widened by this many pixels on every side (80 px is ~6 degrees at KITTI's focal
     length). Map_t covers 360 degrees, pseudo-LiDAR only what the camera sees; a map point the
     camera cannot see explains no pseudo-LiDAR point (the 3D metrics crop Map_t to the frustum
-    for the same reason), and the cut makes the search ~5x cheaper."""
+    for the same reason), and the cut makes the search cheaper."""
 
     def __post_init__(self) -> None:
         if not self.windows_px or min(self.windows_px) < 3:
@@ -124,7 +123,7 @@ def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
                      max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
     """(M', 3) float32 rows of Map_t ``map_velo`` (M, >=3) inside camera 2's frustum widened by
     ``margin_px`` pixels, with camera depth in (0, ``max_depth_m`` + the same margin in metres]."""
-    import torch  # multi-threaded element-wise work: ~1.4x faster than numpy on 600k points
+    import torch  # multi-threaded element-wise work, faster than numpy on large clouds
 
     m = torch.from_numpy(np.ascontiguousarray(np.asarray(map_velo, dtype=np.float32)[:, :3]))
     T = np.asarray(calib.T_cam2_velo, dtype=np.float64)
@@ -163,7 +162,7 @@ def plane_residual(depth_m: np.ndarray, window_px: int) -> np.ndarray:
     r = window_px // 2
     offs = np.arange(-r, r + 1, dtype=np.float64)
     m2 = np.float32(np.mean(offs**2))
-    # Box filters and separable correlations through OpenCV in float32 (SIMD, ~10x faster than
+    # Box filters and separable correlations through OpenCV in float32 (SIMD, much faster than
     # scipy.ndimage in float64; the residual's rounding error is ~1e-4 of the mean, far below
     # any useful threshold), with scipy's "reflect" border (d c b a | a b c d) = BORDER_REFLECT.
     box = np.full(window_px, 1.0 / window_px, np.float32)

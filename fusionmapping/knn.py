@@ -1,9 +1,9 @@
 """k-nearest-neighbour search for the per-frame hot paths (F_refine features, Map_t errors).
 
 :class:`KnnIndex` wraps `pykdtree <https://github.com/storpipfugl/pykdtree>`_ (a kd-tree with
-OpenMP-parallel queries, float32): on this project's clouds it builds and queries 1.5-2x faster
-than :class:`scipy.spatial.cKDTree` (``fusionmapping bench --stages map_errors_ckdtree map_errors_pykdtree``), and
-the per-frame pipeline makes three such searches per frame. Training code, which needs neither
+OpenMP-parallel queries, float32), which builds and queries faster than
+:class:`scipy.spatial.cKDTree` (``fusionmapping bench --stages map_errors_ckdtree map_errors_pykdtree``
+compares them); the per-frame pipeline makes three such searches per frame. Training code, which needs neither
 speed nor float32, keeps using cKDTree.
 
 :func:`grid_neighbours` is the organised-cloud search (PCL's ``OrganizedNeighbor`` idea): for
@@ -88,8 +88,8 @@ def grid_neighbours(points: np.ndarray, pixel_uv: np.ndarray, stride: int, k: in
     cand = lut[centre[:, None] + steps[None, :]]                                 # (N, C), -1 = empty cell
     empty = cand < 0
     cand = torch.where(empty, self_idx[:, None], cand)
-    # squared 3D distance, one axis at a time: the (N, C, 3) form with a sum over its length-3
-    # axis took 15 ms against 5 ms for these three (N, C) gathers (29k points, 2 threads)
+    # squared 3D distance, one axis at a time: three (N, C) gathers are cheaper than the
+    # (N, C, 3) form with a sum over its short last axis
     pt = torch.from_numpy(np.ascontiguousarray(p.T))                            # (3, N)
     d2 = torch.zeros(cand.shape)
     for axis in pt:

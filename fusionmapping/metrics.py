@@ -26,9 +26,9 @@
       ``seed + 1``; default 1024), the cost matrix is the Euclidean distance, and the optimal
       one-to-one matching comes from :func:`scipy.optimize.linear_sum_assignment` (Hungarian:
       exact, no blur or entropic bias). Reported value: the **mean matched distance in metres**.
-      Size: on real KITTI clouds the Hungarian solve takes ~0.4 s at 1024 points and ~3.6 s at
-      2048 on this project's 2-core machine, and GeomLoss's tensorized Sinkhorn (no KeOps) is
-      slower still (~11 s at 2048, blur 0.05 m), hence 1024. Two independent samples of the *same*
+      Size: the Hungarian solve grows cubically with ``num_points`` (GeomLoss's tensorized
+      Sinkhorn without KeOps is slower still), hence 1024 (``fusionmapping bench`` times it).
+      Two independent samples of the *same*
       cloud are not at distance 0: the value has a sampling floor of a few decimetres (it
       shrinks as ``num_points`` grows), so compare variants under the same protocol only.
     * EFS: PCL's ``Registration::getFitnessScore``: for every source point (the pseudo-LiDAR) the

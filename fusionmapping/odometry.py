@@ -242,12 +242,9 @@ def odometry_config_for(sequence: Sequence, **overrides) -> OdometryConfig:
     - Indoors the vertical crop is also symmetric about the sensor, ``z_max_m = -z_min_m`` (the
       nearer of the two cuts decides; the VLP-16 at 0.85 m keeps 0.25-1.45 m above the floor).
       Point-to-point ICP on the rings a multi-beam LiDAR draws on smooth walls is biased in
-      pitch, in opposite directions for the upward and the downward beams; cut at 0.6 m below
-      but 1.8 m above the sensor, the upward beams won: kiss-icp drifted in pitch (about
-      0.1 deg/m) and so in height (1 m after 37 m; along the corridor and sideways it stayed
-      within a few cm): 0.9-1.9% translational error on 400-frame indoor runs (seeds 0-4;
-      0.7-1.45% once the corridors were furnished, synth indoor revision 1), 0.3-0.55% with the
-      symmetric crop.
+      pitch, in opposite directions for the upward and the downward beams; with an asymmetric
+      cut one side wins and kiss-icp drifts in pitch, and so in height. The symmetric crop
+      cancels the two biases.
     """
     return OdometryConfig(**overrides).resolved(sequence)
 

@@ -105,7 +105,7 @@ class PipelineConfig:
     compute_metrics: bool = True
     """Compute the frame metrics (2D vs projected LiDAR, EFS; EMD if ``compute_emd``)."""
     compute_emd: bool = True
-    """EMD is the costly metric (~0.4 s per cloud at 1024 points): switch off for live use."""
+    """EMD is the costly metric (``fusionmapping bench`` times it): switch off for live use."""
     diagnostics: DiagnosticsConfig = DiagnosticsConfig()
     """Long-tail / misalignment thresholds."""
     cloud_eval: CloudEvalConfig = CloudEvalConfig()

@@ -1,4 +1,4 @@
-"""The dependency arrow points fm_viewer -> fusionmapping only (DESIGN.md)."""
+"""The dependency arrow points fm_viewer -> fusionmapping only."""
 
 import ast
 import subprocess

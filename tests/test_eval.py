@@ -16,12 +16,8 @@ from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    from fusionmapping.data.synth import SynthConfig, generate
-
-    root = generate(SynthConfig(num_frames=4, seed=4, image_width=416, image_height=128, lidar_columns=1024),
-                    tmp_path_factory.mktemp("synth_eval"))
-    return root, "00"
+def data(synth_small):
+    return synth_small
 
 
 @pytest.fixture(scope="module")

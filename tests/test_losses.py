@@ -35,7 +35,7 @@ def _warp_error(I_src, D_tgt, I_tgt, K, T) -> float:
 
 
 def test_warp_with_true_depth_and_pose_reproduces_the_target_and_a_wrong_pose_does_not():
-    """The first test (DESIGN.md): T_f_0 = inv(P_f) @ P_0 with camera-to-world poses."""
+    """The README's photometric-warp convention: T_f_0 = inv(P_f) @ P_0 with camera-to-world poses."""
     H, W = 96, 320
     K = intrinsics(H, W)
     n = np.array([0.0, -0.35, 1.0])

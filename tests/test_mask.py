@@ -176,7 +176,7 @@ def test_mask_speed_full_resolution(street_frame):
         t0 = time.perf_counter()
         build_mask(scan, calib)
         times.append(time.perf_counter() - t0)
-    # target: < 10 ms on this 2-core machine (measured ~3 ms); the bound leaves room for load
+    # the bound leaves room for a loaded machine
     assert np.median(times) < 0.03, f"median {1e3 * np.median(times):.1f} ms"
 
 

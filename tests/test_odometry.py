@@ -175,10 +175,8 @@ def test_corrupt_cache_is_detected_and_rebuilt(disk_sequence, damage, caplog):
 URBAN = ("urban", 24)
 INDOOR = ("indoor", 100)
 MAX_TRANS_ERR_PCT = {"urban": 1.5, "indoor": 1.5}
-"""The issue's target for both. Urban: 0.3-0.4% measured. Indoor (100 frames: 10 m of corridor,
-5 m segments): 0.25-0.75% on seeds 0-9 with the symmetric vertical crop of the indoor preset
-(0.5-0.8% with the old crop, 0.7-1.45% on 400 frames; see ``odometry_config_for``); this seed,
-0, measured 0.74%."""
+"""Translational drift allowed on the synthetic urban (24 frames) and indoor (100 frames: 10 m
+of corridor, 5 m segments) runs."""
 
 
 @pytest.mark.slow

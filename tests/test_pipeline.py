@@ -17,13 +17,10 @@ from fusionmapping.pipeline import Pipeline, PipelineConfig
 
 
 @pytest.fixture(scope="module")
-def seq(tmp_path_factory):
+def seq(synth_small):
     from fusionmapping.data import open_sequence
-    from fusionmapping.data.synth import SynthConfig, generate
 
-    root = generate(SynthConfig(num_frames=4, seed=3, image_width=416, image_height=128, lidar_columns=1024),
-                    tmp_path_factory.mktemp("synth_pipe"))
-    return open_sequence(root, "00")
+    return open_sequence(*synth_small)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Shared helpers of the fm-viewer tests: a small synthetic sequence and tiny checkpoints.
 
-Both are made once per test session under pytest's base temp folder (about 10 s on 2 cores).
+Both are made once per test session under pytest's base temp folder.
 The checkpoints are untrained but real: tiny ``none`` / ``ef2`` depth networks and an ``ef2``
 F_refine whose z-MLP bias is set so that refinement lifts every point by a known amount
 (tilde PL_t = hat PL_t + REFINE_DZ_M), which lets the tests tell the two clouds apart exactly.

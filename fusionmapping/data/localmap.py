@@ -59,8 +59,8 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
 
 
 def rigid_f32(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """``T @ p`` for (N, 3) float32 points, written out per axis: on a busy 2-core machine a
-    (N, 3) @ (3, 3) BLAS call costs 20x more than these nine multiply-adds."""
+    """``T @ p`` for (N, 3) float32 points (4x4 ``T``), written out per axis: nine vectorised
+    multiply-adds avoid a BLAS call, which is slow to start on a busy machine."""
     R = T[:3, :3].astype(np.float32)
     t = T[:3, 3].astype(np.float32)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]

@@ -56,11 +56,7 @@ from .laser import KITTI_GROUND_Z_VELO_M
 log = logging.getLogger(__name__)
 
 GENERATOR_VERSION = 3
-"""Bumped whenever the bytes written for a given config change (cache key of default_sequence).
-3 (2 was a development state): image_2 and depth_2 PNGs stored uncompressed (written 9x and
-6x faster; depth_2 at level 1 uses the UP filter), OpenCV's exp for contact darkening and haze, boundary camera rays
-starting at 0.9 x their samples' nearest depth. LiDAR and laser bytes as in 1; about 2 pixels
-in 10^5 of image_2, depth_2 and surface_2 differ from 1 (urban, seed 0)."""
+"""Bumped whenever the bytes written for a given config change (cache key of default_sequence)."""
 SCENE_REVISIONS: dict[str, int] = {"urban": 0, "indoor": 1}
 """Bumped when only one scene's bytes change (indoor 1: corridor fixtures, beams, bulkheads), so
 the other scene's sequences and caches stay valid; see :func:`generator_version`."""
@@ -68,8 +64,8 @@ the other scene's sequences and caches stay valid; see :func:`generator_version`
 
 def generator_version(scene: str) -> int | str:
     """What synth.json's ``generator_version`` holds for ``scene``: ``GENERATOR_VERSION``, with
-    the scene's revision appended when it has one (urban: ``2``, indoor: ``"2.1"`` while
-    ``GENERATOR_VERSION`` is 2). Also the version in default_sequence's cache folder name."""
+    the scene's revision appended when it has one (``3`` for urban, ``"3.1"`` for indoor at
+    revision 1). Also the version in default_sequence's cache folder name."""
     rev = SCENE_REVISIONS.get(scene, 0)
     return GENERATOR_VERSION if rev == 0 else f"{GENERATOR_VERSION}.{rev}"
 
@@ -173,18 +169,16 @@ class SynthConfig:
     """Standard deviation of the additive sensor noise (8-bit levels)."""
     camera_sampling: Literal["adaptive", "exact"] = "adaptive"
     """``exact``: one camera ray per pixel. ``adaptive``: rays at even pixels and at surface
-    boundaries, plane intersection in between (about 2x faster; depth stays exact on planes,
-    only features narrower than 2 px can be missed)."""
+    boundaries, plane intersection in between (about half the rays; depth stays exact on
+    planes, only features narrower than 2 px can be missed)."""
     png_compression: int = 1
     """zlib level of surface_2, 0-9 (1: fast, files about 30% larger than 9)."""
     image_png_compression: int = 0
-    """zlib level of image_2, 0-9. 0 (stored): the sensor noise leaves little to compress, and
-    level 1 (Huffman only) halves the files (0.73 instead of 1.40 MB at 1241 x 376) at 9x the
-    time to write (25 instead of 2.8 ms) and 5x the time to read (9.7 instead of 2.0 ms)."""
+    """zlib level of image_2, 0-9. 0 (stored): the sensor noise leaves little to compress; level 1
+    (Huffman only) about halves the files but is several times slower to write and to read."""
     depth_png_compression: int = 0
-    """zlib level of depth_2, 0-9. 0 (stored): 0.93 MB at 1241 x 376, written in 1.3 ms and read
-    in about 1 ms; level 1 makes it 0.15 MB but costs 8 ms more per frame (4% of the generator's
-    time) and 3 ms more to read."""
+    """zlib level of depth_2, 0-9. 0 (stored): fastest to write and read; level 1 makes the files
+    about 6x smaller at a few ms more per frame."""
     frame_rate_hz: float = 10.0
     """Camera and LiDAR rate."""
 
