@@ -14,7 +14,8 @@ Library use::
 Modules: ``app`` (threads, the opened sequence, drawing), ``gui`` (the side panel, one module
 per folder or tab), ``config`` (``AppConfig``, the pipelines it loads), ``state`` (pure state
 logic), ``scene`` (3D layers), ``panels`` (2D panel images), ``frames`` (what a frame looks like
-to the viewer), ``worker`` (background precompute + LRU cache), ``bench``
+to the viewer), ``worker`` (background precompute + LRU cache), ``session`` (a recorded session
+folder), ``rr_log`` (its rerun layout), ``record`` / ``replay`` (the two commands), ``bench``
 (``python -m fm_viewer.bench``). fm_viewer
 reaches fusionmapping only through its public API (``import fusionmapping as fm``).
 

@@ -35,7 +35,7 @@ import tyro
 
 import fusionmapping as fm
 
-from .record import LATEST_NAME, RRD_NAME
+from .session import LATEST_NAME, RRD_NAME
 
 
 @dataclass

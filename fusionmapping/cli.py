@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-depth": ("fusionmapping.train", "Train the depth network F_est (self-supervised)."),
     "train-refine": ("fusionmapping.train_refine", "Train the refinement network F_refine."),
     "eval": ("fusionmapping.evaluate", "Evaluate variants: the ablation table (paper Table I)."),
-    "figures": ("fusionmapping.figures", "Write the paper's kinds of figures as PNG and PDF."),
+    "figures": ("fusionmapping.figures_cli", "Write the paper's kinds of figures as PNG and PDF."),
 }
 
 

@@ -155,7 +155,7 @@ def test_each_figure_kind_renders_and_differs_between_variants(setup):
 def test_figures_cli_writes_png_and_pdf_with_descriptive_names(setup, tmp_path):
     from PIL import Image
 
-    from fusionmapping.figures import main
+    from fusionmapping.figures_cli import main
 
     out = tmp_path / "figs"
     rc = main(["--data-root", str(setup["root"]), "--sequence", setup["seq_id"], "--frames", "2",
@@ -191,7 +191,7 @@ def test_figures_cli_writes_png_and_pdf_with_descriptive_names(setup, tmp_path):
 def test_frame_and_variant_specs_are_checked():
     from fusionmapping.errors import ConfigError
     from fusionmapping.data.selection import parse_frames
-    from fusionmapping.figures import parse_variant
+    from fusionmapping.figures_cli import parse_variant
 
     assert parse_frames("12,40", 60) == [12, 40]
     assert parse_frames("3,10:12,-1", 60) == [3, 10, 11, 59]

@@ -130,7 +130,7 @@ def test_record_session_api_bookmarks_latest_and_failures(seq_root, tmp_path):
     """What the viewer's Record button calls: results it already has, bookmarks, `latest` moves."""
     from fusionmapping.data import open_sequence
 
-    from fm_viewer.record import new_session_dir, record_session
+    from fm_viewer.session import new_session_dir, record_session
 
     root, seq_id = seq_root
     seq = open_sequence(root, seq_id)
@@ -169,7 +169,7 @@ _KILLED_WRITER = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     from _session_data import laser_only_pipeline
     from fusionmapping.data import open_sequence
-    from fm_viewer.record import record_session
+    from fm_viewer.session import record_session
     seq = open_sequence({root!r}, {seq_id!r})
     pipe = laser_only_pipeline()
     def slow():

@@ -224,7 +224,7 @@ def test_figures_and_record_skip_unreadable_frames(raw, tmp_path, capsys, caplog
 
 def test_outputs_under_a_file_fail_before_any_work(raw, tmp_path, capsys, monkeypatch):
     import fusionmapping.evaluate as ev
-    import fusionmapping.figures as fig
+    import fusionmapping.figures_cli as fig
     from fm_viewer import record
 
     root, d = raw
@@ -403,7 +403,7 @@ def test_killed_recording_keeps_latest_replays_as_partial_and_resumes(raw, tmp_p
 
 def test_replay_refuses_a_recording_with_no_frames(raw, tmp_path, capsys):
     from fm_viewer.cli import main as fm_viewer
-    from fm_viewer.record import new_session_dir, record_session
+    from fm_viewer.session import new_session_dir, record_session
 
     out = new_session_dir(tmp_path / "sessions", "nothing")
     summary = record_session(iter(()), out)

@@ -31,7 +31,7 @@ def session_dir(tmp_path_factory):
     (logged sparsely: the browser test's cost is the software rasteriser drawing it)."""
     from fusionmapping.data import open_sequence
 
-    from fm_viewer.record import new_session_dir, record_session
+    from fm_viewer.session import new_session_dir, record_session
     from fm_viewer.rr_log import LogOptions
 
     root, seq_id = small_sequence()

@@ -15,7 +15,7 @@ def _command_configs() -> dict[str, type]:
     from fusionmapping.bench import BenchCommand
     from fusionmapping.commands import InfoConfig
     from fusionmapping.evaluate import EvalConfig
-    from fusionmapping.figures import FiguresConfig
+    from fusionmapping.figures_cli import FiguresConfig
     from fusionmapping.odometry_cli import OdometryCommand
 
     from fm_viewer.bench import BenchConfig

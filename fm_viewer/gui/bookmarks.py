@@ -89,14 +89,14 @@ class RecordJob:
 
     def run(self, tab: BookmarksTab, set_error: Callable[[str, str], None]) -> None:
         """Record, saying how it goes in ``tab``; a failure goes to ``set_error("record", ...)``."""
-        from .. import record
+        from .. import session
 
         op = self.opened
         try:
-            out = record.new_session_dir(self.sessions_dir, f"{op.source.seq.name}_{self.variant}")
+            out = session.new_session_dir(self.sessions_dir, f"{op.source.seq.name}_{self.variant}")
             tab.record_md.content = f"recording {len(self.frames)} frames to `{out}` …"
             results = (self.models.process(op.source.seq, i, self.variant, self.refine) for i in self.frames)
-            summary = record.record_session(
+            summary = session.record_session(
                 results, out, total=len(self.frames), poses_world_velo=op.source.poses_world_velo,
                 bookmarks={b.frame: b.note for b in op.bookmarks.items},
                 run_info={"command": "fm-viewer (Record control)", "sequence": str(op.source.seq.name),
