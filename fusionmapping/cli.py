@@ -20,7 +20,7 @@ from .errors import FusionMappingError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("fusionmapping.commands", "Describe a sequence (layout, frames, calibration) as JSON."),
-    "synth": ("fusionmapping.data.synth", "Generate a synthetic sequence in KITTI odometry layout."),
+    "synth": ("fusionmapping.data.synth_cli", "Generate a synthetic sequence in KITTI odometry layout."),
     "odometry": ("fusionmapping.odometry_cli", "Run kiss-icp LiDAR odometry over a sequence (cached)."),
     "bench": ("fusionmapping.bench", "Per-stage timings, printed as a table (or --json)."),
     "train-depth": ("fusionmapping.train", "Train the depth network F_est (self-supervised)."),
