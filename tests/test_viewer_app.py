@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from viewer_helpers import NUM_FRAMES, REFINE_DZ_M, SEQ_ID, all_computed, free_port, synthetic_root, tiny_checkpoints
+from _session_data import NUM_FRAMES, SEQ_ID
+from viewer_helpers import REFINE_DZ_M, all_computed, free_port, synthetic_root, tiny_checkpoints
 
 from fm_viewer.app import AppConfig, ViewerApp
 from fm_viewer.state import NO_MODEL, FrameKey, Thresholds
@@ -21,7 +22,7 @@ from fm_viewer.state import NO_MODEL, FrameKey, Thresholds
 
 @pytest.fixture(scope="session")
 def synth(tmp_path_factory) -> Path:
-    return synthetic_root(tmp_path_factory.getbasetemp())
+    return synthetic_root()
 
 
 @pytest.fixture(scope="session")

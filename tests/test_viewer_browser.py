@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 import pytest
 
-from viewer_helpers import CHROMIUM, CHROMIUM_ARGS, SEQ_ID, all_computed, free_port, synthetic_root, tiny_checkpoints
+from _session_data import SEQ_ID
+from viewer_helpers import CHROMIUM, CHROMIUM_ARGS, all_computed, free_port, synthetic_root, tiny_checkpoints
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
 if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
@@ -68,7 +69,7 @@ def app(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("browser_app")
     a = ViewerApp(AppConfig(port=free_port(), variant="ef2", checkpoints=tiny_checkpoints(base),
                             max_points=15_000, bookmarks=tmp / "bookmarks.json", sessions_dir=tmp / "sessions", fps=10.0))
-    assert a.open(synthetic_root(base), SEQ_ID)
+    assert a.open(synthetic_root(), SEQ_ID)
     op = a.opened
     assert _wait(lambda: all_computed(a), 180), a.errors
     assert a.wait_drawn(op.state.key(), 30)

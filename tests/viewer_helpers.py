@@ -1,35 +1,26 @@
-"""Shared helpers of the fm-viewer tests: a small synthetic sequence and tiny checkpoints.
+"""Shared helpers of the fm-viewer tests: the shared small synthetic sequence and tiny checkpoints.
 
-Both are made once per test session under pytest's base temp folder.
-The checkpoints are untrained but real: tiny ``none`` / ``ef2`` depth networks and an ``ef2``
-F_refine whose z-MLP bias is set so that refinement lifts every point by a known amount
-(tilde PL_t = hat PL_t + REFINE_DZ_M), which lets the tests tell the two clouds apart exactly.
+The sequence is ``_session_data``'s (generated once into the cache); the checkpoints are made
+once per test session under pytest's base temp folder. They are untrained but real: tiny
+``none`` / ``ef2`` depth networks and an ``ef2`` F_refine whose z-MLP bias is set so that
+refinement lifts every point by a known amount (tilde PL_t = hat PL_t + REFINE_DZ_M), which
+lets the tests tell the two clouds apart exactly.
 """
 
 from __future__ import annotations
 
 import math
-import shutil
 import socket
 from pathlib import Path
 
-SEQ_ID = "00"
-NUM_FRAMES = 5
+from _session_data import small_sequence
+
 REFINE_DZ_M = 0.25
 
 
-def synthetic_root(base: Path) -> Path:
-    """A 5-frame 416x128 synthetic urban sequence (KITTI odometry layout) under ``base``."""
-    from fusionmapping.data.synth import SynthConfig, generate
-
-    root = base / "fm_viewer_synth"
-    if not (root / "sequences" / SEQ_ID / "calib.txt").exists():
-        tmp = base / "fm_viewer_synth.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        generate(SynthConfig(num_frames=NUM_FRAMES, image_width=416, image_height=128, lidar_columns=512, seed=3),
-                 tmp, workers=1)
-        tmp.rename(root)
-    return root
+def synthetic_root() -> Path:
+    """Data root of the shared 6-frame 416x128 synthetic sequence ``SEQ_ID`` (``_session_data``)."""
+    return small_sequence()[0]
 
 
 def tiny_checkpoints(base: Path) -> Path:
