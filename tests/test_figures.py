@@ -79,15 +79,20 @@ def test_the_variants_really_differ(setup):
     assert a.long_tail.any() and a.local_map is not None
 
 
+@pytest.fixture(scope="module")
+def style():
+    from fusionmapping import figures as F
+
+    return F.Style(max_points=8000, dpi=80, lateral_m=18.0)
+
+
 @pytest.mark.slow
-def test_each_figure_kind_renders_and_differs_between_variants(setup):
+def test_gt_vs_prediction_figure_shows_both_clouds_and_differs_between_variants(setup, style):
+    """4: GT red vs prediction blue, bird's-eye + side; A and B differ inside the plot areas."""
     from fusionmapping import figures as F
 
     r = setup["results"]
-    style = F.Style(max_points=8000, dpi=80, lateral_m=18.0)
     P = F.PALETTE
-
-    # 4: GT red vs prediction blue, bird's-eye + side; A and B differ inside the plot areas
     crops = {}
     for v in (A, B):
         fig = F.figure_gt_vs_prediction(r[(2, v)], style=style)
@@ -102,7 +107,14 @@ def test_each_figure_kind_renders_and_differs_between_variants(setup):
         assert crops[A][i].shape == crops[B][i].shape
         assert np.abs(crops[A][i] - crops[B][i]).mean() > 0.5, "the two variants look the same"
 
-    # 1: problem figure: LiDAR | monocular | fused, with long-tail and misaligned highlights
+
+@pytest.mark.slow
+def test_problem_figure_shows_lidar_monocular_and_fused_with_highlights(setup, style):
+    """1: problem figure: LiDAR | monocular | fused, with long-tail and misaligned highlights."""
+    from fusionmapping import figures as F
+
+    r = setup["results"]
+    P = F.PALETTE
     fig = F.figure_problem(r[(2, A)], r[(2, B)], style=style)
     img, boxes = _render(fig)
     _close(fig)
@@ -113,7 +125,14 @@ def test_each_figure_kind_renders_and_differs_between_variants(setup):
     assert _count_colour(_crop(img, boxes[1]), P["misaligned"], tol=30) > 20
     assert _count_colour(_crop(img, boxes[2]), P["pl_tilde"], tol=30) > 200  # fused = refined cloud
 
-    # 2: 3D-Mask figure: laser from above, boundaries (green lower, purple upper), masked area
+
+@pytest.mark.slow
+def test_mask_figure_shows_the_laser_and_both_boundaries(setup, style):
+    """2: 3D-Mask figure: laser from above, boundaries (green lower, purple upper), masked area."""
+    from fusionmapping import figures as F
+
+    r = setup["results"]
+    P = F.PALETTE
     mask_crops = {}
     for v in (A, B):
         fig = F.figure_mask(r[(2, v)], style=style)
@@ -126,7 +145,14 @@ def test_each_figure_kind_renders_and_differs_between_variants(setup):
         mask_crops[v] = _crop(img, boxes[2])
     assert np.abs(mask_crops[A] - mask_crops[B]).mean() > 0.2, "different laser scans, same mask figure"
 
-    # 3: refinement before/after with long-tail clusters circled (variant with F_refine only)
+
+@pytest.mark.slow
+def test_refinement_figure_needs_f_refine_and_shows_before_and_after(setup, style):
+    """3: refinement before/after with long-tail clusters circled (variant with F_refine only)."""
+    from fusionmapping import figures as F
+
+    r = setup["results"]
+    P = F.PALETTE
     with pytest.raises(Exception, match="needs a variant with F_refine"):
         F.figure_refinement(r[(2, A)], style=style)
     fig = F.figure_refinement(r[(2, B)], style=style)
@@ -139,7 +165,14 @@ def test_each_figure_kind_renders_and_differs_between_variants(setup):
     assert np.abs(_crop(img, boxes[2]) - _crop(img, boxes[3])).mean() > 0.5  # side views differ
     assert F.point_clusters(np.stack(F._bev_coords(r[(2, B)].pl_hat_velo[r[(2, B)].long_tail]), 1))
 
-    # 5: grid: rows = frames, columns = image + one panel per variant; variant panels differ
+
+@pytest.mark.slow
+def test_grid_figure_has_one_row_per_frame_and_differing_variant_panels(setup, style):
+    """5: grid: rows = frames, columns = image + one panel per variant; variant panels differ."""
+    from fusionmapping import figures as F
+
+    r = setup["results"]
+    P = F.PALETTE
     fig = F.figure_grid(r, FRAMES, (A, B), style=style)
     img, boxes = _render(fig)
     _close(fig)

@@ -57,7 +57,18 @@ def cli_session(seq_root, tmp_path_factory):
     return sessions
 
 
-def test_record_cli_writes_a_complete_session(cli_session, seq_root):
+@pytest.fixture(scope="module")
+def cli_fresh(cli_session, seq_root):
+    """(session folder, the pipeline's own result for frame 3 with the session's F_refine)."""
+    from fusionmapping.data import open_sequence
+
+    session = (cli_session / "latest").resolve()
+    ref = json.loads((session / "run.json").read_text())["pipeline"]["refine_checkpoint"]
+    fresh = laser_only_pipeline(refine_ckpt=Path(ref["path"])).process(open_sequence(*seq_root), 3)
+    return session, fresh
+
+
+def test_record_cli_writes_a_complete_session(cli_session):
     sessions = cli_session
     latest = sessions / "latest"
     assert latest.is_symlink()
@@ -79,13 +90,12 @@ def test_record_cli_writes_a_complete_session(cli_session, seq_root):
     assert run["rrd_bytes"] == (session / "session.rrd").stat().st_size > 0
     assert run["mb_per_frame"] == pytest.approx(run["rrd_bytes"] / 1e6 / 2, abs=1e-3)
 
-    # metrics.json holds what the pipeline computes for those frames (deterministic laser-only run)
+
+def test_record_cli_metrics_are_the_pipelines(cli_fresh):
+    """metrics.json holds what the pipeline computes for those frames (deterministic laser-only run)."""
+    session, fresh = cli_fresh
     metrics = json.loads((session / "metrics.json").read_text())
     assert [r["index"] for r in metrics["frames"]] == [1, 3]
-    root, seq_id = seq_root
-    from fusionmapping.data import open_sequence
-
-    fresh = laser_only_pipeline(refine_ckpt=Path(ref["path"])).process(open_sequence(root, seq_id), 3)
     row = metrics["frames"][1]
     assert row["abs_rel"] == pytest.approx(fresh.metrics.abs_rel, rel=1e-6)
     assert row["num_long_tail"] == fresh.metrics.num_long_tail
@@ -94,7 +104,10 @@ def test_record_cli_writes_a_complete_session(cli_session, seq_root):
     vals = [r["abs_rel"] for r in metrics["frames"]]
     assert s["count"] == 2 and s["mean"] == pytest.approx(np.mean(vals)) and s["max"] == pytest.approx(max(vals))
 
-    # the recording, read back through rerun's own reader
+
+def test_record_cli_recording_reads_back_through_rerun(cli_fresh):
+    """The recording, read back through rerun's own reader, holds the pipeline's clouds and depth."""
+    session, fresh = cli_fresh
     rrd = session / "session.rrd"
     got = read_rrd(rrd)
     assert got.has_footer and got.num_blueprints == 1
