@@ -156,7 +156,7 @@ class ViewerApp:
 
     # ------------------------------------------------------------------ opening a sequence
 
-    def open(self, data_root: str | Path, sequence_id: str, *, sequence: Any = None) -> bool:
+    def open(self, data_root: str | Path, sequence_id: str, *, sequence: "fm.Sequence | None" = None) -> bool:
         """Open a sequence (or adopt an opened one). Errors go to the page; returns success."""
         data_root = Path(str(data_root)).expanduser()
         sequence_id = str(sequence_id).strip()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Callable, Literal
 
 import fusionmapping as fm
 
@@ -72,13 +72,13 @@ def available_variants(checkpoints: Path | None) -> list[str]:
     return out
 
 
-def pipeline_factory(config: AppConfig) -> Callable[[str, bool], Any]:
+def pipeline_factory(config: AppConfig) -> Callable[[str, bool], "fm.Pipeline"]:
     """variant, refine -> Pipeline (the checkpoints of ``config``; raises CheckpointError)."""
     base_cfg = fm.PipelineConfig(laser_source=config.laser_source, compute_emd=config.emd)
-    loaded: dict[str, Any] = {}
+    loaded: dict[str, "fm.Pipeline"] = {}
     lock = threading.Lock()
 
-    def make(variant: str, refine: bool) -> Any:
+    def make(variant: str, refine: bool) -> "fm.Pipeline":
         with lock:
             if variant not in loaded:
                 if variant == "laser-only":

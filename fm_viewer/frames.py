@@ -19,7 +19,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -27,6 +27,9 @@ import fusionmapping as fm
 
 from . import panels as P
 from .state import NO_MODEL, FrameKey
+
+if TYPE_CHECKING:
+    from fusionmapping import Calibration, Frame, FusionResult, LaserScan, LocalMap, Mask3D, Pipeline, PointErrors, Sequence
 
 logger = logging.getLogger(__name__)
 
@@ -198,7 +201,7 @@ def boundary_segments(points: np.ndarray, segment_id: np.ndarray) -> np.ndarray:
     return np.stack([pts[idx], pts[idx + 1]], axis=1).astype(np.float32)
 
 
-def fov_y(calib: Any) -> float:
+def fov_y(calib: "Calibration") -> float:
     return float(2.0 * math.atan2(calib.height / 2.0, calib.K[1, 1]))
 
 
@@ -224,7 +227,7 @@ class FrameSource:
     ``process`` (A/B mode does not build it twice), and odometry runs once per sequence.
     """
 
-    def __init__(self, sequence: Any, *, config: SourceConfig | None = None, models: "ModelRunner | None" = None,
+    def __init__(self, sequence: "Sequence", *, config: SourceConfig | None = None, models: "ModelRunner | None" = None,
                  laser_source: str = "extracted"):
         self.seq = sequence
         self.config = config or SourceConfig()
@@ -236,7 +239,7 @@ class FrameSource:
         self.pose_note: str | None = None
         self._poses_ready = threading.Event()
         self._poses_lock = threading.Lock()
-        self._maps: dict[int, tuple[Any, list[str]]] = {}
+        self._maps: dict[int, tuple["LocalMap | None", list[str]]] = {}
         self._maps_lock = threading.Lock()
         self._diag_config = self.base.config.diagnostics
 
@@ -277,7 +280,7 @@ class FrameSource:
                 self._maps.clear()
             self._poses_ready.set()
 
-    def local_map(self, index: int) -> tuple[Any | None, list[str], bool]:
+    def local_map(self, index: int) -> tuple["LocalMap | None", list[str], bool]:
         """(Map_t or None, notes, pending): pending while odometry has not finished."""
         if not self._poses_ready.is_set():
             return None, ["Map_t pending: LiDAR odometry is still running"], True
@@ -327,7 +330,7 @@ class FrameSource:
         return FrameBundle(key=key, scene=scene, model=model, model_error=model_error,
                            compute_ms=(time.perf_counter() - t0) * 1e3)
 
-    def _scene_frame(self, frame: Any, laser: Any, mask: Any, local_map: Any | None) -> SceneFrame:
+    def _scene_frame(self, frame: "Frame", laser: "LaserScan", mask: "Mask3D", local_map: "LocalMap | None") -> SceneFrame:
         cfg = self.config
         calib = frame.calib
         pts = np.asarray(frame.points_velo[:, :3], dtype=np.float32)
@@ -361,7 +364,7 @@ class FrameSource:
             image_jpeg=P.encode_jpeg(image_small), mask_coverage=mask.coverage, notes=notes,
         )
 
-    def _model_frame(self, result: Any, scene: SceneFrame) -> ModelFrame:
+    def _model_frame(self, result: "FusionResult", scene: SceneFrame) -> ModelFrame:
         cfg = self.config
         depth = np.asarray(result.depth_m, dtype=np.float32)
         n = len(result.pl_hat_velo)
@@ -375,7 +378,7 @@ class FrameSource:
         gt = result.frame.gt_depth_m
         gt_pts = gt[vv, uu].astype(np.float32) if gt is not None and gt.shape == depth.shape else None
 
-        def cloud(points: np.ndarray, errors: Any, labels: bool) -> Cloud:
+        def cloud(points: np.ndarray, errors: "PointErrors | None", labels: bool) -> Cloud:
             return Cloud(
                 points_velo=np.asarray(points, dtype=np.float32)[order], total=n, uv=uv, depth_m=pt_depth,
                 error_m=(np.asarray(errors.error_m, dtype=np.float32)[order] if errors is not None
@@ -422,15 +425,15 @@ class ModelRunner:
     reports the same clear error without reloading the file; :meth:`forget_errors` retries.
     """
 
-    def __init__(self, factory: Any, variants: list[str]):
+    def __init__(self, factory: "Callable[[str, bool], Pipeline]", variants: list[str]):
         self._factory = factory
         self.variants = list(variants)
-        self._pipelines: dict[tuple[str, bool], Any] = {}
+        self._pipelines: dict[tuple[str, bool], "Pipeline"] = {}
         self._errors: dict[tuple[str, bool], BaseException] = {}
         self._locks: dict[tuple[str, bool], threading.Lock] = {}
         self._lock = threading.Lock()
 
-    def pipeline(self, variant: str, refine: bool) -> Any:
+    def pipeline(self, variant: str, refine: bool) -> "Pipeline":
         k = (variant, bool(refine))
         with self._lock:
             if k in self._errors:
@@ -445,7 +448,7 @@ class ModelRunner:
                 self._locks[k] = threading.Lock()
             return self._pipelines[k]
 
-    def process(self, seq: Any, index: int, variant: str, refine: bool, **kwargs: Any) -> Any:
+    def process(self, seq: "Sequence", index: int, variant: str, refine: bool, **kwargs: Any) -> "FusionResult":
         pipe = self.pipeline(variant, refine)
         with self._locks[(variant, bool(refine))]:
             return pipe.process(seq, index, **kwargs)

@@ -17,13 +17,16 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import TYPE_CHECKING, Any, Iterable, Literal
 
 import numpy as np
 
 import fusionmapping as fm
 
 from . import rr_log
+
+if TYPE_CHECKING:
+    from fusionmapping import FrameSkips, FusionResult, Pipeline, Sequence
 
 from .session import (METRICS_NAME, RRD_NAME, RUN_NAME, PriorRecording,
                       SessionSummary, new_session_dir, record_session)
@@ -174,7 +177,7 @@ BYTES_PER_FRAME_ESTIMATE = 3_000_000
 default point caps take 1-2.5 MB in session.rrd)."""
 
 
-def _results(pipe: Any, seq: Any, indices: list[int], skips: Any) -> Iterable[Any]:
+def _results(pipe: "Pipeline", seq: "Sequence", indices: list[int], skips: "FrameSkips") -> Iterable["FusionResult"]:
     """The pipeline's results over ``indices``; an unreadable frame is skipped (one warning
     line, counted in ``skips``) and the recording goes on."""
     for i in indices:
@@ -186,7 +189,7 @@ def _results(pipe: Any, seq: Any, indices: list[int], skips: Any) -> Iterable[An
         yield pipe.process(seq, i, frame=frame)
 
 
-def _readable(seq: Any, indices: list[int], skips: Any) -> list[int]:
+def _readable(seq: "Sequence", indices: list[int], skips: "FrameSkips") -> list[int]:
     """``indices`` without the frames a cheap check (no decoding) finds unreadable; none left
     is an error, raised before a session folder is made."""
     ok, bad = fm.readable_frames(seq, indices)
@@ -241,7 +244,7 @@ def _log_options(cfg: RecordConfig) -> rr_log.LogOptions:
                              map_max_points=cfg.map_max_points, lidar_max_points=cfg.lidar_max_points)
 
 
-def _report(summary: SessionSummary, skips: Any) -> None:
+def _report(summary: SessionSummary, skips: "FrameSkips") -> None:
     print(f"wrote {summary.rrd_path} ({summary.num_frames} frames, {summary.rrd_bytes / 1e6:.1f} MB, "
           f"{summary.mb_per_frame:.2f} MB/frame, {summary.seconds:.1f} s)"
           + (f"; {skips.summary()}" if skips.count else ""), file=sys.stderr)

@@ -32,13 +32,16 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import TYPE_CHECKING, Any, Iterable, Literal
 
 import numpy as np
 
 import fusionmapping as fm
 
 from . import rr_log
+
+if TYPE_CHECKING:
+    from fusionmapping import FrameSkips, FusionResult
 
 logger = logging.getLogger(__name__)
 
@@ -131,7 +134,7 @@ def git_info(path: str | Path | None = None) -> dict[str, Any]:
 
 
 # -- metrics -------------------------------------------------------------------------------
-def frame_record(result: Any) -> dict[str, Any]:
+def frame_record(result: "FusionResult") -> dict[str, Any]:
     """The metrics.json row of one FusionResult."""
     f = result.frame
     row: dict[str, Any] = {"index": int(f.index), "name": f.name, "timestamp_s": float(f.timestamp_s),
@@ -232,7 +235,7 @@ def _int_array(values: Iterable[int]):
 
 
 def record_session(
-    results: Iterable[Any],
+    results: Iterable["FusionResult"],
     out_dir: str | Path,
     *,
     run_info: dict[str, Any] | None = None,
@@ -243,7 +246,7 @@ def record_session(
     progress: bool = False,
     link_latest: bool = True,
     recording_name: str | None = None,
-    skips: Any = None,
+    skips: "FrameSkips | None" = None,
     requested: list[int] | None = None,
     prior: PriorRecording | None = None,
 ) -> SessionSummary:
@@ -374,7 +377,7 @@ def record_session(
     return summary
 
 
-def _final_status(rows: list[dict[str, Any]], requested: list[int] | None, skips: Any) -> str:
+def _final_status(rows: list[dict[str, Any]], requested: list[int] | None, skips: "FrameSkips | None") -> str:
     """``complete`` when every requested frame that was not skipped as unreadable is recorded,
     ``interrupted`` when some are missing, ``empty`` when nothing was recorded."""
     if not rows:
@@ -385,7 +388,7 @@ def _final_status(rows: list[dict[str, Any]], requested: list[int] | None, skips
     return "complete" if set(requested) <= have else "interrupted"
 
 
-def _write_metrics(out_dir: Path, rows: list[dict[str, Any]], skips: Any = None) -> None:
+def _write_metrics(out_dir: Path, rows: list[dict[str, Any]], skips: "FrameSkips | None" = None) -> None:
     fm.atomic_write_json(out_dir / METRICS_NAME, {
         "frames": rows, "num_frames": len(rows), "summary": summarize(rows),
         "skipped_frames": skips.as_json() if skips is not None else []})

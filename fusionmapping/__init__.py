@@ -12,7 +12,7 @@ until a name that needs them is touched).
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
@@ -100,6 +100,30 @@ _EXPORTS: dict[str, str] = {
     "PALETTE": "fusionmapping.figures",
     "boundary_polylines": "fusionmapping.figures",
 }
+
+if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table above is what runs)
+    from .checkpoint_paths import WEIGHTS_DIR, checkpoint_path
+    from .cloud_io import save_bin, save_ply
+    from .data import FrameSkips, available_sequences, describe, open_sequence, readable_frames
+    from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for
+    from .data.localmap import LocalMapConfig, build_local_map
+    from .data.mask import MaskConfig, build_mask
+    from .data.selection import (FRAME_SYNTAX, SequenceArgs, SequenceFramesArgs, check_data_root, open_selected,
+        parse_frames, resolve_sequence)
+    from .data.synth import SynthConfig, default_sequence, generate, generate_with_stats
+    from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
+    from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
+    from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, discontinuity_band, label_errors
+    from .errors import (CheckpointError, ConfigError, DataError, FusionMappingError, OutputError, bad_frame_spec,
+        frame_out_of_range, no_frame_selected, one_line)
+    from .figures import PALETTE, boundary_polylines
+    from .geometry import backproject, invert_T, make_T, project, transform_points
+    from .io import atomic_write, atomic_write_json, cache_dir, check_output_dir, check_output_file
+    from .knn import KnnIndex, grid_neighbours
+    from .metrics import project_lidar_depth
+    from .odometry import OdometryConfig, OdometryResult, load_or_run_odometry
+    from .pipeline import Pipeline, PipelineConfig, default_depth_checkpoint, default_refine_checkpoint
+    from .result import FrameMetrics, FusionResult, PointErrors
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

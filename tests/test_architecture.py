@@ -55,3 +55,15 @@ def test_every_public_export_resolves():
 
     missing = [n for n in fusionmapping.__all__ if getattr(fusionmapping, n, None) is None]
     assert not missing, missing
+
+
+def test_type_checkers_see_every_public_export_from_its_module():
+    """The TYPE_CHECKING imports of fusionmapping/__init__.py name the same objects as the lazy
+    export table (a name added to one and not the other fails here)."""
+    import fusionmapping
+
+    tree = ast.parse((ROOT / "fusionmapping" / "__init__.py").read_text())
+    block = next(n for n in tree.body if isinstance(n, ast.If) and getattr(n.test, "id", "") == "TYPE_CHECKING")
+    typed = {a.name: "fusionmapping." + node.module for node in block.body if isinstance(node, ast.ImportFrom)
+             for a in node.names}
+    assert typed == fusionmapping._EXPORTS
