@@ -48,7 +48,7 @@ from .gui.sequence import SequenceTab
 from .gui.status import StatusArea, status_text
 from .scene import SceneLayers
 from .state import (
-    NO_MODEL, VARIANTS, BookmarkStore, FrameKey, MetricsHistory,
+    NO_MODEL, BookmarkStore, FrameKey, MetricsHistory,
     PickResult, Thresholds, ViewerState, now_s,
 )
 from .worker import Failure, LRUCache, Precomputer
@@ -119,8 +119,8 @@ class ViewerApp:
     def _default_variant(self) -> str:
         cfg = self.config
         if cfg.variant is not None:
-            if cfg.variant != NO_MODEL and cfg.variant not in VARIANTS:
-                raise fm.ConfigError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(VARIANTS)}")
+            if cfg.variant != NO_MODEL and cfg.variant not in fm.VARIANTS:
+                raise fm.ConfigError(f"unknown variant {cfg.variant!r}; choose one of {', '.join(fm.VARIANTS)}")
             return cfg.variant
         if "ef2" in self.variants:
             return "ef2"

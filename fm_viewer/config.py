@@ -9,7 +9,6 @@ from typing import Callable, Literal
 
 import fusionmapping as fm
 
-from .state import VARIANTS
 
 
 @dataclass
@@ -66,8 +65,8 @@ def available_variants(checkpoints: Path | None) -> list[str]:
     """Variants with a depth checkpoint in ``checkpoints`` (shipped weights when None), plus
     ``laser-only`` (no network), in the paper's order."""
     out = []
-    for v in VARIANTS:
-        if v == "laser-only" or fm.checkpoint_path("depth", v, checkpoints).is_file():
+    for v in fm.VARIANTS:
+        if v == fm.LASER_ONLY or fm.checkpoint_path("depth", v, checkpoints).is_file():
             out.append(v)
     return out
 
@@ -81,7 +80,7 @@ def pipeline_factory(config: AppConfig) -> Callable[[str, bool], "fm.Pipeline"]:
     def make(variant: str, refine: bool) -> "fm.Pipeline":
         with lock:
             if variant not in loaded:
-                if variant == "laser-only":
+                if variant == fm.LASER_ONLY:
                     depth = None
                 else:
                     depth = fm.checkpoint_path("depth", variant, config.checkpoints)

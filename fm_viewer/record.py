@@ -34,7 +34,6 @@ from .session import (METRICS_NAME, RRD_NAME, RUN_NAME, PriorRecording,
 logger = logging.getLogger(__name__)
 
 
-VARIANTS = ("none", "ef1", "ef2", "ef3", "laser-only")
 
 
 @dataclass
@@ -129,8 +128,8 @@ def build_pipeline(cfg: RecordConfig):
     variant = cfg.variant if cfg.variant is not None else default_variant(cfg)
     if cfg.variant is None and variant == "laser-only":
         print("note: no ef2 depth checkpoint found; recording the laser-only variant", file=sys.stderr)
-    if variant is not None and variant not in VARIANTS:
-        raise fm.ConfigError(f"unknown --variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    if variant is not None and variant not in fm.VARIANTS:
+        raise fm.ConfigError(f"unknown --variant {variant!r}; choose one of {', '.join(fm.VARIANTS)}")
     depth: Path | None = None
     if variant != "laser-only":
         depth = Path(cfg.depth_checkpoint) if cfg.depth_checkpoint else fm.checkpoint_path("depth", variant, cfg.checkpoints_dir)

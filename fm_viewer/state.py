@@ -31,8 +31,6 @@ import fusionmapping as fm
 NO_MODEL = "no model"
 """Variant value meaning: show only the layers that need no network."""
 
-VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3", "laser-only")
-"""Fusion variants of F_est, as ``FusionResult.variant`` names them."""
 
 ColorMode = Literal["fixed", "height", "range", "error"]
 COLOR_MODES: tuple[str, ...] = ("fixed", "height", "range", "error")

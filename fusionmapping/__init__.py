@@ -84,6 +84,9 @@ _EXPORTS: dict[str, str] = {
     "PipelineConfig": "fusionmapping.pipeline",
     "WEIGHTS_DIR": "fusionmapping.checkpoint_paths",
     "checkpoint_path": "fusionmapping.checkpoint_paths",
+    "VARIANTS": "fusionmapping.checkpoint_paths",
+    "FUSION_VARIANTS": "fusionmapping.checkpoint_paths",
+    "LASER_ONLY": "fusionmapping.checkpoint_paths",
     "default_depth_checkpoint": "fusionmapping.pipeline",
     "default_refine_checkpoint": "fusionmapping.pipeline",
     "save_bin": "fusionmapping.cloud_io",
@@ -102,7 +105,7 @@ _EXPORTS: dict[str, str] = {
 }
 
 if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table above is what runs)
-    from .checkpoint_paths import WEIGHTS_DIR, checkpoint_path
+    from .checkpoint_paths import FUSION_VARIANTS, LASER_ONLY, VARIANTS, WEIGHTS_DIR, checkpoint_path
     from .cloud_io import save_bin, save_ply
     from .data import FrameSkips, available_sequences, describe, open_sequence, readable_frames
     from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for

@@ -14,6 +14,13 @@ from typing import Literal
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 """Shipped checkpoints: ``depth_<variant>.pt`` and ``refine_ef2.pt``."""
 
+FUSION_VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3")
+"""F_est's fusion variants (paper Table I): no laser input, early fusion at input, feature and decoder level."""
+LASER_ONLY = "laser-only"
+"""The network-free baseline (depth from the 3D-Mask and a ground plane)."""
+VARIANTS: tuple[str, ...] = FUSION_VARIANTS + (LASER_ONLY,)
+"""Every variant a pipeline can run, in the paper's order."""
+
 CheckpointKind = Literal["depth", "refine"]
 """``depth``: an F_est checkpoint; ``refine``: an F_refine checkpoint."""
 

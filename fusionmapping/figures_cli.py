@@ -15,6 +15,7 @@ import numpy as np
 
 from .data.readable import FrameSkips
 from .data.selection import SequenceFramesArgs, open_selected, parse_frames
+from .checkpoint_paths import VARIANTS
 from .errors import ConfigError, DataError
 from .io import atomic_write_json, check_output_dir
 
@@ -66,7 +67,7 @@ def parse_variant(spec: str) -> tuple[str, bool]:
     base, _, suffix = spec.partition("+")
     if suffix not in ("", "refine"):
         raise ConfigError(f"variant {spec!r}: the only suffix is '+refine'")
-    if base not in ("none", "ef1", "ef2", "ef3", "laser-only"):
+    if base not in VARIANTS:
         raise ConfigError(f"unknown variant {base!r}; choose none, ef1, ef2, ef3 or laser-only (+refine)")
     return base, bool(suffix)
 

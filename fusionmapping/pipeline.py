@@ -55,7 +55,7 @@ from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError, DataError
 from .geometry import backproject_pixels, transform_points
-from .checkpoint_paths import WEIGHTS_DIR, checkpoint_path
+from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
 from .knn import KnnIndex
 from .metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
 from .odometry import OdometryConfig, load_or_run_odometry
@@ -63,7 +63,6 @@ from .result import FrameMetrics, FusionResult
 
 logger = logging.getLogger(__name__)
 
-LASER_ONLY = "laser-only"
 
 
 def default_depth_checkpoint(variant: str) -> Path:

@@ -120,3 +120,21 @@ def test_no_checkpoint_name_is_built_by_hand():
         code = [ln for ln in p.read_text().splitlines() if not ln.lstrip().startswith(("#", '"', "'"))]
         offenders += [f"{rel}: {ln.strip()}" for ln in code if pattern.search(ln) and ("f\"" in ln or ".pt\"" in ln)]
     assert not offenders, "use fusionmapping.checkpoint_path:\n" + "\n".join(offenders)
+
+
+def test_variant_names_have_one_list():
+    import typing
+
+    from fusionmapping.evaluate import ROWS
+    from fusionmapping.models.depth import FusionVariant
+
+    from fm_viewer.bench import BenchConfig
+    from fm_viewer.config import AppConfig
+    from fm_viewer.state import NO_MODEL
+
+    assert fm.VARIANTS == fm.FUSION_VARIANTS + (fm.LASER_ONLY,)
+    assert typing.get_args(FusionVariant) == fm.FUSION_VARIANTS
+    assert set(ROWS) == set(fm.VARIANTS) | {"ef2+refine"}
+    for cls in (AppConfig, BenchConfig):       # the CLI choices (a Literal: tyro lists them in --help)
+        choices = typing.get_args(typing.get_args(typing.get_type_hints(cls)["variant"])[0])
+        assert choices == (NO_MODEL, *fm.VARIANTS), cls
