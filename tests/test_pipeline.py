@@ -41,10 +41,16 @@ def ckpts(tmp_path_factory):
 GT = PipelineConfig(pose_source="ground-truth", compute_emd=False)
 
 
-def test_process_network_variant(seq, ckpts):
+@pytest.fixture(scope="module")
+def ef2_result(seq, ckpts):
+    """(pipeline, result of frame 2): ef2 + the known F_refine, ground-truth poses, stride 2."""
     pipe = Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef2.pt",
                                      config=PipelineConfig(pose_source="ground-truth", stride=2))
-    r = pipe.process(seq, 2)
+    return pipe, pipe.process(seq, 2)
+
+
+def test_process_network_variant_back_projects_at_the_predicted_depth(seq, ef2_result):
+    pipe, r = ef2_result
     H, W = seq.calib.height, seq.calib.width
     assert r.variant == "ef2" and pipe.network_size == (64, 208)
     assert r.depth_m.shape == (H, W) and r.depth_m.dtype == np.float32
@@ -57,11 +63,21 @@ def test_process_network_variant(seq, ckpts):
     assert ok.all()
     np.testing.assert_allclose(uv, r.pl_uv, atol=1e-3)
     np.testing.assert_allclose(z, r.depth_m[r.pl_uv[:, 1], r.pl_uv[:, 0]], rtol=1e-5)
+
+
+def test_process_network_variant_refines_and_builds_map_t(ef2_result):
+    pipe, r = ef2_result
+    n = len(r.pl_hat_velo)
     # the known refinement: +2 tanh(0.5) m in x and y, z untouched
     np.testing.assert_allclose(r.pl_tilde_velo - r.pl_hat_velo, np.tile([2 * np.tanh(0.5), 2 * np.tanh(0.5), 0], (n, 1)),
                                atol=1e-5)
     assert r.local_map is not None and r.local_map.frame_indices == [2, 1, 0]
     assert any("3 scan(s) instead of 5" in s for s in r.notes)
+
+
+def test_process_network_variant_errors_are_the_nearest_map_t_point_in_view(seq, ef2_result):
+    pipe, r = ef2_result
+    n = len(r.pl_hat_velo)
     # errors: distance to the nearest point of Map_t in the camera's view (brute force)
     from fusionmapping.diagnostics import crop_map_to_view
 
@@ -77,6 +93,11 @@ def test_process_network_variant(seq, ckpts):
         brute = np.linalg.norm(cloud[some, None, :] - near[None, :, :], axis=2).min(axis=1)
         np.testing.assert_allclose(e.error_m[some], brute, atol=1e-4)
     assert r.long_tail.shape == (n,) and r.misaligned.dtype == bool and not (r.long_tail & r.misaligned).any()
+
+
+def test_process_network_variant_band_and_labels_are_the_diagnostics(seq, ef2_result):
+    pipe, r = ef2_result
+    H, W = seq.calib.height, seq.calib.width
     # one band score image: the labels' band, and what the viewer's live slider thresholds; it is
     # computed on F_est's network-resolution output and is close to the band of the upsampled depth
     from fusionmapping.diagnostics import band_score, discontinuity_band, label_points
@@ -92,6 +113,10 @@ def test_process_network_variant(seq, ckpts):
                           pipe.config.diagnostics)
     np.testing.assert_array_equal(lt, r.long_tail)
     np.testing.assert_array_equal(ma, r.misaligned)
+
+
+def test_process_network_variant_metrics_and_timings(ef2_result):
+    pipe, r = ef2_result
     m = r.metrics
     assert m.abs_rel is not None and 0 <= m.delta1 <= 1 and m.emd_hat is not None and m.efs_tilde is not None
     assert m.num_long_tail == int(r.long_tail.sum())
