@@ -141,26 +141,3 @@ class MemorySequence(Sequence):
     @property
     def is_synthetic(self) -> bool:
         return True
-
-
-_SYNTH_ROOT: Path | None = None
-
-
-def synth_sequence(scene: str, frames: int, seed: int = 0, width: int = 160, height: int = 48) -> tuple[Path, str]:
-    """A synthetic sequence generated once per test session (shared by the sensor test modules)
-    into a temporary data root that is removed at exit. Returns ``(data_root, sequence_id)``."""
-    import atexit
-    import shutil
-    import tempfile
-
-    from fusionmapping.data.synth import SynthConfig, generate
-
-    global _SYNTH_ROOT
-    if _SYNTH_ROOT is None:
-        _SYNTH_ROOT = Path(tempfile.mkdtemp(prefix="fm-sensor-tests-"))
-        atexit.register(shutil.rmtree, _SYNTH_ROOT, True)
-    sid = f"{scene}_{frames}_{seed}_{width}x{height}"
-    if not (_SYNTH_ROOT / "sequences" / sid).is_dir():
-        generate(SynthConfig(scene=scene, num_frames=frames, seed=seed, sequence_id=sid,
-                             image_width=width, image_height=height), _SYNTH_ROOT)
-    return _SYNTH_ROOT, sid

@@ -21,7 +21,7 @@ from fusionmapping.data.laser import (
     laser_scan_from_polar,
 )
 from fusionmapping.errors import ConfigError
-from _sensor_scene import LIDAR_HEIGHT_M, street, synth_sequence, velo_pose
+from _sensor_scene import LIDAR_HEIGHT_M, street, velo_pose
 
 KITTI_REAL = Path(os.environ.get("FM_KITTI_REAL") or Path(__file__).resolve().parents[1].parent / "shared" / "kitti-real")
 RAW_DRIVE = "2011_09_26_drive_unknown_sync"
@@ -159,7 +159,7 @@ def test_polar_scan_round_trip():
 # ---- synthetic sequences (fusionmapping.data.synth) -------------------------------------------
 
 @pytest.mark.parametrize("scene", [("urban", 24), ("indoor", 40)])
-def test_extracted_scan_matches_native_planar_laser(scene):
+def test_extracted_scan_matches_native_planar_laser(scene, synth_sequence):
     from fusionmapping.data import open_sequence
 
     seq = open_sequence(*synth_sequence(*scene))

@@ -17,7 +17,7 @@ from fusionmapping.data.localmap import (
 from fusionmapping.errors import ConfigError
 from fusionmapping.geometry import invert_T, transform_points
 from fusionmapping.odometry import load_or_run_odometry
-from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, synth_sequence, velo_pose
+from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
 
 GROUND_CUT = -LIDAR_HEIGHT_M + 0.25
 
@@ -91,7 +91,7 @@ def test_consistency_detects_wrong_poses(seq):
     assert good < 0.06 and wrong > 2 * good
 
 
-def test_synthetic_map_is_consistent_with_gt_and_kiss_icp_poses():
+def test_synthetic_map_is_consistent_with_gt_and_kiss_icp_poses(synth_sequence):
     s = open_sequence(*synth_sequence("urban", 24))
     gt = s.poses_world_velo
     kiss = load_or_run_odometry(s).poses_world_velo

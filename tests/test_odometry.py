@@ -20,7 +20,7 @@ from fusionmapping.geometry import invert_T, make_T, rotation_about_z
 from fusionmapping.odometry import OdometryConfig, load_or_run_odometry, odometry_config_for, run_odometry
 from fusionmapping.odometry_cache import cache_key
 from fusionmapping.odometry_metrics import ate_m, kitti_drift
-from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, synth_sequence, velo_pose
+from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
 from kitti_fixtures import write_odometry
 
 KITTI_REAL = Path(os.environ.get("FM_KITTI_REAL") or Path(__file__).resolve().parents[1].parent / "shared" / "kitti-real")
@@ -181,7 +181,7 @@ of corridor, 5 m segments) runs."""
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", ["urban", "indoor"])
-def test_synthetic_translational_error(scene, capsys):
+def test_synthetic_translational_error(scene, capsys, synth_sequence):
     root, sid = synth_sequence(*(URBAN if scene == "urban" else INDOOR))
     assert cli.main(["odometry", "--data-root", str(root), "--sequence", sid, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -250,7 +250,7 @@ def test_real_drive_runs_and_the_car_stops():
 
 # ---- fusionmapping bench ---------------------------------------------------------------------------
 
-def test_bench_rows_registration_and_json(capsys, monkeypatch):
+def test_bench_rows_registration_and_json(capsys, monkeypatch, synth_sequence):
     from fusionmapping import bench
 
     monkeypatch.setattr(bench, "STAGE_MODULES", [])   # the model stages (torch) are not under test here
