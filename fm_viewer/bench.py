@@ -13,7 +13,7 @@ What is measured, all server-side and with a real viser server:
 * **playback**: frames per second the playback loop achieves over cached frames at the
   requested rate (10 fps = KITTI's rate), and at the fastest setting (60 fps x 4).
 * **bytes per frame**: what a browser receives per frame change, counted by a websocket
-  client connected to the server like a browser (viser's own wire format, A1.6 of the notes).
+  client connected to the server like a browser (viser's own wire format).
 
 Prints a table (``--json`` for machine-readable output).
 """

@@ -6,7 +6,7 @@ threads take the first wanted key that is neither cached nor being computed, com
 the result (or the error) in the cache and call ``on_done``. A new wish list replaces the old
 one, so scrubbing abandons the stale look-ahead instead of queueing behind it.
 
-Results are whatever ``compute(key)`` returns; the viewer's is :class:`fm_viewer.bundle.FrameBundle`.
+Results are whatever ``compute(key)`` returns; the viewer's is :class:`fm_viewer.frames.FrameBundle`.
 A failure is cached as a :class:`Failure` (so a broken frame is not retried 10 times a second)
 and cleared by :meth:`Precomputer.retry`.
 """
