@@ -14,6 +14,7 @@ import argparse
 import numpy as np
 
 from fusionmapping.data import open_sequence
+from fusionmapping.data.selection import FRAME_SYNTAX, parse_frames
 from fusionmapping.metrics import CloudEvalConfig, cloud_metrics
 from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth
 
@@ -22,11 +23,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data_root")
     ap.add_argument("sequence")
-    ap.add_argument("--frames", default="20:36:2", help="start:stop:step")
+    ap.add_argument("--frames", default="20:36:2", help=FRAME_SYNTAX)
     ap.add_argument("--strides", type=int, nargs="+", default=[2, 4])
     args = ap.parse_args()
     seq = open_sequence(args.data_root, args.sequence)
-    frames = range(*[int(x) for x in args.frames.split(":")])
+    frames = parse_frames(args.frames, len(seq))
     maps = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
     cfg = CloudEvalConfig(emd_draws=3)
     print("| stride | frames | EMD of GT-depth pseudo-LiDAR (m) | EFS (m^2) |\n|---:|---:|---:|---:|")

@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fusionmapping.data import open_sequence
+from fusionmapping.data.selection import FRAME_SYNTAX, parse_frames
 from fusionmapping.defaults import MAX_DEPTH_M
 from fusionmapping.metrics import CloudEvalConfig, cloud_metrics
 from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth, lift_pixels
@@ -38,7 +39,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data_root")
     ap.add_argument("--sequence", default="00")
-    ap.add_argument("--frames", default="8:40:2", help="start:stop:step")
+    ap.add_argument("--frames", default="8:40:2", help=FRAME_SYNTAX)
     ap.add_argument("--emd-voxel-m", default="0.2", help="EMD voxel size in metres, or 'none' for raw points")
     args = ap.parse_args()
     seq = open_sequence(args.data_root, args.sequence)
@@ -56,7 +57,7 @@ def main() -> int:
         c = cloud_metrics(cloud, map_velo, cfg, calib)
         scores.setdefault(name, []).append((c.emd_m, c.efs_m2))
 
-    for i in range(*(int(x) for x in args.frames.split(":"))):
+    for i in parse_frames(args.frames, len(seq)):
         r = pipe.process(seq, i)
         f, lm = r.frame, r.local_map
         if lm is None:
