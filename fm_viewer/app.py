@@ -567,10 +567,8 @@ class ViewerApp:
 
 
 def _limit_torch_threads(n: int) -> None:
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency of fusionmapping
-        return
+    import torch
+
     torch.set_num_threads(max(1, int(n)))
 
 

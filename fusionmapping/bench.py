@@ -324,13 +324,7 @@ def _finite(d: dict) -> dict:
 def import_stage_modules() -> None:
     """Import :data:`STAGE_MODULES` and register their ``bench_stages()`` rows."""
     for mod in STAGE_MODULES:
-        try:
-            module = importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name != mod:
-                raise
-            logger.info("bench: stage module %s is not available; its stages are skipped", mod)
-            continue
+        module = importlib.import_module(mod)
         rows = getattr(module, "bench_stages", None)
         if callable(rows):
             for kw in rows():

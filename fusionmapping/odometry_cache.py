@@ -40,12 +40,9 @@ def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
     files = getattr(sequence, "scan_files", None)
     if not files:
         return None
-    try:
-        import kiss_icp
+    import kiss_icp
 
-        kiss_version = getattr(kiss_icp, "__version__", "?")
-    except ImportError:  # pragma: no cover - kiss-icp is a dependency
-        kiss_version = "?"
+    kiss_version = getattr(kiss_icp, "__version__", "?")
     h = hashlib.sha256()
     head = {
         "cache_version": CACHE_VERSION,
