@@ -15,7 +15,8 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 """Shipped checkpoints: ``depth_<variant>.pt`` and ``refine_ef2.pt``."""
 
 FUSION_VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3")
-"""F_est's fusion variants (paper Table I): no laser input, early fusion at input, feature and decoder level."""
+"""F_est's fusion variants (paper Table I): no 3D-Mask branch, then the mask branch summed in after
+encoder stage 1, stages 1-2 and stages 1-3 (:mod:`fusionmapping.models.depth`)."""
 LASER_ONLY = "laser-only"
 """The network-free baseline (depth from the 3D-Mask and a ground plane)."""
 VARIANTS: tuple[str, ...] = FUSION_VARIANTS + (LASER_ONLY,)

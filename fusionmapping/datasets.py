@@ -119,20 +119,6 @@ def sparse_lidar_depth(points_velo: np.ndarray, calib: Calibration) -> np.ndarra
     return depth.reshape(H, W)
 
 
-def laser_config_for(sequence: Sequence):
-    """The laser extraction config for a sequence: the defaults (KITTI: Velodyne 1.73 m above the
-    ground, laser plane 1.2 m up), with the heights of ``synth.json`` for synthetic sequences."""
-    from .data.laser import LaserConfig
-
-    meta = getattr(sequence, "synth_meta", None) or {}
-    kwargs = {}
-    if "lidar_height_m" in meta:
-        kwargs["ground_z_velo_m"] = -float(meta["lidar_height_m"])
-    if "laser_height_m" in meta:
-        kwargs["laser_height_m"] = float(meta["laser_height_m"])
-    return LaserConfig(**kwargs)
-
-
 class LaserMask:
     """The default mask function: 2D laser scan of the frame -> 3D-Mask at network resolution.
 
@@ -203,7 +189,11 @@ class DepthDataset(torch.utils.data.Dataset):
         self.sequence = sequence
         self.poses_world_cam2 = poses
         self.height, self.width = int(height), int(width)
-        self.mask_fn = mask_fn if mask_fn is not None else LaserMask(laser_config=laser_config_for(sequence))
+        if mask_fn is None:
+            from .data.laser import laser_config_for
+
+            mask_fn = LaserMask(laser_config=laser_config_for(sequence))
+        self.mask_fn = mask_fn
         self.source_offsets = tuple(source_offsets)
         self.with_mask = with_mask
         self.with_lidar = with_lidar

@@ -106,7 +106,7 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     from .data import open_sequence
     from .data.readable import FrameSkips, readable_frames
     from .data.splits import evaluation_only
-    from .evaluate import parse_frames
+    from .data.selection import parse_frames
     from .train import camera_poses
 
     if spec.root is None:
@@ -118,7 +118,7 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     sequence = open_sequence(root, seq_id)
     n = len(sequence)
     try:
-        frames = np.asarray(parse_frames(spec.frames, n), dtype=np.int64)
+        frames = np.asarray(parse_frames(spec.frames, n, option="--source"), dtype=np.int64)
     except ConfigError as e:
         raise ConfigError(f"source {spec}: {e}") from None
     eval_only, why = evaluation_only(sequence)

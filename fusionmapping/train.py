@@ -1,4 +1,4 @@
-"""``fusionmapping train-depth``: self-supervised training of F_est on LiDAR-odometry poses.
+"""``fusionmapping train-depth``: training of F_est on LiDAR-odometry poses (paper Sec. III-B).
 
 Single process (CPU or one GPU)::
 
@@ -10,9 +10,13 @@ GPUs, gloo on CPU); ``--batch-size`` is per process::
 
     torchrun --standalone --nproc-per-node 4 -m fusionmapping.cli train-depth --fusion ef2 ...
 
-Data: ``--data-root/--sequence`` (default: the bundled synthetic sequence); camera poses from
-LiDAR odometry (``--poses odometry``, KISS-ICP, cached) or the sequence's ground truth
-(``--poses gt``). The run folder holds ``config.json`` (the resolved config), ``run.json``
+Data: ``--data-root/--sequence`` (default: the bundled synthetic sequence), or any number of
+weighted sources over several roots and layouts (``--source ROOT:SEQ[:A:B][@W]``, repeatable, or
+``--sources-file``; :mod:`fusionmapping.sources`), evaluation-only and unreadable frames left out;
+camera poses from LiDAR odometry (``--poses odometry``, KISS-ICP, cached) or the sequence's
+ground truth (``--poses gt``). The loss is the photometric one of the paper, optionally with a
+sparse LiDAR term and a 3D-Mask term (:mod:`fusionmapping.losses`); ``--color-jitter`` and
+``--flip`` augment (:mod:`fusionmapping.augment`). The run folder holds ``config.json`` (the resolved config), ``run.json``
 (world size, devices, measured cost, final loss) and ``checkpoints/last.pt`` (written
 atomically every ``--checkpoint-every`` steps and at the end; it carries the model config, the
 optimizer state and the step).
@@ -43,8 +47,8 @@ import torch
 import tyro
 
 from .augment import AugmentConfig, augment_batch
-from .datasets import DepthBatch, DepthDataset, LaserMask, LaserSource, MaskFn, MixedDepthDataset, collate_depth, \
-    laser_config_for
+from .data.laser import laser_config_for
+from .datasets import DepthBatch, DepthDataset, LaserMask, LaserSource, MaskFn, MixedDepthDataset, collate_depth
 from .errors import ConfigError, DataError, FusionMappingError
 from .io import atomic_write_json
 from .losses import DepthLossConfig, LossTerms, self_supervised_loss
@@ -78,6 +82,7 @@ class DataConfig:
 
     def specs(self):
         """The :class:`~fusionmapping.sources.SourceSpec` list this config trains on."""
+        from .data.selection import SequenceArgs, resolve_sequence
         from .sources import SourceSpec, parse_source, read_sources_file
 
         listed = [parse_source(t) for t in self.source]
@@ -88,12 +93,10 @@ class DataConfig:
                 raise ConfigError("--source/--sources-file replace --data-root/--sequence/--max-frames; "
                                   "give one or the other")
             return listed
-        if self.data_root is None and self.sequence is not None:
-            raise ConfigError("--sequence needs --data-root (without it the bundled synthetic sequence is used)")
-        if self.data_root is not None and self.sequence is None:
-            raise ConfigError("--data-root needs --sequence (the sequence id, e.g. 05)")
+        # the one resolver of every command: $KITTI_ROOT, a root's only sequence, the bundled default
+        root, seq_id = resolve_sequence(SequenceArgs(data_root=self.data_root, sequence=self.sequence))
         frames = f"0:{self.max_frames}" if self.max_frames is not None else None
-        return [SourceSpec(root=self.data_root, sequence=self.sequence, frames=frames)]
+        return [SourceSpec(root=root, sequence=seq_id, frames=frames)]
 
 
 @dataclass(frozen=True)

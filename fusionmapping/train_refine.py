@@ -49,14 +49,15 @@ import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Callable, Literal
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from .data.localmap import LocalMapConfig, build_local_map
-from .defaults import PSEUDO_LIDAR_STRIDE
+from .checkpoint_paths import checkpoint_path
+from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .errors import ConfigError, DataError, FusionMappingError
 from .diagnostics import crop_map_to_view
 from .io import atomic_write_json
@@ -73,7 +74,7 @@ logger = logging.getLogger(__name__)
 class TrainRefineConfig:
     """Train the refinement network F_refine on the output of a frozen depth checkpoint."""
 
-    depth_ckpt: Path = Path(__file__).resolve().parent / "weights" / "depth_ef2.pt"
+    depth_ckpt: Path = checkpoint_path("depth", "ef2")
     """Frozen F_est whose hat PL_t is refined (default: the shipped ef2 weights)."""
     model: RefineConfig = field(default_factory=RefineConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -93,7 +94,7 @@ class TrainRefineConfig:
     """Adam learning rate (decayed x0.1 after 75 % of the steps)."""
     stride: int = PSEUDO_LIDAR_STRIDE
     """Pixel stride of hat PL_t for training (default 4: ~29k points per KITTI-sized frame)."""
-    max_depth_m: float = 80.0
+    max_depth_m: float = MAX_DEPTH_M
     """Pseudo-LiDAR depth cap."""
     loss: Literal["point", "plane", "ray"] = "plane"
     """``point``: Eq. 10 as written (squared distance to the nearest Map_t point); ``plane``: its
@@ -161,7 +162,8 @@ class TrainRefineConfig:
 
 _RESUME_MUST_MATCH = ("model", "data", "local_map", "frames_per_step", "points_per_frame", "lr", "stride",
                       "max_depth_m", "map_margin_px", "loss_max_dist_m", "fov_margin_deg",
-                      "unsupervised_weight", "coverage_weight", "loss", "tangential_weight", "offset_weight", "normal_radius_m", "seed",
+                      "unsupervised_weight", "coverage_weight", "loss", "tangential_weight", "offset_weight",
+                      "normal_radius_m", "seed",
                       "ray_radius_px", "ray_min_height_m", "assign_weight", "assign_points")
 
 

@@ -10,13 +10,14 @@ import sys
 from pathlib import Path
 
 from fusionmapping.checkpoint import export_for_release
+from fusionmapping.checkpoint_paths import FUSION_VARIANTS, checkpoint_path
 
 
 def main() -> int:
     work, out = Path(sys.argv[1]), Path(sys.argv[2])
     refine_run = sys.argv[3] if len(sys.argv) > 3 else "refine-ef2"
-    pairs = [(work / f"depth-{v}/checkpoints/last.pt", out / f"depth_{v}.pt") for v in ("none", "ef1", "ef2", "ef3")]
-    pairs.append((work / refine_run / "checkpoints" / "last.pt", out / "refine_ef2.pt"))
+    pairs = [(work / f"depth-{v}/checkpoints/last.pt", checkpoint_path("depth", v, out)) for v in FUSION_VARIANTS]
+    pairs.append((work / refine_run / "checkpoints" / "last.pt", checkpoint_path("refine", "ef2", out)))
     for src, dst in pairs:
         if not src.is_file():
             print(f"skip: {src} does not exist", file=sys.stderr)

@@ -107,7 +107,7 @@ def test_checkpoint_names_come_from_one_function(tmp_path):
 
 
 # files of the training work (issue 14) that still build checkpoint names by hand
-_PENDING = {"fusionmapping/train_refine.py", "scripts/export_weights.py"}
+_PENDING: set[str] = set()
 
 
 def test_no_checkpoint_name_is_built_by_hand():

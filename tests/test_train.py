@@ -274,8 +274,8 @@ def test_encoder_weights_option_starts_the_image_branch_from_the_file(tmp_path):
 def test_user_errors_are_one_line_messages(tmp_path, capsys):
     from fusionmapping import cli
 
-    assert cli.main(["train-depth", "--sequence", "05"]) == 2
-    assert "--sequence needs --data-root" in capsys.readouterr().err
+    assert cli.main(["train-depth", "--sequence", "05", "--data-root", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere" in capsys.readouterr().err
     assert cli.main(["train-depth", "--run-dir", str(tmp_path / "r"), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
     assert cli.main(["train-depth", "--steps", "0"]) == 2
