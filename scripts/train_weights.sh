@@ -39,21 +39,22 @@ COMMON=(--steps "$STEPS" --batch-size 4 --lr 2e-4 --encoder mobilenetv2 --decode
         ${AUGMENT---color-jitter --flip} --checkpoint-every 100 --seed 0 --threads 1 --no-progress)
 train() {  # $1 = fusion variant; an interrupted run resumes from its last checkpoint
   local start=(); [ -f "$WORK/depth-$1/checkpoints/last.pt" ] && start=(--resume)
-  $FM train-depth "${COMMON[@]}" --fusion "$1" "${SOURCES[@]}" --run-dir "$WORK/depth-$1" "${start[@]}" \
-      >> "$WORK/depth-$1.log" 2>&1
+  local mask=(); [ "$1" != none ] && mask=(--mask-weight 0.1)   # the fused variants keep their laser input
+  $FM train-depth "${COMMON[@]}" "${mask[@]}" --fusion "$1" "${SOURCES[@]}" --run-dir "$WORK/depth-$1" \
+      "${start[@]}" >> "$WORK/depth-$1.log" 2>&1
 }
-# two at a time, one thread each (2 cores)
-train ef2 & train none & wait
-train ef1 & train ef3 & wait
-echo "depth variants trained in $WORK"
-
-# F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses), on the same sources
+# F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses)
 REFINE_RUN=${REFINE_RUN:-refine-ef2}
-resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
-$FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/last.pt" "${REFINE_SOURCES[@]}" --poses odometry \
-    --steps "$REFINE_STEPS" --threads 2 --no-progress --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" \
-    >> "$WORK/$REFINE_RUN.log" 2>&1
-echo "F_refine trained in $WORK/$REFINE_RUN"
+refine() {
+  local resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
+  $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/last.pt" "${REFINE_SOURCES[@]}" --poses odometry \
+      --steps "$REFINE_STEPS" --threads 1 --no-progress --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" \
+      >> "$WORK/$REFINE_RUN.log" 2>&1
+}
+# two or three at a time, one thread each (2 cores); F_refine needs only ef2
+train ef2 & train ef1 & wait
+train ef3 & train none & refine & wait
+echo "depth variants and F_refine trained in $WORK"
 
 # ship: weights only (no optimizer state), stored as float16
 .venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$REFINE_RUN"
