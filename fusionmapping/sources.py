@@ -107,7 +107,7 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     from .data.readable import FrameSkips, readable_frames
     from .data.splits import evaluation_only
     from .data.selection import parse_frames
-    from .train import camera_poses
+    from .train_common import camera_poses
 
     if spec.root is None:
         from .data.synth import default_sequence

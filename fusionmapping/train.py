@@ -29,17 +29,15 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import functools
 import json
 import logging
 import math
 import os
 import platform
-import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Iterator, Literal
+from typing import Callable, Iterator, Literal
 
 import numpy as np
 import torch
@@ -48,55 +46,15 @@ import tyro
 
 from .augment import AugmentConfig, augment_batch
 from .data.laser import laser_config_for
-from .datasets import DepthBatch, DepthDataset, LaserMask, LaserSource, MaskFn, MixedDepthDataset, collate_depth
-from .errors import ConfigError, DataError, FusionMappingError
+from .datasets import DepthBatch, DepthDataset, LaserMask, MaskFn, MixedDepthDataset, collate_depth
+from .errors import ConfigError, FusionMappingError
 from .io import atomic_write_json
 from .losses import DepthLossConfig, LossTerms, self_supervised_loss
 from .models.depth import DEPTH_CHECKPOINT_KIND, DepthNetConfig, FusionDepthNet
+from .train_common import DataConfig, Dist, barrier, batch_indices, camera_poses, check_resumable, init_distributed, \
+    jsonable, open_training_sources, replicas_in_sync, seed_everything
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """Where training frames and poses come from."""
-
-    data_root: Path | None = None
-    """Data root (KITTI odometry layout or a synthetic one); None: the bundled synthetic sequence."""
-    sequence: str | None = None
-    """Sequence id under the data root (``05``); required with ``--data-root``."""
-    poses: Literal["odometry", "gt"] = "odometry"
-    """Camera poses for the warp: LiDAR odometry (KISS-ICP, the paper's O_t) or ground truth."""
-    laser: LaserSource = "extracted"
-    """2D laser for the 3D-Mask: sliced from the Velodyne scan, or the native scan (synthetic only)."""
-    max_frames: int | None = None
-    """Use only the first N frames of the sequence (None: all)."""
-    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Training sources ``ROOT:SEQ[:A:B][@W]`` (repeatable; see :mod:`fusionmapping.sources`),
-    instead of ``--data-root/--sequence``: several sequences, roots and layouts at once."""
-    sources_file: Path | None = None
-    """A text file of sources, one ``ROOT:SEQ[:A:B][@W]`` per line (``#`` comments)."""
-    min_motion_m: float = 0.05
-    """Targets whose camera moved less than this (metres) towards a source frame stand still:
-    out of the photometric loss (kept for the LiDAR term when it is on)."""
-
-    def specs(self):
-        """The :class:`~fusionmapping.sources.SourceSpec` list this config trains on."""
-        from .data.selection import SequenceArgs, resolve_sequence
-        from .sources import SourceSpec, parse_source, read_sources_file
-
-        listed = [parse_source(t) for t in self.source]
-        if self.sources_file is not None:
-            listed += read_sources_file(self.sources_file)
-        if listed:
-            if self.data_root is not None or self.sequence is not None or self.max_frames is not None:
-                raise ConfigError("--source/--sources-file replace --data-root/--sequence/--max-frames; "
-                                  "give one or the other")
-            return listed
-        # the one resolver of every command: $KITTI_ROOT, a root's only sequence, the bundled default
-        root, seq_id = resolve_sequence(SequenceArgs(data_root=self.data_root, sequence=self.sequence))
-        frames = f"0:{self.max_frames}" if self.max_frames is not None else None
-        return [SourceSpec(root=root, sequence=seq_id, frames=frames)]
 
 
 @dataclass(frozen=True)
@@ -181,101 +139,6 @@ class TrainResult:
     gflops_per_step: float | None = None
 
 
-# -- distributed set-up ----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Dist:
-    rank: int
-    world_size: int
-    local_rank: int
-    device: torch.device
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-
-def init_distributed(device: str) -> _Dist:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda asked for, but torch sees no GPU")
-    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
-    dev = torch.device(f"cuda:{local_rank}" if use_cuda else "cpu")
-    if use_cuda:
-        torch.cuda.set_device(dev)
-    if world > 1 and not torch.distributed.is_initialized():
-        torch.distributed.init_process_group(backend="nccl" if use_cuda else "gloo")
-    return _Dist(rank=rank, world_size=world, local_rank=local_rank, device=dev)
-
-
-def barrier(dist: _Dist) -> None:
-    if dist.enabled:
-        torch.distributed.barrier()
-
-
-# -- data ------------------------------------------------------------------------------------
-
-
-def open_training_sources(config: DataConfig, report: Callable[[str], None] = logger.info):
-    """The opened :class:`~fusionmapping.sources.TrainingSource` of every source of ``config``."""
-    from .sources import open_source
-
-    opened = []
-    for spec in config.specs():
-        src = open_source(spec, config.poses)
-        for why, count in src.left_out.items():
-            report(f"source {spec}: {count} frames left out ({why})")
-        opened.append(src)
-    return opened
-
-
-def camera_poses(sequence, source: Literal["odometry", "gt"]) -> np.ndarray:
-    """(N, 4, 4) camera-2-to-world poses of ``sequence`` from odometry or ground truth."""
-    if source == "gt":
-        poses_velo = sequence.poses_world_velo
-        if poses_velo is None:
-            raise DataError(sequence.root, f"sequence {sequence.name!r} has no ground-truth poses; "
-                                           "use --poses odometry")
-        return np.asarray(poses_velo, dtype=np.float64) @ sequence.calib.T_velo_cam2
-    from .odometry import OdometryConfig, load_or_run_odometry
-
-    return np.asarray(load_or_run_odometry(sequence, OdometryConfig()).poses_world_cam2, dtype=np.float64)
-
-
-@functools.lru_cache(maxsize=8)
-def _permutation(seed: int, epoch: int, n: int) -> np.ndarray:
-    return np.random.default_rng([seed, epoch]).permutation(n)
-
-
-@functools.lru_cache(maxsize=8)
-def _weighted_draw(seed: int, epoch: int, probabilities: bytes) -> np.ndarray:
-    p = np.frombuffer(probabilities, dtype=np.float64)
-    return np.random.default_rng([seed, epoch, 1]).choice(len(p), size=len(p), p=p)
-
-
-def batch_indices(step: int, rank: int, *, num_samples: int, batch_size: int, world_size: int,
-                  seed: int, probabilities: np.ndarray | None = None) -> list[int]:
-    """Sample indices of ``rank``'s batch at ``step``: a stateless walk through per-epoch
-    permutations, so any step can be reproduced (resume) and ranks never overlap in a step.
-    With ``probabilities`` (num_samples,), each epoch is instead ``num_samples`` seeded draws
-    with those probabilities (the weighted mix of several training sources)."""
-    start = (step * world_size + rank) * batch_size
-    key = None if probabilities is None else np.ascontiguousarray(probabilities, dtype=np.float64).tobytes()
-    out = []
-    for p in range(start, start + batch_size):
-        epoch, k = divmod(p, num_samples)
-        order = _permutation(seed, epoch, num_samples) if key is None else _weighted_draw(seed, epoch, key)
-        out.append(int(order[k]))
-    return out
-
-
 class _StepBatches(torch.utils.data.Sampler):
     def __init__(self, first_step: int, last_step: int, rank: int, **schedule: int):
         self.first, self.last, self.rank, self.schedule = first_step, last_step, rank, schedule
@@ -289,12 +152,6 @@ class _StepBatches(torch.utils.data.Sampler):
 
 
 # -- training --------------------------------------------------------------------------------
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 def _lr_at(step: int, config: TrainDepthConfig) -> float:
@@ -331,46 +188,6 @@ def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: Dep
     return min(times) * 1000.0, counter.get_total_flops() / 1e9
 
 
-def check_resumable(saved: dict[str, Any] | None, config: Any, keys: tuple[str, ...], path: Path) -> None:
-    """Refuse to resume the run whose saved config is ``saved`` with a ``config`` that differs in
-    one of ``keys``. A sub-config option the saved run lacks (one added to the code after the run
-    was written) counts as its default, so a run stays resumable when an option is added whose
-    default is the old behaviour."""
-    if not saved:
-        return
-    now = jsonable(dataclasses.asdict(config))
-    diffs = []
-    for k in keys:
-        if k not in saved:
-            continue
-        old, value = saved[k], getattr(config, k)
-        if isinstance(old, dict) and dataclasses.is_dataclass(value):
-            old = {**_field_defaults(value), **old}
-        if old != now[k]:
-            diffs.append(f"{k}: checkpoint {saved[k]!r} != now {now[k]!r}")
-    if diffs:
-        raise ConfigError(f"{path}: cannot resume with a different configuration (" + "; ".join(diffs)
-                          + "); pass the same options, or use another --run-dir")
-
-
-def _field_defaults(obj: Any) -> dict[str, Any]:
-    """JSON form of the declared defaults of a dataclass's fields (fields without one left out)."""
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(obj):
-        if f.default is not dataclasses.MISSING:
-            v = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            v = f.default_factory()
-        else:
-            continue
-        out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
-    return jsonable(out)
-
-
-def jsonable(obj: Any) -> Any:
-    return json.loads(json.dumps(obj, default=str))
-
-
 def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarray | None = None,
           mask_fn: MaskFn | None = None, report: Callable[[str], None] = logger.info) -> TrainResult:
     """Run (or resume) a training run. ``sequence``/``poses_world_cam2``/``mask_fn`` override the
@@ -387,7 +204,7 @@ def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarr
             torch.distributed.destroy_process_group()
 
 
-def _train(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn, report) -> TrainResult:
+def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, report) -> TrainResult:
     say = report if dist.is_main else (lambda _msg: None)
     seed_everything(config.seed)
     run_dir, ckpt_path, ckpt = _open_run(config)
@@ -470,7 +287,7 @@ def _open_run(config: TrainDepthConfig):
     return run_dir, ckpt_path, ckpt
 
 
-def _build_dataset(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_fn,
+def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn,
                    report: Callable[[str], None]) -> DepthDataset | MixedDepthDataset:
     """One :class:`DepthDataset` per training source (a :class:`MixedDepthDataset` of them when
     there are several); ``sequence``/``poses`` override the data config with one sequence."""
@@ -505,7 +322,7 @@ def _build_dataset(config: TrainDepthConfig, dist: _Dist, sequence, poses, mask_
     return MixedDepthDataset(parts, sample_probabilities([s.spec.weight for s in sources], [len(p) for p in parts]))
 
 
-def _build_model(config: TrainDepthConfig, dist: _Dist, ckpt):
+def _build_model(config: TrainDepthConfig, dist: Dist, ckpt):
     """``(model, optimizer, start step)``: fresh (optionally from torchvision weights) or resumed."""
     model = FusionDepthNet(config.model)
     if ckpt is None:
@@ -553,7 +370,7 @@ def _load_encoder_weights(model: FusionDepthNet, config: TrainDepthConfig) -> No
         load_torchvision_state_dict(model.encoder.image, path)
 
 
-def _run_steps(config: TrainDepthConfig, dist: _Dist, model: FusionDepthNet, optimizer, dataset: DepthDataset,
+def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, optimizer, dataset: DepthDataset,
                schedule: dict[str, int], start: int, save: Callable[[int, float], None]) -> list[float]:
     """The optimisation loop from ``start`` to ``config.steps``; returns each step's loss."""
     from tqdm import tqdm
@@ -596,19 +413,7 @@ def _run_steps(config: TrainDepthConfig, dist: _Dist, model: FusionDepthNet, opt
     return losses
 
 
-def replicas_in_sync(model: torch.nn.Module, dist: _Dist) -> bool | None:
-    """Under DDP, whether every process ended with the same weights (None: single process)."""
-    if not dist.enabled:
-        return None
-    with torch.no_grad():
-        digest = torch.stack([p.detach().double().sum() for p in model.parameters()]).cpu()
-    gathered = [torch.zeros_like(digest) for _ in range(dist.world_size)]
-    torch.distributed.all_gather(gathered, digest)
-    return all(torch.equal(g, gathered[0]) for g in gathered)
-
-
 def main(argv: list[str], prog: str = "fusionmapping train-depth") -> int:
-    import tyro
 
     config = tyro.cli(TrainDepthConfig, args=argv, prog=prog, config=(tyro.conf.OmitArgPrefixes,))
     logging.basicConfig(level=logging.INFO, format="%(message)s")

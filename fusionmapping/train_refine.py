@@ -64,7 +64,7 @@ from .io import atomic_write_json
 from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
     refine_loss, save_refine_checkpoint
 from .sources import sample_probabilities
-from .train import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
+from .train_common import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
     seed_everything, batch_indices, open_training_sources
 
 logger = logging.getLogger(__name__)
@@ -454,7 +454,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
             barrier(dist)
     else:
         if poses_velo is None:
-            from .train import camera_poses
+            from .train_common import camera_poses
 
             poses_velo = camera_poses(sequence, config.data.poses) @ sequence.calib.T_cam2_velo
         n = len(sequence) if config.data.max_frames is None else min(len(sequence), config.data.max_frames)

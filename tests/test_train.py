@@ -22,7 +22,8 @@ from fusionmapping.datasets import DepthDataset, collate_depth
 from fusionmapping.errors import ConfigError
 from fusionmapping.losses import DepthLossConfig, self_supervised_loss
 from fusionmapping.models.depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet, load_depth_checkpoint
-from fusionmapping.train import DataConfig, TrainDepthConfig, batch_indices, check_resumable, jsonable, main, train
+from fusionmapping.train import TrainDepthConfig, main, train
+from fusionmapping.train_common import DataConfig, batch_indices, check_resumable, jsonable
 
 TINY = ["--height", "64", "--width", "192", "--width-mult", "0.25", "--batch-size", "2", "--threads", "1",
         "--no-progress"]
@@ -43,7 +44,7 @@ def test_warp_with_synthetic_ground_truth(synth_root):
     """The warp test again, on the generator's own images, depth and poses."""
     from fusionmapping.geometry import invert_T
     from fusionmapping.losses import photometric_error, warp
-    from fusionmapping.train import camera_poses
+    from fusionmapping.train_common import camera_poses
 
     seq = open_sequence(synth_root, "00")
     P = camera_poses(seq, "gt")
@@ -217,7 +218,7 @@ def test_two_process_ddp_with_gloo(synth_root, tmp_path):
 
 def test_dataset_samples_match_the_scene(synth_root):
     from fusionmapping.geometry import invert_T
-    from fusionmapping.train import camera_poses
+    from fusionmapping.train_common import camera_poses
 
     seq = open_sequence(synth_root, "00")
     P = camera_poses(seq, "gt")
@@ -258,14 +259,15 @@ def test_dataset_samples_match_the_scene(synth_root):
 
 def test_encoder_weights_option_starts_the_image_branch_from_the_file(tmp_path):
     from fusionmapping.models.resnet import ResNet
-    from fusionmapping.train import _build_model, _Dist
+    from fusionmapping.train import _build_model
+    from fusionmapping.train_common import Dist
 
     torch.manual_seed(5)
     donor = ResNet("resnet18")
     path = tmp_path / "resnet18-imagenet.pth"
     torch.save(donor.state_dict() | {"fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}, path)
     cfg = TrainDepthConfig(model=DepthNetConfig(fusion="ef1", height=64, width=192), encoder_weights=path)
-    model, _, start = _build_model(cfg, _Dist(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")), None)
+    model, _, start = _build_model(cfg, Dist(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")), None)
     assert start == 0
     for k, v in donor.state_dict().items():
         assert torch.equal(model.encoder.image.state_dict()[k], v), k

@@ -16,7 +16,7 @@ from fusionmapping.losses import DepthLossConfig, self_supervised_loss, warp
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 from fusionmapping.models.mobilenet import MobileNetV2, load_mobilenet_state_dict
 from fusionmapping.sources import SourceSpec, parse_source, read_sources_file, sample_probabilities
-from fusionmapping.train import DataConfig, batch_indices
+from fusionmapping.train_common import DataConfig, batch_indices
 
 
 # -- the source syntax -------------------------------------------------------------------------

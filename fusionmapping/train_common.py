@@ -1,0 +1,219 @@
+"""What both training commands (``train-depth``, ``train-refine``) share: where samples come from
+(:class:`DataConfig`: sources, poses, the static-frame rule), the seeded sample walk that makes a
+resumed run see the batches of an uninterrupted one, the distributed set-up (torchrun: nccl on GPUs,
+gloo on CPUs) and the check that a resumed run has the configuration of the one it continues."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import os
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Callable, Literal
+
+import numpy as np
+import torch
+import tyro
+
+from .datasets import LaserSource
+from .errors import ConfigError, DataError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where training frames and poses come from."""
+
+    data_root: Path | None = None
+    """Data root (KITTI odometry layout or a synthetic one); None: the bundled synthetic sequence."""
+    sequence: str | None = None
+    """Sequence id under the data root (``05``); required with ``--data-root``."""
+    poses: Literal["odometry", "gt"] = "odometry"
+    """Camera poses for the warp: LiDAR odometry (KISS-ICP, the paper's O_t) or ground truth."""
+    laser: LaserSource = "extracted"
+    """2D laser for the 3D-Mask: sliced from the Velodyne scan, or the native scan (synthetic only)."""
+    max_frames: int | None = None
+    """Use only the first N frames of the sequence (None: all)."""
+    source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """Training sources ``ROOT:SEQ[:A:B][@W]`` (repeatable; see :mod:`fusionmapping.sources`),
+    instead of ``--data-root/--sequence``: several sequences, roots and layouts at once."""
+    sources_file: Path | None = None
+    """A text file of sources, one ``ROOT:SEQ[:A:B][@W]`` per line (``#`` comments)."""
+    min_motion_m: float = 0.05
+    """Targets whose camera moved less than this (metres) towards a source frame stand still:
+    out of the photometric loss (kept for the LiDAR term when it is on)."""
+
+    def specs(self):
+        """The :class:`~fusionmapping.sources.SourceSpec` list this config trains on."""
+        from .data.selection import SequenceArgs, resolve_sequence
+        from .sources import SourceSpec, parse_source, read_sources_file
+
+        listed = [parse_source(t) for t in self.source]
+        if self.sources_file is not None:
+            listed += read_sources_file(self.sources_file)
+        if listed:
+            if self.data_root is not None or self.sequence is not None or self.max_frames is not None:
+                raise ConfigError("--source/--sources-file replace --data-root/--sequence/--max-frames; "
+                                  "give one or the other")
+            return listed
+        # the one resolver of every command: $KITTI_ROOT, a root's only sequence, the bundled default
+        root, seq_id = resolve_sequence(SequenceArgs(data_root=self.data_root, sequence=self.sequence))
+        frames = f"0:{self.max_frames}" if self.max_frames is not None else None
+        return [SourceSpec(root=root, sequence=seq_id, frames=frames)]
+
+
+# -- distributed set-up ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dist:
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+
+def init_distributed(device: str) -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda asked for, but torch sees no GPU")
+    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    dev = torch.device(f"cuda:{local_rank}" if use_cuda else "cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if use_cuda else "gloo")
+    return Dist(rank=rank, world_size=world, local_rank=local_rank, device=dev)
+
+
+def barrier(dist: Dist) -> None:
+    if dist.enabled:
+        torch.distributed.barrier()
+
+
+# -- data ------------------------------------------------------------------------------------
+
+
+def open_training_sources(config: DataConfig, report: Callable[[str], None] = logger.info):
+    """The opened :class:`~fusionmapping.sources.TrainingSource` of every source of ``config``."""
+    from .sources import open_source
+
+    opened = []
+    for spec in config.specs():
+        src = open_source(spec, config.poses)
+        for why, count in src.left_out.items():
+            report(f"source {spec}: {count} frames left out ({why})")
+        opened.append(src)
+    return opened
+
+
+def camera_poses(sequence, source: Literal["odometry", "gt"]) -> np.ndarray:
+    """(N, 4, 4) camera-2-to-world poses of ``sequence`` from odometry or ground truth."""
+    if source == "gt":
+        poses_velo = sequence.poses_world_velo
+        if poses_velo is None:
+            raise DataError(sequence.root, f"sequence {sequence.name!r} has no ground-truth poses; "
+                                           "use --poses odometry")
+        return np.asarray(poses_velo, dtype=np.float64) @ sequence.calib.T_velo_cam2
+    from .odometry import OdometryConfig, load_or_run_odometry
+
+    return np.asarray(load_or_run_odometry(sequence, OdometryConfig()).poses_world_cam2, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng([seed, epoch]).permutation(n)
+
+
+@functools.lru_cache(maxsize=8)
+def _weighted_draw(seed: int, epoch: int, probabilities: bytes) -> np.ndarray:
+    p = np.frombuffer(probabilities, dtype=np.float64)
+    return np.random.default_rng([seed, epoch, 1]).choice(len(p), size=len(p), p=p)
+
+
+def batch_indices(step: int, rank: int, *, num_samples: int, batch_size: int, world_size: int,
+                  seed: int, probabilities: np.ndarray | None = None) -> list[int]:
+    """Sample indices of ``rank``'s batch at ``step``: a stateless walk through per-epoch
+    permutations, so any step can be reproduced (resume) and ranks never overlap in a step.
+    With ``probabilities`` (num_samples,), each epoch is instead ``num_samples`` seeded draws
+    with those probabilities (the weighted mix of several training sources)."""
+    start = (step * world_size + rank) * batch_size
+    key = None if probabilities is None else np.ascontiguousarray(probabilities, dtype=np.float64).tobytes()
+    out = []
+    for p in range(start, start + batch_size):
+        epoch, k = divmod(p, num_samples)
+        order = _permutation(seed, epoch, num_samples) if key is None else _weighted_draw(seed, epoch, key)
+        out.append(int(order[k]))
+    return out
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def check_resumable(saved: dict[str, Any] | None, config: Any, keys: tuple[str, ...], path: Path) -> None:
+    """Refuse to resume the run whose saved config is ``saved`` with a ``config`` that differs in
+    one of ``keys``. A sub-config option the saved run lacks (one added to the code after the run
+    was written) counts as its default, so a run stays resumable when an option is added whose
+    default is the old behaviour."""
+    if not saved:
+        return
+    now = jsonable(dataclasses.asdict(config))
+    diffs = []
+    for k in keys:
+        if k not in saved:
+            continue
+        old, value = saved[k], getattr(config, k)
+        if isinstance(old, dict) and dataclasses.is_dataclass(value):
+            old = {**_field_defaults(value), **old}
+        if old != now[k]:
+            diffs.append(f"{k}: checkpoint {saved[k]!r} != now {now[k]!r}")
+    if diffs:
+        raise ConfigError(f"{path}: cannot resume with a different configuration (" + "; ".join(diffs)
+                          + "); pass the same options, or use another --run-dir")
+
+
+def _field_defaults(obj: Any) -> dict[str, Any]:
+    """JSON form of the declared defaults of a dataclass's fields (fields without one left out)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        if f.default is not dataclasses.MISSING:
+            v = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            v = f.default_factory()
+        else:
+            continue
+        out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+    return jsonable(out)
+
+
+def jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+def replicas_in_sync(model: torch.nn.Module, dist: Dist) -> bool | None:
+    """Under DDP, whether every process ended with the same weights (None: single process)."""
+    if not dist.enabled:
+        return None
+    with torch.no_grad():
+        digest = torch.stack([p.detach().double().sum() for p in model.parameters()]).cpu()
+    gathered = [torch.zeros_like(digest) for _ in range(dist.world_size)]
+    torch.distributed.all_gather(gathered, digest)
+    return all(torch.equal(g, gathered[0]) for g in gathered)
