@@ -3,7 +3,7 @@
     python scripts/export_weights.py WORK_DIR fusionmapping/weights [REFINE_RUN]
 
 WORK_DIR is scripts/train_weights.sh's work folder (depth-<variant>/ and the F_refine run
-folder REFINE_RUN, default refine-ef2/).
+folder REFINE_RUN, default refine-ef2/; ``-`` keeps the F_refine checkpoint already in the output).
 """
 
 import sys
@@ -17,7 +17,8 @@ def main() -> int:
     work, out = Path(sys.argv[1]), Path(sys.argv[2])
     refine_run = sys.argv[3] if len(sys.argv) > 3 else "refine-ef2"
     pairs = [(work / f"depth-{v}/checkpoints/last.pt", checkpoint_path("depth", v, out)) for v in FUSION_VARIANTS]
-    pairs.append((work / refine_run / "checkpoints" / "last.pt", checkpoint_path("refine", "ef2", out)))
+    if refine_run != "-":  # "-": keep the F_refine already in OUT
+        pairs.append((work / refine_run / "checkpoints" / "last.pt", checkpoint_path("refine", "ef2", out)))
     for src, dst in pairs:
         if not src.is_file():
             print(f"skip: {src} does not exist", file=sys.stderr)

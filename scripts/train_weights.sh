@@ -56,5 +56,7 @@ train ef2 & train ef1 & wait
 train ef3 & train none & refine & wait
 echo "depth variants and F_refine trained in $WORK"
 
-# ship: weights only (no optimizer state), stored as float16
-.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$REFINE_RUN"
+# ship: weights only (no optimizer state), stored as float16. F_refine: the retrained run validated
+# worse than the shipped one (trained on synthetic frames, commit 271027d; weights README), so the
+# shipped refine_ef2.pt stays unless SHIP_REFINE=1.
+.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$([ "${SHIP_REFINE:-0}" = 1 ] && echo "$REFINE_RUN" || echo -)"
