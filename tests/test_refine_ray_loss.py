@@ -57,7 +57,7 @@ def test_ray_loss_is_zero_at_the_target_and_pulls_points_along_their_ray():
     loss = frame_loss(refined, h, fr.supervised, fr, cfg, idx=idx)
     # 2 m of camera depth along oblique rays: |t - hat| = 2 m x (ray length / depth) >= 2 m
     assert float(loss.detach()) == pytest.approx(float(((t - hat) ** 2).sum(1).mean()), rel=1e-4)
-    assert 4.0 <= float(loss) < 4.0 * 1.3
+    assert 4.0 <= float(loss.detach()) < 4.0 * 1.3
     loss.backward()
     step = -refined.grad.numpy()
     ray = (t - hat) / np.linalg.norm(t - hat, axis=1, keepdims=True)
