@@ -25,6 +25,7 @@ from typing import Mapping
 import torch
 from torch import Tensor, nn
 
+from .trunk import StagedTrunk
 from ..errors import CheckpointError, ConfigError
 
 # (expand ratio t, output channels c, repeats n, first stride s) of the 7 bottleneck groups
@@ -69,7 +70,7 @@ class InvertedResidual(nn.Module):
         return x + self.conv(x) if self.use_residual else self.conv(x)
 
 
-class MobileNetV2(nn.Module):
+class MobileNetV2(StagedTrunk):
     """A MobileNetV2 trunk without the classifier, cut into five stages (module docstring).
 
     Args:
@@ -106,14 +107,6 @@ class MobileNetV2(nn.Module):
         for layer in self.features[self._bounds[index - 1]:self._bounds[index]]:
             x = layer(x)
         return x
-
-    def forward(self, x: Tensor) -> list[Tensor]:
-        """All stage outputs, shallowest first."""
-        feats = []
-        for i in range(1, self.num_stages + 1):
-            x = self.stage(i, x)
-            feats.append(x)
-        return feats
 
 
 def load_mobilenet_state_dict(model: MobileNetV2, state: Mapping[str, Tensor] | str | Path) -> list[str]:

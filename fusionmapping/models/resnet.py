@@ -18,6 +18,7 @@ from typing import Literal, Mapping
 import torch
 from torch import Tensor, nn
 
+from .trunk import StagedTrunk
 from ..errors import CheckpointError, ConfigError
 
 ResNetName = Literal["resnet18", "resnet34"]
@@ -63,7 +64,7 @@ class BasicBlock(nn.Module):
         return self.relu(out + identity)
 
 
-class ResNet(nn.Module):
+class ResNet(StagedTrunk):
     """A ResNet trunk without the classifier, cut into five stages.
 
     Args:
@@ -114,14 +115,6 @@ class ResNet(nn.Module):
         if index == 2:
             return self.layer1(self.maxpool(x))  # (B, c2, H/4, W/4)
         return getattr(self, f"layer{index - 1}")(x)  # (B, c_i, H/2**i, W/2**i)
-
-    def forward(self, x: Tensor) -> list[Tensor]:
-        """All stage outputs, shallowest first."""
-        feats = []
-        for i in range(1, self.num_stages + 1):
-            x = self.stage(i, x)
-            feats.append(x)
-        return feats
 
 
 def load_torchvision_state_dict(model: ResNet, state: Mapping[str, Tensor] | str | Path, *,
