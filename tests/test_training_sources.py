@@ -121,12 +121,13 @@ def test_photometric_term_ignores_static_samples():
     K = torch.tensor([[32.0, 0, 31.5], [0, 32.0, 31.5], [0, 0, 1]]).expand(B, 3, 3)
     T = torch.eye(4).repeat(B, 2, 1, 1)
     T[:, :, 2, 3] = 0.5
-    out = net(img)
+    with torch.no_grad():
+        out, out_first = net(img), net(img[:1])
     cfg = DepthLossConfig()
     both = self_supervised_loss(out, target=img, sources=src, K=K, T_source_target=T, config=cfg)
     first = self_supervised_loss(out, target=img, sources=src, K=K, T_source_target=T, config=cfg,
                                  photometric_samples=torch.tensor([True, False]))
-    alone = self_supervised_loss(net(img[:1]), target=img[:1], sources=src[:1], K=K[:1], T_source_target=T[:1],
+    alone = self_supervised_loss(out_first, target=img[:1], sources=src[:1], K=K[:1], T_source_target=T[:1],
                                  config=cfg)
     assert float(first.photometric) == pytest.approx(float(alone.photometric), rel=1e-4)
     assert float(first.photometric) != pytest.approx(float(both.photometric), rel=1e-4)
