@@ -27,10 +27,9 @@ Loss form (``--loss``): ``point`` is Eq. 10 as written. The default ``plane`` ke
 component of ``tilde p - Map_t(j*)`` along the normal of the map at ``j*`` (point-to-plane, as in
 ICP), plus ``offset_weight * |tilde p - hat p|^2``. Why: Map_t is a few LiDAR scans, i.e. rings
 on the ground about a metre apart at 20 m; with the point-to-point form, pseudo-LiDAR lying
-correctly on the road between two rings lowers its loss by sliding onto a ring, and on synthetic
-frames F_refine learned exactly that (ground points moved ~1 m sideways; EFS fell 3x while EMD
-rose by ~25 %). Point-to-plane is indifferent to sliding along the surface and the small offset
-penalty then keeps such points in place.
+correctly on the road between two rings lowers its loss by sliding onto a ring (EFS falls while
+the cloud's geometry, and EMD, get worse). Point-to-plane is indifferent to sliding along the
+surface and the small offset penalty then keeps such points in place.
 
 Run folder: ``config.json`` (resolved config), ``run.json`` (loss at identity and after
 training on a fixed evaluation sample, timings, world size) and ``checkpoints/last.pt``
@@ -246,7 +245,7 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
             report(f"frame {i}: skipped (only {int(sup.sum())} supervised points)")
             continue
         # Map_t in the camera's view, as the pipeline's diagnostics measure errors against it
-        # (a map point the camera cannot see explains no pseudo-LiDAR point); ~5x fewer points
+        # (a map point the camera cannot see explains no pseudo-LiDAR point); far fewer points
         # for the normals and the kd-tree.
         m = crop_map_to_view(lm.points_velo, frame.calib, margin_px=config.map_margin_px,
                              max_depth_m=config.max_depth_m)

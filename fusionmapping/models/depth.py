@@ -235,7 +235,7 @@ class DepthDecoder(nn.Module):
 
     def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None) -> list[Tensor]:
         """Disparities of scales ``0 .. scales - 1`` (default: all ``num_scales``); inference needs
-        only scale 0, and skipping the coarser heads saves ~3 % of F_est."""
+        only scale 0, and skips the coarser heads."""
         scales = self.num_scales if scales is None else min(int(scales), self.num_scales)
         disps: list[Tensor] = [None] * scales  # type: ignore[list-item]
         x = feats[4]  # (B, c5, H/32, W/32)
@@ -336,7 +336,7 @@ def load_depth_checkpoint(path: str | Path, *, map_location: str | torch.device 
     """``(model, checkpoint)`` from a depth checkpoint; the model is in eval mode.
 
     ``channels_last`` keeps the weights in NHWC memory format (inputs are converted in
-    ``forward``): same predictions up to float rounding, about 10% faster on CPUs, where NCHW
+    ``forward``): same predictions up to float rounding, faster on CPUs, where NCHW
     max-pooling is particularly slow.
     """
     from ..checkpoint import load_checkpoint
