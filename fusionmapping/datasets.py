@@ -206,9 +206,9 @@ class DepthDataset(torch.utils.data.Dataset):
         motion = np.min([np.linalg.norm(poses[targets + o, :3, 3] - poses[targets, :3, 3], axis=1)
                          for o in source_offsets], axis=0)
         moving = motion >= min_motion_m
+        self.num_static = int((~moving).sum())
         if not with_lidar:
             targets, moving = targets[moving], moving[moving]
-        self.num_static = int((~moving).sum()) if with_lidar else int(len(motion) - len(targets))
         if len(targets) == 0:
             raise DataError(getattr(sequence, "root", None),
                             f"sequence {sequence.name!r}: no training sample left (every target lacks a usable "

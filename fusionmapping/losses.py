@@ -287,8 +287,6 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
         smooth = smooth + edge_aware_smoothness(disp, image_s) / (2 ** scale)
     n = len(output.disp)
     photometric, smooth = photometric / n, smooth / n
-    if photometric_samples is not None and not bool(photometric_samples.any()):
-        photometric = photometric * 0.0
     total = config.photometric_weight * photometric + config.smoothness_weight * smooth
     lidar = mask = target.new_zeros(())
     if config.lidar_weight > 0:

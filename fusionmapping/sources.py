@@ -35,9 +35,9 @@ SOURCE_SYNTAX = "ROOT:SEQ[:A:B][@W]"
 class SourceSpec:
     """One training source as written on the command line."""
 
-    root: Path | None
-    """Data root; None: the bundled synthetic sequence."""
-    sequence: str | None
+    root: Path
+    """Data root."""
+    sequence: str
     """Sequence id under the root."""
     frames: str | None = None
     """Frame range ``A:B`` (B exclusive); None: every frame."""
@@ -45,7 +45,7 @@ class SourceSpec:
     """Sampling weight of each of this source's samples."""
 
     def __str__(self) -> str:
-        s = f"{self.root if self.root is not None else '<bundled>'}:{self.sequence}"
+        s = f"{self.root}:{self.sequence}"
         return s + (f":{self.frames}" if self.frames else "") + (f"@{self.weight:g}" if self.weight != 1 else "")
 
 
@@ -109,13 +109,7 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     from .data.selection import parse_frames
     from .train_common import camera_poses
 
-    if spec.root is None:
-        from .data.synth import default_sequence
-
-        root, seq_id = default_sequence()
-    else:
-        root, seq_id = spec.root, spec.sequence
-    sequence = open_sequence(root, seq_id)
+    sequence = open_sequence(spec.root, spec.sequence)
     n = len(sequence)
     try:
         frames = np.asarray(parse_frames(spec.frames, n, option="--source"), dtype=np.int64)

@@ -317,7 +317,7 @@ def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_f
         if part.num_static:
             use = "LiDAR term only" if config.loss.lidar_weight > 0 else "left out"
             report(f"source {src.spec}: {part.num_static} targets stand still (< {config.data.min_motion_m} m; {use})")
-    if len(parts) == 1 and sources[0].spec.weight == 1.0:
+    if len(parts) == 1:  # one source: its weight changes nothing
         return parts[0]
     return MixedDepthDataset(parts, sample_probabilities([s.spec.weight for s in sources], [len(p) for p in parts]))
 
