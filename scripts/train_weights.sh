@@ -5,6 +5,7 @@
 # photometric loss, the LiDAR term and Monodepth2's augmentations; then F_refine behind the new ef2.
 #
 #   bash scripts/train_weights.sh          # data, 4 depth variants, F_refine, export (runs that exist resume)
+#   STEPS=3000 REFINE_STEPS=0 WORK=DIR bash scripts/train_weights.sh   # longer F_est schedule, no F_refine run
 #
 # Sources (fusionmapping/sources.py syntax; validation and evaluation frames are never listed):
 #   real raw drive frames 0-39 and odometry 04 frames 0-29, each sample weighted 3x, and the
@@ -46,6 +47,7 @@ train() {  # $1 = fusion variant; an interrupted run resumes from its last check
 # F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses)
 REFINE_RUN=${REFINE_RUN:-refine-ef2}
 refine() {
+  [ "$REFINE_STEPS" -gt 0 ] || return 0   # REFINE_STEPS=0: the F_est variants only
   local resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
   $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/last.pt" "${REFINE_SOURCES[@]}" --poses odometry \
       --steps "$REFINE_STEPS" --threads 1 --no-progress --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" \
