@@ -91,7 +91,7 @@ def _labels_now(cloud: Cloud, n: int, thresholds: Thresholds) -> tuple[np.ndarra
 def live_labels(cloud: Cloud, n: int, thresholds: Thresholds) -> tuple[np.ndarray, np.ndarray]:
     """(long_tail, misaligned) of the first ``n`` points with the live thresholds.
 
-    Same definition as fusionmapping.diagnostics: erroneous = error > max(abs, rel * range);
+    Same definition as fusionmapping.evaluation.diagnostics: erroneous = error > max(abs, rel * range);
     long tail = erroneous in the discontinuity band; misaligned = erroneous off it. Without a
     band score the pipeline's own labels are used. Memoised on the cloud.
     """

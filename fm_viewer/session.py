@@ -41,7 +41,8 @@ import fusionmapping as fm
 from . import rr_log
 
 if TYPE_CHECKING:
-    from fusionmapping import FrameSkips, FusionResult
+    from fusionmapping import FrameSkips
+    from fusionmapping import FusionResult
 
 logger = logging.getLogger(__name__)
 

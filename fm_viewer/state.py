@@ -202,7 +202,7 @@ def _diagnostics_default(name: str) -> float:
 class Thresholds:
     """Live thresholds of the two labels (the paper's two problems).
 
-    The definitions are ``fusionmapping.diagnostics``'s (:func:`fusionmapping.label_errors`): a
+    The definitions are ``fusionmapping.evaluation.diagnostics``'s (:func:`fusionmapping.label_errors`): a
     point is *erroneous* when its Map_t error exceeds ``max(error_abs_m, error_rel * range)``; an
     erroneous point is *long-tail* when its source pixel lies in the depth-discontinuity band
     (band score above ``band_rel_residual``) and *misaligned* when it does not. The defaults are

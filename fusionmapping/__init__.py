@@ -74,9 +74,9 @@ _EXPORTS: dict[str, str] = {
     "KITTI_GROUND_Z_VELO_M": "fusionmapping.data.laser",
     "MaskConfig": "fusionmapping.data.mask",
     "build_mask": "fusionmapping.data.mask",
-    "OdometryConfig": "fusionmapping.odometry",
-    "OdometryResult": "fusionmapping.odometry",
-    "load_or_run_odometry": "fusionmapping.odometry",
+    "OdometryConfig": "fusionmapping.odometry.kiss",
+    "OdometryResult": "fusionmapping.odometry.kiss",
+    "load_or_run_odometry": "fusionmapping.odometry.kiss",
     "LocalMapConfig": "fusionmapping.data.localmap",
     "build_local_map": "fusionmapping.data.localmap",
     # model, pipeline, diagnostics, metrics
@@ -91,17 +91,17 @@ _EXPORTS: dict[str, str] = {
     "default_refine_checkpoint": "fusionmapping.pipeline",
     "save_bin": "fusionmapping.cloud_io",
     "save_ply": "fusionmapping.cloud_io",
-    "DiagnosticsConfig": "fusionmapping.diagnostics",
-    "band_score": "fusionmapping.diagnostics",
-    "label_errors": "fusionmapping.diagnostics",
-    "discontinuity_band": "fusionmapping.diagnostics",
-    "crop_map_to_view": "fusionmapping.diagnostics",
+    "DiagnosticsConfig": "fusionmapping.evaluation.diagnostics",
+    "band_score": "fusionmapping.evaluation.diagnostics",
+    "label_errors": "fusionmapping.evaluation.diagnostics",
+    "discontinuity_band": "fusionmapping.evaluation.diagnostics",
+    "crop_map_to_view": "fusionmapping.evaluation.diagnostics",
     "KnnIndex": "fusionmapping.knn",
     "grid_neighbours": "fusionmapping.knn",
-    "project_lidar_depth": "fusionmapping.metrics",
+    "project_lidar_depth": "fusionmapping.evaluation.metrics",
     # presentation shared by the figures and the viewer's recordings
-    "PALETTE": "fusionmapping.figures",
-    "boundary_polylines": "fusionmapping.figures",
+    "PALETTE": "fusionmapping.evaluation.figures",
+    "boundary_polylines": "fusionmapping.evaluation.figures",
 }
 
 if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table above is what runs)
@@ -116,15 +116,15 @@ if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table 
     from .data.synth import SynthConfig, default_sequence, generate, generate_with_stats
     from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
     from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
-    from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, discontinuity_band, label_errors
+    from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, discontinuity_band, label_errors
     from .errors import (CheckpointError, ConfigError, DataError, FusionMappingError, OutputError, bad_frame_spec,
         frame_out_of_range, no_frame_selected, one_line)
-    from .figures import PALETTE, boundary_polylines
+    from .evaluation.figures import PALETTE, boundary_polylines
     from .geometry import backproject, invert_T, make_T, project, transform_points
     from .io import atomic_write, atomic_write_json, cache_dir, check_output_dir, check_output_file
     from .knn import KnnIndex, grid_neighbours
-    from .metrics import project_lidar_depth
-    from .odometry import OdometryConfig, OdometryResult, load_or_run_odometry
+    from .evaluation.metrics import project_lidar_depth
+    from .odometry.kiss import OdometryConfig, OdometryResult, load_or_run_odometry
     from .pipeline import Pipeline, PipelineConfig, default_depth_checkpoint, default_refine_checkpoint
     from .result import FrameMetrics, FusionResult, PointErrors
 

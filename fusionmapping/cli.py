@@ -21,12 +21,12 @@ from .errors import FusionMappingError
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("fusionmapping.commands", "Describe a sequence (layout, frames, calibration) as JSON."),
     "synth": ("fusionmapping.data.synth_cli", "Generate a synthetic sequence in KITTI odometry layout."),
-    "odometry": ("fusionmapping.odometry_cli", "Run kiss-icp LiDAR odometry over a sequence (cached)."),
-    "bench": ("fusionmapping.bench", "Per-stage timings, printed as a table (or --json)."),
-    "train-depth": ("fusionmapping.train", "Train the depth network F_est (self-supervised)."),
-    "train-refine": ("fusionmapping.train_refine", "Train the refinement network F_refine."),
-    "eval": ("fusionmapping.evaluate", "Evaluate variants: the ablation table (paper Table I)."),
-    "figures": ("fusionmapping.figures_cli", "Write the paper's kinds of figures as PNG and PDF."),
+    "odometry": ("fusionmapping.odometry.cli", "Run kiss-icp LiDAR odometry over a sequence (cached)."),
+    "bench": ("fusionmapping.evaluation.bench", "Per-stage timings, printed as a table (or --json)."),
+    "train-depth": ("fusionmapping.train.depth", "Train the depth network F_est (self-supervised)."),
+    "train-refine": ("fusionmapping.train.refine", "Train the refinement network F_refine."),
+    "eval": ("fusionmapping.evaluation.evaluate", "Evaluate variants: the ablation table (paper Table I)."),
+    "figures": ("fusionmapping.evaluation.figures_cli", "Write the paper's kinds of figures as PNG and PDF."),
 }
 
 

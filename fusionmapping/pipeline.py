@@ -22,9 +22,9 @@ One object for the viewer, the recorder, the figures and the evaluation::
 7. Map_t from LiDAR-odometry poses (computed once per sequence and kept; scans cached);
 8. per-point errors against the part of Map_t in the camera's view (for points within its crop
    radius), the discontinuity band of the prediction and the long-tail / misaligned labels
-   (:mod:`fusionmapping.diagnostics`);
+   (:mod:`fusionmapping.evaluation.diagnostics`);
 9. frame metrics: Eigen metrics against the frame's projected LiDAR (metric depth, all GT
-   pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.metrics`).
+   pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.evaluation.metrics`).
 
 Fallbacks never raise; they are written to ``FusionResult.notes``: empty laser scan or 3D-Mask
 (F_est runs with an all-zero mask, F_refine is the identity), no Map_t (no poses, or the map
@@ -52,13 +52,13 @@ from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
 from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
-from .diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
+from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError, DataError
 from .geometry import backproject_pixels, transform_points
 from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
 from .knn import KnnIndex
-from .metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
-from .odometry import OdometryConfig, load_or_run_odometry
+from .evaluation.metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
+from .odometry.kiss import OdometryConfig, load_or_run_odometry
 from .result import FrameMetrics, FusionResult
 
 logger = logging.getLogger(__name__)
@@ -321,7 +321,7 @@ class Pipeline:
     def predict_depths(self, frame: Frame, laser: LaserScan) -> tuple[np.ndarray, np.ndarray]:
         """F_est's depth ``(at the image size (H, W), at network resolution (h, w))``, metres,
         float32; the first is the second upsampled bilinearly in disparity."""
-        from .datasets import image_to_tensor
+        from .models.inputs import image_to_tensor
 
         c = self.depth_net.config
         img = image_to_tensor(frame.image, c.height, c.width)[None]                # (1, 3, h, w)
@@ -444,7 +444,7 @@ class Pipeline:
             lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
         # diagnostics: band, Map_t in view, errors, labels
         with timer("band"):
-            # on F_est's own output, resized to the image (see fusionmapping.diagnostics); kept in
+            # on F_est's own output, resized to the image (see fusionmapping.evaluation.diagnostics); kept in
             # the result for the viewer's live slider and the evaluation
             score = band_score(depth_net, cfg.diagnostics, image_size=depth.shape)
         near = map_index = None

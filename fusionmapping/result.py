@@ -38,7 +38,7 @@ class FrameMetrics:
     delta2: float | None = None
     delta3: float | None = None
     emd_hat: float | None = None
-    """EMD between hat PL_t and Map_t (metres; protocol in fusionmapping.metrics)."""
+    """EMD between hat PL_t and Map_t (metres; protocol in fusionmapping.evaluation.metrics)."""
     emd_tilde: float | None = None
     efs_hat: float | None = None
     """Euclidean fitness score of hat PL_t against Map_t (m^2)."""
@@ -71,7 +71,7 @@ class FusionResult:
     """Errors of hat PL_t against Map_t; NaN for points beyond Map_t's crop radius (no reference)."""
     errors_tilde: PointErrors | None
     long_tail: np.ndarray
-    """(N,) bool long-tail label of hat PL_t points (definition: fusionmapping.diagnostics)."""
+    """(N,) bool long-tail label of hat PL_t points (definition: fusionmapping.evaluation.diagnostics)."""
     misaligned: np.ndarray
     """(N,) bool misaligned label of hat PL_t points."""
     metrics: FrameMetrics
@@ -80,7 +80,7 @@ class FusionResult:
     band_score: np.ndarray
     """(H, W) float32 depth-discontinuity score of the prediction, at image resolution (computed
     on F_est's network-resolution output and resized); the band the labels use is
-    ``band_score > DiagnosticsConfig.band_rel_residual`` (:func:`fusionmapping.diagnostics.band_score`)."""
+    ``band_score > DiagnosticsConfig.band_rel_residual`` (:func:`fusionmapping.evaluation.diagnostics.band_score`)."""
     notes: list[str] = field(default_factory=list)
     """Fallbacks used and other diagnostics, in words (shown by the viewer)."""
     timings_ms: dict[str, float] = field(default_factory=dict)

@@ -15,7 +15,7 @@ import numpy as np
 
 from fusionmapping.data import open_sequence
 from fusionmapping.data.selection import FRAME_SYNTAX, parse_frames
-from fusionmapping.metrics import CloudEvalConfig, cloud_metrics
+from fusionmapping.evaluation.metrics import CloudEvalConfig, cloud_metrics
 from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth
 
 

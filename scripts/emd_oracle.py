@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 from fusionmapping.data import open_sequence
 from fusionmapping.data.selection import FRAME_SYNTAX, parse_frames
 from fusionmapping.defaults import MAX_DEPTH_M
-from fusionmapping.metrics import CloudEvalConfig, cloud_metrics
+from fusionmapping.evaluation.metrics import CloudEvalConfig, cloud_metrics
 from fusionmapping.pipeline import Pipeline, PipelineConfig, backproject_depth, lift_pixels
 
 GROUND_KINDS = {"road", "lane_marking", "sidewalk", "kerb", "terrain"}

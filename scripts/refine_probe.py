@@ -18,7 +18,7 @@ import numpy as np
 
 from fusionmapping.data import open_sequence
 from fusionmapping.defaults import MAX_DEPTH_M
-from fusionmapping.metrics import CloudEvalConfig
+from fusionmapping.evaluation.metrics import CloudEvalConfig
 from fusionmapping.pipeline import Pipeline, PipelineConfig, lift_pixels
 
 

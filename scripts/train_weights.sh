@@ -7,7 +7,7 @@
 #   bash scripts/train_weights.sh          # data, 4 depth variants, F_refine, export (runs that exist resume)
 #   STEPS=3000 REFINE_STEPS=0 WORK=DIR bash scripts/train_weights.sh   # longer F_est schedule, no F_refine run
 #
-# Sources (fusionmapping/sources.py syntax; validation and evaluation frames are never listed):
+# Sources (fusionmapping/train/sources.py syntax; validation and evaluation frames are never listed):
 #   real raw drive frames 0-39 and odometry 04 frames 0-29, each sample weighted 3x, and the
 #   synthetic urban sequence seed 1 (200 frames). Raw 40-49 and 04 30-39 are the validation split
 #   the choices in fusionmapping/weights/README.md were made on; raw 50-77 and the object frames are

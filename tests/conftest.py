@@ -3,8 +3,9 @@
 ``synth_small``: a 4-frame 416x128 synthetic urban sequence (KITTI odometry layout, 1024 LiDAR
 columns, seed 3), as ``(data_root, sequence_id)``: the pipeline and evaluation tests run on it.
 
-``synth_sequence(scene, frames, seed=0, width=160, height=48)``: a small synthetic sequence for
-the sensor tests (laser, local map, odometry), each generated once per session into one data root.
+``synth_sequence(scene, frames, seed=0, width=160, height=48, lidar_columns=None)``: a synthetic
+sequence for the sensor and diagnostics tests, each generated once per session into one data root
+(None: the generator's LiDAR columns for that width).
 """
 
 from __future__ import annotations
@@ -30,11 +31,12 @@ def synth_sequence(tmp_path_factory) -> Callable[..., tuple[Path, str]]:
 
     root = tmp_path_factory.mktemp("sensor_sequences")
 
-    def make(scene: str, frames: int, seed: int = 0, width: int = 160, height: int = 48) -> tuple[Path, str]:
-        sid = f"{scene}_{frames}_{seed}_{width}x{height}"
+    def make(scene: str, frames: int, seed: int = 0, width: int = 160, height: int = 48,
+             lidar_columns: int | None = None) -> tuple[Path, str]:
+        sid = f"{scene}_{frames}_{seed}_{width}x{height}_{lidar_columns or 'auto'}"
         if not (root / "sequences" / sid).is_dir():
             generate(SynthConfig(scene=scene, num_frames=frames, seed=seed, sequence_id=sid,
-                                 image_width=width, image_height=height), root)
+                                 image_width=width, image_height=height, lidar_columns=lidar_columns), root)
         return root, sid
 
     return make

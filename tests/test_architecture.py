@@ -67,3 +67,74 @@ def test_type_checkers_see_every_public_export_from_its_module():
     typed = {a.name: "fusionmapping." + node.module for node in block.body if isinstance(node, ast.ImportFrom)
              for a in node.names}
     assert typed == fusionmapping._EXPORTS
+
+
+# Layers of fusionmapping, lowest first: a module imports only modules of its own layer or below.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("errors", "defaults", "geometry", "io", "knn", "cloud_io", "checkpoint", "checkpoint_paths"),
+    ("data", "result"),
+    ("models", "odometry"),
+    ("evaluation.metrics", "evaluation.diagnostics", "evaluation.figures"),   # one frame's scores, drawing
+    ("pipeline",),
+    ("train", "evaluation", "commands"),                                      # commands over many frames
+    ("cli", ""),                                                              # "" = fusionmapping/__init__.py
+)
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT / "fusionmapping").with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _internal_imports(path: Path) -> set[str]:
+    """Modules of fusionmapping (names relative to it) that ``path`` imports, at any depth of its code."""
+    name = _module_name(path)
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    package = [p for p in package if p]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = package[: len(package) - (node.level - 1)]
+            targets = [".".join(base + [node.module])] if node.module else [".".join(base + [a.name]) for a in node.names]
+            out |= set(targets)
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("fusionmapping."):
+            out.add(node.module.removeprefix("fusionmapping."))
+    return out
+
+
+def _layer(module: str) -> int:
+    """Index of the most specific LAYERS entry that ``module`` is, or lies inside."""
+    best, best_len = None, -1
+    for i, names in enumerate(LAYERS):
+        for n in names:
+            if (module == n or module.startswith(n + ".") or n == "") and len(n) > best_len:
+                best, best_len = i, len(n)
+    assert best is not None, module
+    return best
+
+
+def test_imports_point_down_the_layers():
+    bad = []
+    for path in (ROOT / "fusionmapping").rglob("*.py"):
+        me = _module_name(path)
+        for dep in _internal_imports(path):
+            if _layer(dep) > _layer(me):
+                bad.append(f"{me} (layer {_layer(me)}) imports {dep} (layer {_layer(dep)})")
+    assert not bad, "imports against the layers of tests/test_architecture.py:\n" + "\n".join(sorted(bad))
+
+
+def test_only_training_imports_training():
+    """Inference, evaluation and the viewer never need the training code (nor its datasets)."""
+    bad = [f"{_module_name(p)} imports {dep}" for p in (ROOT / "fusionmapping").rglob("*.py")
+           if not _module_name(p).startswith("train") for dep in _internal_imports(p) if dep.startswith("train")]
+    assert not bad, bad
+
+
+def test_readme_layout_names_every_package_and_top_level_module():
+    readme = (ROOT / "README.md").read_text()
+    layout = readme.split("## Layout", 1)[1].split("## ", 1)[0]
+    pkg = ROOT / "fusionmapping"
+    names = [p.name + "/" for p in pkg.iterdir() if p.is_dir() and not p.name.startswith("__")]
+    names += [p.name for p in pkg.glob("*.py") if p.name != "__init__.py"]
+    missing = [n for n in sorted(names) if n not in layout]
+    assert not missing, f"README.md's layout section does not name {missing}"

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from fusionmapping.diagnostics import (DiagnosticsConfig, band_score, diagnose, discontinuity_band, erroneous,
+from fusionmapping.evaluation.diagnostics import (DiagnosticsConfig, band_score, diagnose, discontinuity_band, erroneous,
                                        label_points, plane_residual, point_errors)
 from fusionmapping.pipeline import backproject_depth
 
@@ -107,13 +107,10 @@ def test_point_errors_and_labels():
 
 
 @pytest.fixture(scope="module")
-def synth_seq(tmp_path_factory):
+def synth_seq(synth_sequence):
     from fusionmapping.data import open_sequence
-    from fusionmapping.data.synth import SynthConfig, generate
 
-    root = generate(SynthConfig(num_frames=3, seed=7, image_width=640, image_height=192, lidar_columns=1024),
-                    tmp_path_factory.mktemp("synth_diag"))
-    return open_sequence(root, "00")
+    return open_sequence(*synth_sequence("urban", 3, seed=7, width=640, height=192, lidar_columns=1024))
 
 
 def _smear(depth: np.ndarray, w: int, jump: float = 0.15) -> tuple[np.ndarray, np.ndarray]:

@@ -11,8 +11,9 @@ from fusionmapping.checkpoint import load_checkpoint
 from fusionmapping.checkpoint_paths import checkpoint_path
 from fusionmapping.cli import main as cli_main
 from fusionmapping.errors import ConfigError
-from fusionmapping.evaluate import ROWS, EvalConfig, evaluate, markdown, parse_frames
+from fusionmapping.evaluation.evaluate import ROWS, EvalConfig, evaluate, markdown, parse_frames
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
+from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,17 @@ def test_parse_frames():
             parse_frames(bad, 5)
 
 
+@pytest.fixture(scope="module")
+def weights_with_refine(weights):
+    """The depth weights plus an untrained F_refine behind ef2 (eval only needs a valid file)."""
+    torch.manual_seed(0)
+    save_refine_checkpoint(checkpoint_path("refine", "ef2", weights), RefineNet(RefineConfig(hidden_xy=(16,), hidden_z=(16,))),
+                           step=1, extra={"depth_variant": "ef2", "depth_resolution": [64, 208]})
+    return weights
+
+
 @pytest.mark.slow
-def test_train_refine_then_eval(data, weights, tmp_path, capsys):
+def test_train_refine_resumes_to_the_new_step_count_and_refuses_a_changed_config(data, weights, tmp_path, capsys):
     root, seq = data
     run = tmp_path / "run"
     args = ["train-refine", "--depth-ckpt", str(weights / "depth_ef2.pt"), "--data-root", str(root),
@@ -52,7 +62,6 @@ def test_train_refine_then_eval(data, weights, tmp_path, capsys):
     assert cli_main(args + ["--steps", "3"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["final_step"] == 3
-    # resume continues to the new step count; a changed config is refused
     assert cli_main(args + ["--steps", "5", "--resume"]) == 0
     ck = load_checkpoint(run / "checkpoints" / "last.pt", kind="fusionmapping.refine")
     assert ck.step == 5 and ck.extra["depth_variant"] == "ef2" and ck.extra["depth_resolution"] == [64, 208]
@@ -64,10 +73,13 @@ def test_train_refine_then_eval(data, weights, tmp_path, capsys):
     assert json.loads((run / "run.json").read_text())["final_loss"] == ck.extra["loss"] is not None
     assert cli_main(args + ["--steps", "6", "--resume", "--lr", "0.5"]) == 2
     assert "cannot resume" in capsys.readouterr().err
-    (weights / "refine_ef2.pt").write_bytes((run / "checkpoints" / "last.pt").read_bytes())
 
-    cfg = EvalConfig(data_root=root, sequence=seq, frames="2:4", weights_dir=weights, pose_source="ground-truth",
-                     emd_points=128, emd_draws=1, threads=1, progress=False)
+
+@pytest.mark.slow
+def test_eval_table_has_every_row_with_2d_and_3d_metrics(data, weights_with_refine):
+    root, seq = data
+    cfg = EvalConfig(data_root=root, sequence=seq, frames="2:4", weights_dir=weights_with_refine,
+                     pose_source="ground-truth", emd_points=128, emd_draws=1, threads=1, progress=False)
     res = evaluate(cfg)
     assert res["num_frames"] == 2 and res["synthetic"] and [r["name"] for r in res["rows"]] == list(ROWS)
     rows = {r["name"]: r for r in res["rows"]}
@@ -91,10 +103,15 @@ def test_train_refine_then_eval(data, weights, tmp_path, capsys):
     assert "| ef2+refine |" in md and "depth_ef3.pt" in md and "dense ground-truth" in md
     assert "inside the 3D-Mask" in md
 
-    # the CLI: JSON on stdout; a missing default checkpoint skips its row; a missing explicit one fails
-    (weights / "depth_ef3.pt").rename(weights / "moved.pt")
+
+def test_eval_cli_skips_a_row_without_default_weights_and_fails_on_a_missing_named_one(data, weights, tmp_path,
+                                                                                      capsys):
+    root, seq = data
+    partial = tmp_path / "weights"
+    partial.mkdir()
+    (partial / "depth_ef2.pt").write_bytes((weights / "depth_ef2.pt").read_bytes())   # no depth_ef3.pt
     assert cli_main(["eval", "--data-root", str(root), "--sequence", seq, "--frames", "3:4", "--weights-dir",
-                     str(weights), "--pose-source", "ground-truth", "--rows", "laser-only", "ef3", "--no-emd",
+                     str(partial), "--pose-source", "ground-truth", "--rows", "laser-only", "ef3", "--no-emd",
                      "--json", "--no-progress"]) == 0
     js = json.loads(capsys.readouterr().out)
     assert js["rows"][1]["skipped"].startswith("no checkpoint at") and js["rows"][0]["emd_m"] is None

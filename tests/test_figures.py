@@ -81,7 +81,7 @@ def test_the_variants_really_differ(setup):
 
 @pytest.fixture(scope="module")
 def style():
-    from fusionmapping import figures as F
+    from fusionmapping.evaluation import figures as F
 
     return F.Style(max_points=8000, dpi=80, lateral_m=18.0)
 
@@ -89,7 +89,7 @@ def style():
 @pytest.mark.slow
 def test_gt_vs_prediction_figure_shows_both_clouds_and_differs_between_variants(setup, style):
     """4: GT red vs prediction blue, bird's-eye + side; A and B differ inside the plot areas."""
-    from fusionmapping import figures as F
+    from fusionmapping.evaluation import figures as F
 
     r = setup["results"]
     P = F.PALETTE
@@ -111,7 +111,7 @@ def test_gt_vs_prediction_figure_shows_both_clouds_and_differs_between_variants(
 @pytest.mark.slow
 def test_problem_figure_shows_lidar_monocular_and_fused_with_highlights(setup, style):
     """1: problem figure: LiDAR | monocular | fused, with long-tail and misaligned highlights."""
-    from fusionmapping import figures as F
+    from fusionmapping.evaluation import figures as F
 
     r = setup["results"]
     P = F.PALETTE
@@ -129,7 +129,7 @@ def test_problem_figure_shows_lidar_monocular_and_fused_with_highlights(setup, s
 @pytest.mark.slow
 def test_mask_figure_shows_the_laser_and_both_boundaries(setup, style):
     """2: 3D-Mask figure: laser from above, boundaries (green lower, purple upper), masked area."""
-    from fusionmapping import figures as F
+    from fusionmapping.evaluation import figures as F
 
     r = setup["results"]
     P = F.PALETTE
@@ -149,7 +149,7 @@ def test_mask_figure_shows_the_laser_and_both_boundaries(setup, style):
 @pytest.mark.slow
 def test_refinement_figure_needs_f_refine_and_shows_before_and_after(setup, style):
     """3: refinement before/after with long-tail clusters circled (variant with F_refine only)."""
-    from fusionmapping import figures as F
+    from fusionmapping.evaluation import figures as F
 
     r = setup["results"]
     P = F.PALETTE
@@ -169,7 +169,7 @@ def test_refinement_figure_needs_f_refine_and_shows_before_and_after(setup, styl
 @pytest.mark.slow
 def test_grid_figure_has_one_row_per_frame_and_differing_variant_panels(setup, style):
     """5: grid: rows = frames, columns = image + one panel per variant; variant panels differ."""
-    from fusionmapping import figures as F
+    from fusionmapping.evaluation import figures as F
 
     r = setup["results"]
     P = F.PALETTE
@@ -188,7 +188,7 @@ def test_grid_figure_has_one_row_per_frame_and_differing_variant_panels(setup, s
 def test_figures_cli_writes_png_and_pdf_with_descriptive_names(setup, tmp_path):
     from PIL import Image
 
-    from fusionmapping.figures_cli import main
+    from fusionmapping.evaluation.figures_cli import main
 
     out = tmp_path / "figs"
     rc = main(["--data-root", str(setup["root"]), "--sequence", setup["seq_id"], "--frames", "2",
@@ -224,7 +224,7 @@ def test_figures_cli_writes_png_and_pdf_with_descriptive_names(setup, tmp_path):
 def test_frame_and_variant_specs_are_checked():
     from fusionmapping.errors import ConfigError
     from fusionmapping.data.selection import parse_frames
-    from fusionmapping.figures_cli import parse_variant
+    from fusionmapping.evaluation.figures_cli import parse_variant
 
     assert parse_frames("12,40", 60) == [12, 40]
     assert parse_frames("3,10:12,-1", 60) == [3, 10, 11, 59]
@@ -243,7 +243,7 @@ def test_importing_figures_loads_no_plotting_or_viewer_stack():
     import subprocess
     import sys
 
-    code = ("import sys, fusionmapping.figures; "
+    code = ("import sys, fusionmapping.evaluation.figures; "
             "print(sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'rerun', 'viser', 'torch'}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "[]"

@@ -9,7 +9,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from fusionmapping.data.types import Calibration
-from fusionmapping.diagnostics import crop_map_to_view, plane_residual
+from fusionmapping.evaluation.diagnostics import crop_map_to_view, plane_residual
 from fusionmapping.geometry import project, transform_points
 from fusionmapping.knn import KnnIndex, grid_neighbours
 from fusionmapping.models.refine import RefineConfig

@@ -16,7 +16,7 @@ from fusionmapping.data.localmap import (
 )
 from fusionmapping.errors import ConfigError
 from fusionmapping.geometry import invert_T, transform_points
-from fusionmapping.odometry import load_or_run_odometry
+from fusionmapping.odometry.kiss import load_or_run_odometry
 from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
 
 GROUND_CUT = -LIDAR_HEIGHT_M + 0.25

@@ -8,7 +8,7 @@ import torch
 
 from _fest_scene import CorridorSequence, intrinsics, relative_pose, render_planes, rot_y
 from fusionmapping.geometry import make_T
-from fusionmapping.losses import (
+from fusionmapping.train.losses import (
     DepthLossConfig,
     backproject,
     edge_aware_smoothness,

@@ -183,12 +183,11 @@ def test_mask_speed_full_resolution(street_frame):
 # ---- synthetic sequences --------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def synth_urban(tmp_path_factory):
+def synth_urban(synth_sequence):
     from fusionmapping.data import open_sequence
-    from fusionmapping.data.synth import SynthConfig, generate
+    from fusionmapping.data.synth import KITTI_HEIGHT, KITTI_WIDTH
 
-    root = generate(SynthConfig(scene="urban", num_frames=2, seed=1, sequence_id="00"), tmp_path_factory.mktemp("synth"))
-    return open_sequence(root, "00")
+    return open_sequence(*synth_sequence("urban", 2, seed=1, width=KITTI_WIDTH, height=KITTI_HEIGHT))
 
 
 def test_mask_matches_synthetic_dense_depth(synth_urban):

@@ -9,7 +9,7 @@ import pytest
 
 from fusionmapping.data.types import Calibration
 from fusionmapping.geometry import invert_T
-from fusionmapping.metrics import (CloudEvalConfig, cloud_metrics, crop_cloud, depth_metrics, efs_m2, emd_m,
+from fusionmapping.evaluation.metrics import (CloudEvalConfig, cloud_metrics, crop_cloud, depth_metrics, efs_m2, emd_m,
                                    mean_depth_metrics, project_lidar_depth)
 
 # Velodyne (x fwd, y left, z up) -> camera (x right, y down, z fwd)

@@ -214,7 +214,7 @@ def test_bad_configs_are_rejected():
 
 
 def test_benchmark_rows_side_by_side():
-    from fusionmapping.models.bench_depth import benchmark_depth_variants, format_rows
+    from fusionmapping.evaluation.bench_depth import benchmark_depth_variants, format_rows
 
     rows = benchmark_depth_variants(height=64, width=192, width_mult=0.25, repeats=1, warmup=0, threads=1)
     assert [r.variant for r in rows] == list(FUSION_VARIANTS)
@@ -222,7 +222,7 @@ def test_benchmark_rows_side_by_side():
     flops = [r.gflops_per_frame for r in rows]
     assert flops == sorted(flops) and flops[0] < flops[-1]  # each fused stage adds work
     # counted FLOPs scale with the pixel count: the full-width net at 192 x 640 is Monodepth2's 16 GFLOPs
-    from fusionmapping.models.bench_depth import count_gflops
+    from fusionmapping.evaluation.bench_depth import count_gflops
 
     net = FusionDepthNet(DepthNetConfig(fusion="none", height=64, width=64))
     assert count_gflops(net, torch.rand(1, 3, 64, 64)) * (192 * 640) / (64 * 64) == pytest.approx(16.0, rel=0.03)

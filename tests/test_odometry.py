@@ -17,9 +17,9 @@ from fusionmapping import cli
 from fusionmapping.data import open_sequence
 from fusionmapping.errors import DataError
 from fusionmapping.geometry import invert_T, make_T, rotation_about_z
-from fusionmapping.odometry import OdometryConfig, load_or_run_odometry, odometry_config_for, run_odometry
-from fusionmapping.odometry_cache import cache_key
-from fusionmapping.odometry_metrics import ate_m, kitti_drift
+from fusionmapping.odometry.kiss import OdometryConfig, load_or_run_odometry, odometry_config_for, run_odometry
+from fusionmapping.odometry.cache import cache_key
+from fusionmapping.odometry.metrics import ate_m, kitti_drift
 from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
 from kitti_fixtures import write_odometry
 
@@ -93,7 +93,7 @@ def test_an_empty_scan_is_bridged_not_fatal(street_sequence, caplog):
     scans = [street_sequence.load_points(i)[::3] for i in range(8)]
     scans[5] = np.zeros((0, 4), np.float32)
     seq = MemorySequence(scans, street_sequence.poses_world_velo[:8])
-    with caplog.at_level(logging.WARNING, logger="fusionmapping.odometry"):
+    with caplog.at_level(logging.WARNING, logger="fusionmapping.odometry.kiss"):
         poses, _ = run_odometry(seq, OdometryConfig(z_min_m=-LIDAR_HEIGHT_M + 0.25))
     assert "scan 5" in caplog.text and np.isfinite(poses).all()
     x = poses[:, 0, 3]
@@ -162,7 +162,7 @@ def test_corrupt_cache_is_detected_and_rebuilt(disk_sequence, damage, caplog):
             d["poses_world_velo"] = d["poses_world_velo"][:-1]
         with open(path, "wb") as f:
             np.savez(f, **d)
-    with caplog.at_level(logging.WARNING, logger="fusionmapping.odometry"):
+    with caplog.at_level(logging.WARNING, logger="fusionmapping.odometry.kiss"):
         again = load_or_run_odometry(open_sequence(disk_sequence, "07"))
     assert not again.cached
     assert "recomputing" in caplog.text and str(path) in caplog.text
@@ -251,7 +251,7 @@ def test_real_drive_runs_and_the_car_stops():
 # ---- fusionmapping bench ---------------------------------------------------------------------------
 
 def test_bench_rows_registration_and_json(capsys, monkeypatch, synth_sequence):
-    from fusionmapping import bench
+    from fusionmapping.evaluation import bench
 
     monkeypatch.setattr(bench, "STAGE_MODULES", [])   # the model stages (torch) are not under test here
     calls = []

@@ -30,7 +30,7 @@ def test_viewer_thresholds_are_the_pipelines():
 
 
 def test_viewer_labels_are_the_diagnostics_labels():
-    from fusionmapping.diagnostics import label_points
+    from fusionmapping.evaluation.diagnostics import label_points
     from fusionmapping.result import PointErrors
 
     from fm_viewer.state import Thresholds
@@ -56,7 +56,7 @@ def test_viewer_labels_are_the_diagnostics_labels():
 def test_one_laser_config_for_everywhere():
     """A synthetic sequence made with a 0.5-degree laser is sliced at 0.5 degrees by the
     pipeline, the bench and ``fm.laser_config_for`` alike."""
-    from fusionmapping.bench import BenchContext
+    from fusionmapping.evaluation.bench import BenchContext
     from fusionmapping.data import laser
 
     meta = {"lidar_height_m": 1.5, "laser_height_m": 0.9, "laser_resolution_deg": 0.5, "laser_fov_deg": 180.0}
@@ -76,8 +76,9 @@ def test_platform_height_has_one_value():
 
 
 def test_depth_cap_has_one_value():
-    from fusionmapping import metrics, pipeline
-    from fusionmapping.diagnostics import crop_map_to_view
+    from fusionmapping.evaluation import metrics
+    from fusionmapping import pipeline
+    from fusionmapping.evaluation.diagnostics import crop_map_to_view
 
     from fm_viewer.panels import depth_panel
 
@@ -89,7 +90,7 @@ def test_depth_cap_has_one_value():
 
 
 def test_checkpoint_names_come_from_one_function(tmp_path):
-    from fusionmapping.evaluate import EvalConfig, row_specs
+    from fusionmapping.evaluation.evaluate import EvalConfig, row_specs
 
     from fm_viewer.config import available_variants
     from fm_viewer.record import RecordConfig, default_variant
@@ -125,7 +126,7 @@ def test_no_checkpoint_name_is_built_by_hand():
 def test_variant_names_have_one_list():
     import typing
 
-    from fusionmapping.evaluate import ROWS
+    from fusionmapping.evaluation.evaluate import ROWS
     from fusionmapping.models.depth import FusionVariant
 
     from fm_viewer.bench import BenchConfig

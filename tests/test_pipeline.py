@@ -79,7 +79,7 @@ def test_process_network_variant_errors_are_the_nearest_map_t_point_in_view(seq,
     pipe, r = ef2_result
     n = len(r.pl_hat_velo)
     # errors: distance to the nearest point of Map_t in the camera's view (brute force)
-    from fusionmapping.diagnostics import crop_map_to_view
+    from fusionmapping.evaluation.diagnostics import crop_map_to_view
 
     near = crop_map_to_view(r.local_map.points_velo, seq.calib, margin_px=pipe.config.diagnostics.map_margin_px)
     assert 0 < len(near) < len(r.local_map.points_velo)
@@ -100,7 +100,7 @@ def test_process_network_variant_band_and_labels_are_the_diagnostics(seq, ef2_re
     H, W = seq.calib.height, seq.calib.width
     # one band score image: the labels' band, and what the viewer's live slider thresholds; it is
     # computed on F_est's network-resolution output and is close to the band of the upsampled depth
-    from fusionmapping.diagnostics import band_score, discontinuity_band, label_points
+    from fusionmapping.evaluation.diagnostics import band_score, discontinuity_band, label_points
 
     full, net = pipe.predict_depths(r.frame, r.laser)
     np.testing.assert_array_equal(full, r.depth_m)
@@ -209,8 +209,8 @@ def test_shipped_default_names_the_missing_file(monkeypatch, tmp_path):
 def test_bench_pipeline_rows_run_and_report_where_the_time_goes(seq):
     """The pipeline rows of `fusionmapping bench` (shipped weights, at their size and at 192x640)
     sweep real frames and break the time down by stage."""
-    from fusionmapping import bench
-    from fusionmapping.pipeline_bench import bench_stages
+    from fusionmapping.evaluation import bench
+    from fusionmapping.evaluation.bench_pipeline import bench_stages
 
     for kw in bench_stages():
         bench.register_stage(**kw)

@@ -146,7 +146,7 @@ def test_coverage_term_is_zero_on_the_map_and_pulls_toward_uncovered_surfaces():
     the nearest refined points toward that surface."""
     from scipy.spatial import cKDTree
 
-    from fusionmapping.train_refine import RefineFrame, coverage_loss
+    from fusionmapping.train.refine import RefineFrame, coverage_loss
 
     rng = np.random.default_rng(0)
     wall = np.c_[np.full(200, 10.0), rng.uniform(-5, 5, 200), rng.uniform(-1, 1, 200)].astype(np.float32)

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from _sensor_scene import kitti_calib
 from fusionmapping.geometry import backproject_pixels, transform_points
-from fusionmapping.train_refine import RefineFrame, TrainRefineConfig, frame_loss, ray_targets
+from fusionmapping.train.refine import RefineFrame, TrainRefineConfig, frame_loss, ray_targets
 
 
 def _lift(calib, uv, depth):
@@ -70,7 +70,7 @@ def test_ray_loss_is_zero_at_the_target_and_pulls_points_along_their_ray():
 def test_assign_loss_is_the_mean_matched_distance_and_spreads_collapsed_points():
     """The transport term matches points one-to-one: two map surfaces, all refined points on one
     of them -> half must travel to the other (a nearest-point loss would call this perfect)."""
-    from fusionmapping.train_refine import assign_loss
+    from fusionmapping.train.refine import assign_loss
 
     rng = np.random.default_rng(0)
     a = np.c_[np.full(64, 10.0), rng.uniform(-2, 2, 64), rng.uniform(-1, 1, 64)].astype(np.float32)
@@ -92,7 +92,7 @@ def test_assign_loss_is_the_mean_matched_distance_and_spreads_collapsed_points()
 
 
 def test_assign_data_weights_follow_voxel_occupancy_inside_the_crop():
-    from fusionmapping.train_refine import assign_data
+    from fusionmapping.train.refine import assign_data
 
     calib = kitti_calib(640, 192)
     m = _wall_map(calib, 12.0)

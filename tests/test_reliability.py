@@ -223,8 +223,8 @@ def test_figures_and_record_skip_unreadable_frames(raw, tmp_path, capsys, caplog
 # ---- 2. outputs checked before work; a write error is one line ----------------------------------
 
 def test_outputs_under_a_file_fail_before_any_work(raw, tmp_path, capsys, monkeypatch):
-    import fusionmapping.evaluate as ev
-    import fusionmapping.figures_cli as fig
+    import fusionmapping.evaluation.evaluate as ev
+    import fusionmapping.evaluation.figures_cli as fig
     from fm_viewer import record
 
     root, d = raw
@@ -272,7 +272,7 @@ def test_output_checks_free_space_and_a_path_under_a_file(tmp_path):
 
 
 def test_eval_prints_its_table_when_writing_the_output_fails(raw, tmp_path, capsys, monkeypatch):
-    import fusionmapping.evaluate as ev
+    import fusionmapping.evaluation.evaluate as ev
 
     root, d = raw
     outdir = tmp_path / "results"
@@ -340,21 +340,20 @@ def _record_cmd(root: Path, sessions: Path, frames: str) -> list[str]:
             "--pose-source", "odometry"]
 
 
-@pytest.mark.slow
-def test_killed_recording_keeps_latest_replays_as_partial_and_resumes(raw, tmp_path):
-    from _session_data import read_rrd, rerun_cli
-
-    from fm_viewer.replay import recorded_frames, session_note
-
-    root, d = raw
-    sessions = tmp_path / "sessions"
-    env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
+@pytest.fixture(scope="module")
+def killed_recording(pristine, tmp_path_factory) -> tuple[Path, str, dict[str, str]]:
+    """A sessions folder holding one complete recording (``latest``) and one killed by SIGKILL after
+    two frames; returned as (sessions folder, the killed session's name, the subprocess env). Tests
+    work on copies (:func:`_copy_sessions`), so each sees this state."""
+    work = tmp_path_factory.mktemp("killed")
+    root = work / "raw"
+    shutil.copytree(pristine, root)
+    sessions = work / "sessions"
+    env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false", FM_CACHE_DIR=str(work / "cache"))
     first = subprocess.run(_record_cmd(root, sessions, "0:1") + ["--no-compute-emd"], cwd=ROOT, env=env,
                            capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     complete = Path(first.stdout.strip().splitlines()[-1])
-    assert (sessions / "latest").resolve() == complete.resolve()
-
     proc = subprocess.Popen(_record_cmd(root, sessions, ":"), cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)           # with EMD: about a second per real frame
     deadline = time.monotonic() + 240
@@ -374,16 +373,40 @@ def test_killed_recording_keeps_latest_replays_as_partial_and_resumes(raw, tmp_p
     finally:
         proc.wait(timeout=10)
     assert proc.returncode == -signal.SIGKILL
-    run = json.loads((killed / "run.json").read_text())
-    assert run["status"] == "recording"
-    assert (sessions / "latest").resolve() == complete.resolve()     # latest never saw the broken one
+    return sessions, killed.name, env
 
+
+def _copy_sessions(killed_recording, tmp_path: Path) -> tuple[Path, Path, Path, dict[str, str]]:
+    """(sessions copy, its complete session, its killed session, env); ``latest`` is a relative link."""
+    sessions, name, env = killed_recording
+    copy = tmp_path / "sessions"
+    shutil.copytree(sessions, copy, symlinks=True)
+    complete = (copy / "latest").resolve()
+    return copy, complete, copy / name, env
+
+
+@pytest.mark.slow
+def test_killed_recording_keeps_latest_and_replays_as_partial(killed_recording, tmp_path):
+    from fm_viewer.replay import recorded_frames, session_note
+
+    sessions, complete, killed, _ = _copy_sessions(killed_recording, tmp_path)
+    assert complete != killed.resolve() and json.loads((complete / "run.json").read_text())["status"] == "complete"
+    run = json.loads((killed / "run.json").read_text())
+    assert run["status"] == "recording"                              # latest never saw the broken one
     held = recorded_frames(killed / "session.rrd")
     done = json.loads((killed / "metrics.json").read_text())["num_frames"]
     assert set(range(done)) <= set(held) and len(held) < NUM
     note = session_note(killed / "session.rrd")
     assert f"holds {len(held)} frame(s) of the {NUM} requested" in note and "--resume" in note
 
+
+@pytest.mark.slow
+def test_record_resume_completes_a_killed_recording_once(killed_recording, tmp_path):
+    from _session_data import read_rrd, rerun_cli
+
+    from fm_viewer.replay import session_note
+
+    sessions, _, killed, env = _copy_sessions(killed_recording, tmp_path)
     resumed = subprocess.run([sys.executable, "-m", "fm_viewer.cli", "record", "--resume", str(killed),
                               "--no-progress"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)
     assert resumed.returncode == 0, resumed.stderr

@@ -12,11 +12,11 @@ from fusionmapping.errors import ConfigError, DataError
 
 
 def _command_configs() -> dict[str, type]:
-    from fusionmapping.bench import BenchCommand
+    from fusionmapping.evaluation.bench import BenchCommand
     from fusionmapping.commands import InfoConfig
-    from fusionmapping.evaluate import EvalConfig
-    from fusionmapping.figures_cli import FiguresConfig
-    from fusionmapping.odometry_cli import OdometryCommand
+    from fusionmapping.evaluation.evaluate import EvalConfig
+    from fusionmapping.evaluation.figures_cli import FiguresConfig
+    from fusionmapping.odometry.cli import OdometryCommand
 
     from fm_viewer.bench import BenchConfig
     from fm_viewer.cli import ServeConfig

@@ -112,7 +112,7 @@ def _depth_with_edge(h: int = 40, w: int = 60) -> np.ndarray:
 @pytest.mark.parametrize("dilate", [0, 1, 2])
 @pytest.mark.parametrize("windows", [(5,), (5, 9)])
 def test_band_score_threshold_equals_fusionmapping_band(thr, dilate, windows):
-    from fusionmapping.diagnostics import DiagnosticsConfig, band_score, discontinuity_band
+    from fusionmapping.evaluation.diagnostics import DiagnosticsConfig, band_score, discontinuity_band
 
     depth = _depth_with_edge()
     cfg = DiagnosticsConfig(windows_px=windows, band_rel_residual=thr, band_dilate_px=dilate,
@@ -124,8 +124,8 @@ def test_band_score_threshold_equals_fusionmapping_band(thr, dilate, windows):
 
 
 def test_live_labels_match_fusionmapping_at_its_thresholds():
-    from fusionmapping.diagnostics import DiagnosticsConfig, band_score, discontinuity_band
-    from fusionmapping.diagnostics import label_points as fm_label_points
+    from fusionmapping.evaluation.diagnostics import DiagnosticsConfig, band_score, discontinuity_band
+    from fusionmapping.evaluation.diagnostics import label_points as fm_label_points
     from fusionmapping.result import PointErrors
 
     rng = np.random.default_rng(0)

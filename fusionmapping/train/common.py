@@ -20,7 +20,7 @@ import torch
 import tyro
 
 from .datasets import LaserSource
-from .errors import ConfigError, DataError
+from ..errors import ConfigError, DataError
 
 logger = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ class DataConfig:
     max_frames: int | None = None
     """Use only the first N frames of the sequence (None: all)."""
     source: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Training sources ``ROOT:SEQ[:A:B][@W]`` (repeatable; see :mod:`fusionmapping.sources`),
+    """Training sources ``ROOT:SEQ[:A:B][@W]`` (repeatable; see :mod:`fusionmapping.train.sources`),
     instead of ``--data-root/--sequence``: several sequences, roots and layouts at once."""
     sources_file: Path | None = None
     """A text file of sources, one ``ROOT:SEQ[:A:B][@W]`` per line (``#`` comments)."""
@@ -49,8 +49,8 @@ class DataConfig:
     out of the photometric loss (kept for the LiDAR term when it is on)."""
 
     def specs(self):
-        """The :class:`~fusionmapping.sources.SourceSpec` list this config trains on."""
-        from .data.selection import SequenceArgs, resolve_sequence
+        """The :class:`~fusionmapping.train.sources.SourceSpec` list this config trains on."""
+        from ..data.selection import SequenceArgs, resolve_sequence
         from .sources import SourceSpec, parse_source, read_sources_file
 
         listed = [parse_source(t) for t in self.source]
@@ -110,7 +110,7 @@ def barrier(dist: Dist) -> None:
 
 
 def open_training_sources(config: DataConfig, report: Callable[[str], None] = logger.info):
-    """The opened :class:`~fusionmapping.sources.TrainingSource` of every source of ``config``."""
+    """The opened :class:`~fusionmapping.train.sources.TrainingSource` of every source of ``config``."""
     from .sources import open_source
 
     opened = []
@@ -130,7 +130,7 @@ def camera_poses(sequence, source: Literal["odometry", "gt"]) -> np.ndarray:
             raise DataError(sequence.root, f"sequence {sequence.name!r} has no ground-truth poses; "
                                            "use --poses odometry")
         return np.asarray(poses_velo, dtype=np.float64) @ sequence.calib.T_velo_cam2
-    from .odometry import OdometryConfig, load_or_run_odometry
+    from ..odometry.kiss import OdometryConfig, load_or_run_odometry
 
     return np.asarray(load_or_run_odometry(sequence, OdometryConfig()).poses_world_cam2, dtype=np.float64)
 

@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import ConfigError, DataError
+from ..errors import ConfigError, DataError
 
 SOURCE_SYNTAX = "ROOT:SEQ[:A:B][@W]"
 
@@ -103,11 +103,11 @@ class TrainingSource:
 
 def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingSource:
     """Open a source's sequence, get its poses, and choose the frames training may use."""
-    from .data import open_sequence
-    from .data.readable import FrameSkips, readable_frames
-    from .data.splits import evaluation_only
-    from .data.selection import parse_frames
-    from .train_common import camera_poses
+    from ..data import open_sequence
+    from ..data.readable import FrameSkips, readable_frames
+    from ..data.splits import evaluation_only
+    from ..data.selection import parse_frames
+    from .common import camera_poses
 
     sequence = open_sequence(spec.root, spec.sequence)
     n = len(sequence)

@@ -2,7 +2,7 @@
 
 Called by ``fusionmapping bench`` (rows of a table) and usable alone::
 
-    python -c "from fusionmapping.models.bench_depth import benchmark_depth_variants as b; \\
+    python -c "from fusionmapping.evaluation.bench_depth import benchmark_depth_variants as b; \\
                [print(r) for r in b()]"
 
 The variants are timed round-robin (none, ef1, ef2, ef3, none, ...), so a load change on a
@@ -25,8 +25,8 @@ from typing import Any, Sequence
 
 import torch
 
-from .depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet
-from .resnet import ResNetName
+from ..models.depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet
+from ..models.resnet import ResNetName
 
 
 @dataclass(frozen=True)

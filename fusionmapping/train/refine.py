@@ -54,16 +54,16 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .data.localmap import LocalMapConfig, build_local_map
-from .checkpoint_paths import checkpoint_path
-from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
-from .errors import ConfigError, DataError, FusionMappingError
-from .diagnostics import crop_map_to_view
-from .io import atomic_write_json
-from .models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
+from ..data.localmap import LocalMapConfig, build_local_map
+from ..checkpoint_paths import checkpoint_path
+from ..defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
+from ..errors import ConfigError, DataError, FusionMappingError
+from ..evaluation.diagnostics import crop_map_to_view
+from ..io import atomic_write_json
+from ..models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
     refine_loss, save_refine_checkpoint
 from .sources import sample_probabilities
-from .train_common import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
+from .common import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
     seed_everything, batch_indices, open_training_sources
 
 logger = logging.getLogger(__name__)
@@ -209,7 +209,7 @@ class TrainRefineResult:
 
 def supervised(points: np.ndarray, map_points: np.ndarray, crop_radius_m: float, fov_margin_deg: float) -> np.ndarray:
     """(N,) bool: points Map_t can supervise (inside its crop radius and the LiDAR's vertical FOV)."""
-    from .metrics import elevation_deg, fov_top_deg
+    from ..evaluation.metrics import elevation_deg, fov_top_deg
 
     keep = np.linalg.norm(points, axis=1) <= crop_radius_m
     if len(map_points):
@@ -220,7 +220,7 @@ def supervised(points: np.ndarray, map_points: np.ndarray, crop_radius_m: float,
 def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_velo: np.ndarray,
                    indices: list[int], report: Callable[[str], None] = logger.info) -> list[RefineFrame]:
     """hat PL_t (frozen F_est), features and Map_t of each training frame."""
-    from .pipeline import Pipeline, PipelineConfig, backproject_depth
+    from ..pipeline import Pipeline, PipelineConfig, backproject_depth
 
     pipe = Pipeline(depth_net, None, config=PipelineConfig(laser_source=config.data.laser,
                                                            max_depth_m=config.max_depth_m,
@@ -280,8 +280,8 @@ def ray_targets(pl_uv: np.ndarray, map_velo: np.ndarray, calib, radius_px: float
     of the nearest pixel of the projected Map_t (nearest return per pixel) within ``radius_px``."""
     from scipy.ndimage import distance_transform_edt
 
-    from .metrics import project_lidar_depth
-    from .pipeline import lift_pixels
+    from ..evaluation.metrics import project_lidar_depth
+    from ..pipeline import lift_pixels
 
     md = project_lidar_depth(map_velo, calib)
     if not (md > 0).any():
@@ -297,8 +297,8 @@ def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib, voxel_m: float = 0.
     """Transport-term data of one frame: Map_t cut to the 3D-metric crop and voxelised (V, 3), and
     each hat point's sampling weight (N,): 1 / (hat points in its voxel) inside the crop (the
     lidar-FOV cut included), else 0, so weighted draws follow the voxelised cloud the EMD samples."""
-    from .data.localmap import voxel_downsample
-    from .metrics import CloudEvalConfig, crop_cloud, crop_mask, elevation_deg, fov_top_deg
+    from ..data.localmap import voxel_downsample
+    from ..evaluation.metrics import CloudEvalConfig, crop_cloud, crop_mask, elevation_deg, fov_top_deg
 
     cfg = CloudEvalConfig()
     tgt = crop_cloud(map_velo, cfg, calib)
@@ -422,8 +422,8 @@ def train_refine(config: TrainRefineConfig, *, sequence=None, poses_world_velo: 
 def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> TrainRefineResult:
     from tqdm import tqdm
 
-    from .checkpoint import load_checkpoint
-    from .models.depth import load_depth_checkpoint
+    from ..checkpoint import load_checkpoint
+    from ..models.depth import load_depth_checkpoint
 
     if config.threads is not None:
         torch.set_num_threads(config.threads)
@@ -453,7 +453,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
             barrier(dist)
     else:
         if poses_velo is None:
-            from .train_common import camera_poses
+            from .common import camera_poses
 
             poses_velo = camera_poses(sequence, config.data.poses) @ sequence.calib.T_cam2_velo
         n = len(sequence) if config.data.max_frames is None else min(len(sequence), config.data.max_frames)

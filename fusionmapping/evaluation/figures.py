@@ -1,4 +1,4 @@
-"""Paper-style figures (PNG + PDF), headless; ``fusionmapping figures`` (:mod:`fusionmapping.figures_cli`).
+"""Paper-style figures (PNG + PDF), headless; ``fusionmapping figures`` (:mod:`fusionmapping.evaluation.figures_cli`).
 
 ``fusionmapping figures [--data-root ROOT --sequence ID] --frames 12,40 --out DIR
 [--variants none ef2+refine laser-only]`` runs the pipeline for each frame and variant and writes
@@ -22,7 +22,7 @@ from :data:`PALETTE` and :data:`LABELS`, the same for every figure.
 
 Library use: each ``figure_*`` function takes FusionResults and returns a matplotlib Figure;
 :func:`save_figure` writes it as PNG and PDF atomically. matplotlib is imported lazily with the
-Agg backend, so ``import fusionmapping.figures`` is cheap and never needs a display.
+Agg backend, so ``import fusionmapping.evaluation.figures`` is cheap and never needs a display.
 """
 
 from __future__ import annotations
@@ -35,15 +35,15 @@ from typing import TYPE_CHECKING, Sequence as Seq
 
 import numpy as np
 
-from .errors import ConfigError
-from .geometry import project, transform_points
-from .io import atomic_write_bytes
+from ..errors import ConfigError
+from ..geometry import project, transform_points
+from ..io import atomic_write_bytes
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from .result import FusionResult
+    from ..result import FusionResult
 
 logger = logging.getLogger(__name__)
 

@@ -12,11 +12,11 @@ GPUs, gloo on CPU); ``--batch-size`` is per process::
 
 Data: ``--data-root/--sequence`` (default: the bundled synthetic sequence), or any number of
 weighted sources over several roots and layouts (``--source ROOT:SEQ[:A:B][@W]``, repeatable, or
-``--sources-file``; :mod:`fusionmapping.sources`), evaluation-only and unreadable frames left out;
+``--sources-file``; :mod:`fusionmapping.train.sources`), evaluation-only and unreadable frames left out;
 camera poses from LiDAR odometry (``--poses odometry``, KISS-ICP, cached) or the sequence's
 ground truth (``--poses gt``). The loss is the photometric one of the paper, optionally with a
-sparse LiDAR term and a 3D-Mask term (:mod:`fusionmapping.losses`); ``--color-jitter`` and
-``--flip`` augment (:mod:`fusionmapping.augment`). The run folder holds ``config.json`` (the resolved config), ``run.json``
+sparse LiDAR term and a 3D-Mask term (:mod:`fusionmapping.train.losses`); ``--color-jitter`` and
+``--flip`` augment (:mod:`fusionmapping.train.augment`). The run folder holds ``config.json`` (the resolved config), ``run.json``
 (world size, devices, measured cost, final loss) and ``checkpoints/last.pt`` (written
 atomically every ``--checkpoint-every`` steps and at the end; it carries the model config, the
 optimizer state and the step).
@@ -45,13 +45,13 @@ import torch
 import tyro
 
 from .augment import AugmentConfig, augment_batch
-from .data.laser import laser_config_for
+from ..data.laser import laser_config_for
 from .datasets import DepthBatch, DepthDataset, LaserMask, MaskFn, MixedDepthDataset, collate_depth
-from .errors import ConfigError, FusionMappingError
-from .io import atomic_write_json
+from ..errors import ConfigError, FusionMappingError
+from ..io import atomic_write_json
 from .losses import DepthLossConfig, LossTerms, self_supervised_loss
-from .models.depth import DEPTH_CHECKPOINT_KIND, DepthNetConfig, FusionDepthNet
-from .train_common import DataConfig, Dist, barrier, batch_indices, camera_poses, check_resumable, init_distributed, \
+from ..models.depth import DEPTH_CHECKPOINT_KIND, DepthNetConfig, FusionDepthNet
+from .common import DataConfig, Dist, barrier, batch_indices, camera_poses, check_resumable, init_distributed, \
     jsonable, open_training_sources, replicas_in_sync, seed_everything
 
 logger = logging.getLogger(__name__)
@@ -271,7 +271,7 @@ def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, repor
 
 def _open_run(config: TrainDepthConfig):
     """``(run_dir, checkpoint path, checkpoint to resume or None)``, refusing to clobber a run."""
-    from .checkpoint import load_checkpoint
+    from ..checkpoint import load_checkpoint
 
     run_dir = Path(config.run_dir) if config.run_dir is not None else Path("sessions") / f"train-depth-{config.model.fusion}"
     ckpt_path = run_dir / "checkpoints" / "last.pt"
@@ -328,7 +328,7 @@ def _build_model(config: TrainDepthConfig, dist: Dist, ckpt):
     if ckpt is None:
         _load_encoder_weights(model, config)
     if config.init_from is not None and ckpt is None:
-        from .models.depth import load_depth_checkpoint
+        from ..models.depth import load_depth_checkpoint
 
         start, _ = load_depth_checkpoint(config.init_from, channels_last=False)
         size = {"height": None, "width": None}
@@ -351,15 +351,15 @@ def _build_model(config: TrainDepthConfig, dist: Dist, ckpt):
 
 def _load_encoder_weights(model: FusionDepthNet, config: TrainDepthConfig) -> None:
     """Start the image branch from ``--encoder-weights`` or, with ``--pretrained``, ImageNet."""
-    from .models.mobilenet import load_mobilenet_state_dict
-    from .models.resnet import load_torchvision_state_dict
+    from ..models.mobilenet import load_mobilenet_state_dict
+    from ..models.resnet import load_torchvision_state_dict
 
     path = config.encoder_weights
     if path is None and config.pretrained:
         if config.model.encoder != "mobilenetv2":
             raise ConfigError(f"--pretrained fetches ImageNet weights for mobilenetv2 only; for {config.model.encoder} "
                               "pass a torchvision state dict with --encoder-weights")
-        from .models.pretrained import mobilenetv2_imagenet_weights
+        from ..models.pretrained import mobilenetv2_imagenet_weights
 
         path = mobilenetv2_imagenet_weights()
     if path is None:

@@ -7,9 +7,9 @@ poses with the calibration::
 
     T_world_cam2_t = T_world_velo_t @ inv(T_cam2_velo)
 
-Runs are cached in ``cache_dir()/odometry/`` (:mod:`fusionmapping.odometry_cache`, never inside
-the data root). Drift and ATE against ground truth are in :mod:`fusionmapping.odometry_metrics`,
-the ``fusionmapping odometry`` command in :mod:`fusionmapping.odometry_cli`.
+Runs are cached in ``cache_dir()/odometry/`` (:mod:`fusionmapping.odometry.cache`, never inside
+the data root). Drift and ATE against ground truth are in :mod:`fusionmapping.odometry.metrics`,
+the ``fusionmapping odometry`` command in :mod:`fusionmapping.odometry.cli`.
 """
 
 from __future__ import annotations
@@ -24,11 +24,11 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import ConfigError, DataError
-from .geometry import invert_T
-from .data.readable import FrameSkips
-from .data.types import Sequence
-from .odometry_cache import cache_key, cache_path_for, read_cache, write_cache
+from ..errors import ConfigError, DataError
+from ..geometry import invert_T
+from ..data.readable import FrameSkips
+from ..data.types import Sequence
+from .cache import cache_key, cache_path_for, read_cache, write_cache
 
 logger = logging.getLogger(__name__)
 

@@ -48,9 +48,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .defaults import MAX_DEPTH_M
-from .knn import KnnIndex
-from .result import PointErrors
+from ..defaults import MAX_DEPTH_M
+from ..knn import KnnIndex
+from ..result import PointErrors
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 """3 x 3 cross: one dilation step grows the band by one pixel in u or v."""

@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .io import atomic_write, cache_dir
+from ..io import atomic_write, cache_dir
 
 if TYPE_CHECKING:
-    from .data.types import Sequence
-    from .odometry import OdometryConfig
+    from ..data.types import Sequence
+    from .kiss import OdometryConfig
 
-logger = logging.getLogger("fusionmapping.odometry")
+logger = logging.getLogger("fusionmapping.odometry.kiss")
 
 CACHE_VERSION = 1
 """Format of the cache files; a file of another version is recomputed."""

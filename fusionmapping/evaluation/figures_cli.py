@@ -1,5 +1,5 @@
 """``fusionmapping figures``: run the pipeline over frames and variants and write the paper's
-kinds of figures (:mod:`fusionmapping.figures`) as PNG and PDF, with ``figures.json`` listing them.
+kinds of figures (:mod:`fusionmapping.evaluation.figures`) as PNG and PDF, with ``figures.json`` listing them.
 """
 
 from __future__ import annotations
@@ -13,16 +13,16 @@ from typing import TYPE_CHECKING, Any, Literal, Sequence as Seq
 
 import numpy as np
 
-from .data.readable import FrameSkips
-from .data.selection import SequenceFramesArgs, open_selected, parse_frames
-from .checkpoint_paths import VARIANTS
-from .errors import ConfigError, DataError
-from .io import atomic_write_json, check_output_dir
+from ..data.readable import FrameSkips
+from ..data.selection import SequenceFramesArgs, open_selected, parse_frames
+from ..checkpoint_paths import VARIANTS
+from ..errors import ConfigError, DataError
+from ..io import atomic_write_json, check_output_dir
 
 if TYPE_CHECKING:
 
-    from .data.types import Sequence
-    from .result import FusionResult
+    from ..data.types import Sequence
+    from ..result import FusionResult
 
 from .figures import (FIGURE_KINDS, PALETTE, Style, figure_grid, figure_gt_vs_prediction, figure_mask, metrics_text,
                       figure_problem, figure_refinement, save_figure)
@@ -74,8 +74,8 @@ def parse_variant(spec: str) -> tuple[str, bool]:
 
 def build_pipeline(spec: str, *, checkpoints_dir: Path | None = None, config=None):
     """The Pipeline of a variant spec, with checkpoints from ``checkpoints_dir`` (or shipped)."""
-    from .checkpoint_paths import checkpoint_path
-    from .pipeline import LASER_ONLY, Pipeline, PipelineConfig
+    from ..checkpoint_paths import checkpoint_path
+    from ..pipeline import LASER_ONLY, Pipeline, PipelineConfig
 
     base, refine = parse_variant(spec)
     config = config or PipelineConfig()
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
     import tyro
 
     cfg = tyro.cli(FiguresConfig, args=argv, prog=prog)
-    from .pipeline import PipelineConfig
+    from ..pipeline import PipelineConfig
 
     for v in cfg.variants:
         parse_variant(v)

@@ -15,8 +15,8 @@ sources ``t - 1`` and ``t + 1``:
   photometric loss (Monodepth2 leaves static frames out of training; here a static target still
   serves the LiDAR term when there is one, and is left out otherwise).
 
-Augmentation happens on whole batches (:mod:`fusionmapping.augment`). :class:`MixedDepthDataset`
-concatenates the datasets of several training sources (:mod:`fusionmapping.sources`).
+Augmentation happens on whole batches (:mod:`fusionmapping.train.augment`). :class:`MixedDepthDataset`
+concatenates the datasets of several training sources (:mod:`fusionmapping.train.sources`).
 """
 
 from __future__ import annotations
@@ -25,14 +25,14 @@ from collections import OrderedDict
 from dataclasses import dataclass, fields
 from typing import Callable, Literal
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
-from .data.types import Calibration, Frame, Sequence
-from .errors import DataError
-from .geometry import invert_T, project, transform_points
+from ..data.types import Calibration, Frame, Sequence
+from ..errors import DataError
+from ..geometry import invert_T, project, transform_points
+from ..models.inputs import resize_image, to_unit_float
 
 LaserSource = Literal["extracted", "native"]
 MaskFn = Callable[[Frame, Calibration], np.ndarray]
@@ -83,27 +83,6 @@ def collate_depth(samples: list[DepthBatch]) -> DepthBatch:
     return DepthBatch(**out)
 
 
-def resize_image(image: np.ndarray, height: int, width: int) -> Tensor:
-    """(H0, W0, 3) uint8 RGB -> (3, height, width) uint8 tensor, area-resized.
-
-    The one resize used by training and inference, so both see the same pixels.
-    """
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) RGB image, got {image.shape}")
-    if image.shape[:2] != (height, width):
-        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
-
-
-def image_to_tensor(image: np.ndarray, height: int, width: int) -> Tensor:
-    """(H0, W0, 3) uint8 RGB -> (3, height, width) float32 in [0, 1] (see :func:`resize_image`)."""
-    return _to_float(resize_image(image, height, width))
-
-
-def _to_float(image_u8: Tensor) -> Tensor:
-    return image_u8.float().div_(255.0)
-
-
 def sparse_lidar_depth(points_velo: np.ndarray, calib: Calibration) -> np.ndarray:
     """(H, W) float32 camera-2 z-depth of the LiDAR points at ``calib``'s resolution (nearest
     point per pixel, 0 = none)."""
@@ -127,15 +106,15 @@ class LaserMask:
     """
 
     def __init__(self, *, source: LaserSource = "extracted", laser_config=None, mask_config=None):
-        from .data.mask import MaskConfig
+        from ..data.mask import MaskConfig
 
         self.source = source
         self.laser_config = laser_config
         self.mask_config = mask_config if mask_config is not None else MaskConfig()
 
     def __call__(self, frame: Frame, calib: Calibration) -> np.ndarray:
-        from .data.laser import LaserConfig, extract_laser_scan
-        from .data.mask import build_mask
+        from ..data.laser import LaserConfig, extract_laser_scan
+        from ..data.mask import build_mask
 
         if self.source == "native":
             if frame.gt_laser is None:
@@ -190,7 +169,7 @@ class DepthDataset(torch.utils.data.Dataset):
         self.poses_world_cam2 = poses
         self.height, self.width = int(height), int(width)
         if mask_fn is None:
-            from .data.laser import laser_config_for
+            from ..data.laser import laser_config_for
 
             mask_fn = LaserMask(laser_config=laser_config_for(sequence))
         self.mask_fn = mask_fn
@@ -246,11 +225,11 @@ class DepthDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> DepthBatch:
         t = int(self.targets[i])
         target = self._frame_tensors(t, is_target=True)
-        sources = torch.stack([_to_float(self._frame_tensors(t + o, is_target=False).image)
+        sources = torch.stack([to_unit_float(self._frame_tensors(t + o, is_target=False).image)
                                for o in self.source_offsets])
         P_t = self.poses_world_cam2[t]
         T = np.stack([invert_T(self.poses_world_cam2[t + o]) @ P_t for o in self.source_offsets])  # T_f_t
-        return DepthBatch(image=_to_float(target.image), sources=sources, K=target.K,
+        return DepthBatch(image=to_unit_float(target.image), sources=sources, K=target.K,
                           T_source_target=torch.from_numpy(T.astype(np.float32)),
                           mask_depth_m=target.mask, index=torch.tensor(t, dtype=torch.int64),
                           lidar_depth_m=target.lidar, photometric=torch.tensor(bool(self.moving[i])))

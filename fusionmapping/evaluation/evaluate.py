@@ -6,14 +6,14 @@ Rows (each names its checkpoint): ``laser-only`` (no network: 3D-Mask + ground p
 Per frame, every row sees the same frame, laser scan, 3D-Mask and Map_t (built once with the
 pipeline's odometry poses). Columns:
 
-* 2D (:func:`fusionmapping.metrics.depth_metrics`): Eigen metrics of the predicted depth at
+* 2D (:func:`fusionmapping.evaluation.metrics.depth_metrics`): Eigen metrics of the predicted depth at
   image resolution against the frame's projected LiDAR (KITTI protocol, 80 m cap), metric
   (primary) and median-scaled; over all ground-truth pixels and over the pixels outside the
   3D-Mask; on synthetic sequences also against the dense ground-truth depth. The refinement
   row moves 3D points, not the depth image: its 2D cells are NA, as in the paper.
-* 3D (:mod:`fusionmapping.metrics` protocol): EMD and EFS of hat PL_t (tilde PL_t for the
+* 3D (:mod:`fusionmapping.evaluation.metrics` protocol): EMD and EFS of hat PL_t (tilde PL_t for the
   refinement row) against Map_t; and the share of points labelled long tail / misaligned
-  (:mod:`fusionmapping.diagnostics`).
+  (:mod:`fusionmapping.evaluation.diagnostics`).
 
 Numbers are means over frames (each frame weighs the same). Markdown to stdout, or one JSON
 object with ``--json``.
@@ -32,11 +32,11 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from .defaults import PSEUDO_LIDAR_STRIDE
-from .io import atomic_write_json, check_output_file
-from .data.readable import FrameSkips
-from .data.selection import SequenceFramesArgs, parse_frames, resolve_sequence
-from .errors import ConfigError, DataError
+from ..defaults import PSEUDO_LIDAR_STRIDE
+from ..io import atomic_write_json, check_output_file
+from ..data.readable import FrameSkips
+from ..data.selection import SequenceFramesArgs, parse_frames, resolve_sequence
+from ..errors import ConfigError, DataError
 from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
     project_lidar_depth
 
@@ -82,7 +82,7 @@ class EvalConfig(SequenceFramesArgs):
     stride: int = PSEUDO_LIDAR_STRIDE
     """Pseudo-LiDAR pixel stride (default: the pipeline's and train-refine's)."""
     emd_points: int = 1024
-    """EMD subsample size per cloud (see fusionmapping.metrics)."""
+    """EMD subsample size per cloud (see fusionmapping.evaluation.metrics)."""
     emd_draws: int = 3
     """EMD is averaged over this many subsamples per frame and cloud."""
     no_emd: bool = False
@@ -107,7 +107,7 @@ class RowSpec:
 def row_specs(cfg: EvalConfig) -> list[RowSpec]:
     """Checkpoint paths per row; a row whose *default* checkpoint is missing is skipped (with a
     reason), an explicitly given path that is missing is an error at load time."""
-    from .checkpoint_paths import checkpoint_path
+    from ..checkpoint_paths import checkpoint_path
 
     explicit = {"none": cfg.ckpt_none, "ef1": cfg.ckpt_ef1, "ef2": cfg.ckpt_ef2, "ef3": cfg.ckpt_ef3}
     specs = []
@@ -167,9 +167,9 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 
 def _evaluate(cfg: EvalConfig) -> dict:
-    from .data import open_sequence
+    from ..data import open_sequence
     from .diagnostics import label_points, point_errors
-    from .pipeline import Pipeline, PipelineConfig
+    from ..pipeline import Pipeline, PipelineConfig
 
     root, seq_id = resolve_sequence(cfg)
     seq = open_sequence(root, seq_id)

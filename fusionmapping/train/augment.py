@@ -1,4 +1,4 @@
-"""Training-time augmentation of :class:`~fusionmapping.datasets.DepthBatch` (Monodepth2's).
+"""Training-time augmentation of :class:`~fusionmapping.train.datasets.DepthBatch` (Monodepth2's).
 
 * **Colour jitter** (probability 0.5 per sample): brightness, contrast and saturation factors in
   [0.8, 1.2] and a hue rotation of up to +-0.1 turn, the same for the target and its sources. Only

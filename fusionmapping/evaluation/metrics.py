@@ -47,10 +47,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
-from .data.types import Calibration
-from .defaults import MAX_DEPTH_M
-from .geometry import project, transform_points
-from .knn import KnnIndex
+from ..data.types import Calibration
+from ..defaults import MAX_DEPTH_M
+from ..geometry import project, transform_points
+from ..knn import KnnIndex
 
 MIN_DEPTH_M = 1e-3
 
@@ -296,7 +296,7 @@ def cloud_metrics(pl_velo: np.ndarray, map_velo: np.ndarray, config: CloudEvalCo
     if compute_emd:
         a, b = src, tgt
         if config.emd_voxel_m is not None:
-            from .data.localmap import voxel_downsample
+            from ..data.localmap import voxel_downsample
 
             a, b = voxel_downsample(src, config.emd_voxel_m), voxel_downsample(tgt, config.emd_voxel_m)
         draws = [emd_m(a, b, num_points=config.num_points, seed=config.seed + 2 * d, min_points=config.min_points)

@@ -2,7 +2,7 @@
 
 Prints the frame count, the registration rate, whether the cache was used and, where
 ground-truth poses exist, KITTI-style drift (translational %, rotational deg/m over fixed path
-lengths) and ATE (:mod:`fusionmapping.odometry_metrics`).
+lengths) and ATE (:mod:`fusionmapping.odometry.metrics`).
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from typing import Annotated
 import numpy as np
 import tyro
 
-from .data.selection import SequenceArgs, open_selected
-from .data.types import Sequence
-from .io import atomic_write, check_output_file
-from .odometry import OdometryConfig, OdometryResult, load_or_run_odometry
-from .odometry_metrics import ate_m, kitti_drift, path_distances_m
+from ..data.selection import SequenceArgs, open_selected
+from ..data.types import Sequence
+from ..io import atomic_write, check_output_file
+from .kiss import OdometryConfig, OdometryResult, load_or_run_odometry
+from .metrics import ate_m, kitti_drift, path_distances_m
 
 
 @dataclass
@@ -29,7 +29,7 @@ class OdometryCommand(SequenceArgs):
     """Run kiss-icp LiDAR odometry over a sequence's 3D scans (cached in the user cache).
 
     Settings left unset come from the sequence's platform preset (real KITTI: kiss-icp's
-    defaults; synthetic: ground/ceiling dropped; see fusionmapping.odometry.odometry_config_for).
+    defaults; synthetic: ground/ceiling dropped; see fusionmapping.odometry.kiss.odometry_config_for).
 
     Example: fusionmapping odometry --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
     """

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .models.depth import DepthOutput
+from ..models.depth import DepthOutput
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class DepthLossConfig:
     paper). It uses nothing beyond F_est's own input; fused variants only."""
 
     def __post_init__(self) -> None:
-        from .errors import ConfigError
+        from ..errors import ConfigError
 
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ConfigError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")

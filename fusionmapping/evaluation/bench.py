@@ -10,7 +10,7 @@ imports each and registers what its ``bench_stages()`` returns (a list of keywor
 for :func:`register_stage`), or the module calls :func:`register_stage` (or the :func:`stage`
 decorator) itself at import time::
 
-    from fusionmapping.bench import register_stage
+    from fusionmapping.evaluation.bench import register_stage
 
     def _depth_setup(ctx):
         net, image = ..., ctx.frame().image
@@ -32,10 +32,10 @@ from typing import Any, Callable
 import numpy as np
 import tyro
 
-from .data import open_sequence
-from .data.selection import SequenceArgs, resolve_sequence
-from .data.types import Frame, LaserScan, Sequence
-from .errors import ConfigError, frame_out_of_range
+from ..data import open_sequence
+from ..data.selection import SequenceArgs, resolve_sequence
+from ..data.types import Frame, LaserScan, Sequence
+from ..errors import ConfigError, frame_out_of_range
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +63,7 @@ class Stage:
 STAGES: list[Stage] = []
 """The registered stages, in table order."""
 
-STAGE_MODULES: list[str] = ["fusionmapping.pipeline_bench"]
+STAGE_MODULES: list[str] = ["fusionmapping.evaluation.bench_pipeline"]
 """Modules imported by ``fusionmapping bench`` before it runs; each adds rows through a
 ``bench_stages() -> list[dict]`` function or its own :func:`register_stage` calls."""
 
@@ -110,24 +110,24 @@ class BenchContext:
         return self.memo("frame", lambda: self.sequence[self.frame_index])
 
     def laser_config(self):
-        from .data.laser import laser_config_for
+        from ..data.laser import laser_config_for
 
         return self.memo("laser_config", lambda: laser_config_for(self.sequence))
 
     def laser_scan(self) -> LaserScan:
-        from .data.laser import extract_laser_scan
+        from ..data.laser import extract_laser_scan
 
         return self.memo("laser_scan", lambda: extract_laser_scan(self.frame().points_velo, self.laser_config()))
 
     def scans(self) -> list[np.ndarray]:
         """Every scan of the sequence as kiss-icp gets it: (N, 3) float64, in memory."""
-        from .odometry import odometry_config_for, prepare_scan
+        from ..odometry.kiss import odometry_config_for, prepare_scan
 
         cfg = odometry_config_for(self.sequence)
         return self.memo("scans", lambda: [prepare_scan(self.sequence, i, cfg) for i in range(len(self.sequence))])
 
     def odometry(self):
-        from .odometry import load_or_run_odometry
+        from ..odometry.kiss import load_or_run_odometry
 
         return self.memo("odometry", lambda: load_or_run_odometry(self.sequence))
 
@@ -220,7 +220,7 @@ def _load_scan(ctx: BenchContext) -> Timed:
 
 @stage("laser_extraction", unit="frame", description="2D laser scan from the 3D scan (plane from the platform)")
 def _laser(ctx: BenchContext) -> Timed:
-    from .data.laser import extract_laser_scan
+    from ..data.laser import extract_laser_scan
 
     pts, cfg = ctx.frame().points_velo, ctx.laser_config()
     return lambda: extract_laser_scan(pts, cfg)
@@ -230,7 +230,7 @@ def _laser(ctx: BenchContext) -> Timed:
 def _laser_fit(ctx: BenchContext) -> Timed:
     from dataclasses import replace
 
-    from .data.laser import extract_laser_scan
+    from ..data.laser import extract_laser_scan
 
     pts, cfg = ctx.frame().points_velo, replace(ctx.laser_config(), ground_z_velo_m=None)
     return lambda: extract_laser_scan(pts, cfg)
@@ -238,7 +238,7 @@ def _laser_fit(ctx: BenchContext) -> Timed:
 
 @stage("mask_3d", unit="frame", description="3D-Mask at full image resolution")
 def _mask(ctx: BenchContext) -> Timed:
-    from .data.mask import build_mask
+    from ..data.mask import build_mask
 
     scan, calib = ctx.laser_scan(), ctx.sequence.calib
     return lambda: build_mask(scan, calib)
@@ -249,7 +249,7 @@ def _mask(ctx: BenchContext) -> Timed:
 def _odometry(ctx: BenchContext) -> Timed:
     from kiss_icp.kiss_icp import KissICP
 
-    from .odometry import odometry_config_for
+    from ..odometry.kiss import odometry_config_for
 
     scans = ctx.scans()
     if len(scans) < 2:
@@ -271,7 +271,7 @@ def _odometry(ctx: BenchContext) -> Timed:
 
 @stage("local_map", unit="frame", description="Map_t: 5 scans read, moved, cropped (kiss-icp poses)")
 def _local_map(ctx: BenchContext) -> Timed:
-    from .data.localmap import build_local_map
+    from ..data.localmap import build_local_map
 
     poses = ctx.odometry().poses_world_velo
     return lambda: build_local_map(ctx.sequence, ctx.frame_index, poses)
@@ -279,7 +279,7 @@ def _local_map(ctx: BenchContext) -> Timed:
 
 @stage("local_map_voxel", unit="frame", description="Map_t from scans in memory, 0.1 m voxel downsample")
 def _local_map_voxel(ctx: BenchContext) -> Timed:
-    from .data.localmap import LocalMapConfig, map_frame_indices, merge_scans
+    from ..data.localmap import LocalMapConfig, map_frame_indices, merge_scans
 
     poses = ctx.odometry().poses_world_velo
     cfg = LocalMapConfig(voxel_m=0.1)
@@ -350,7 +350,7 @@ def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
     frame = ctx.frame()
     depth_rows = []
     if cmd.depth_variants and not cmd.stages:
-        from .models.bench_depth import benchmark_depth_variants
+        from .bench_depth import benchmark_depth_variants
 
         h, w = cmd.depth_size
         for wm in cmd.depth_width_mult:
@@ -370,7 +370,7 @@ def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
               f"image {seq.calib.width}x{seq.calib.height}; median of {cmd.repeats} runs\n")
         print(format_table(rows))
         if depth_rows:
-            from .models.bench_depth import format_rows
+            from .bench_depth import format_rows
 
             for wm, rs in depth_rows:
                 print(f"\nF_est variants at {cmd.depth_size[0]}x{cmd.depth_size[1]}, width_mult {wm} "

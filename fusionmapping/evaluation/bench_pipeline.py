@@ -1,7 +1,7 @@
 """``fusionmapping bench`` rows of the pipeline: F_refine at full resolution, whole-pipeline sweeps,
 the Map_t nearest-point search (pykdtree against cKDTree) and the EMD / EFS metrics.
 
-Listed in :data:`fusionmapping.bench.STAGE_MODULES`; :func:`bench_stages` returns the rows.
+Listed in :data:`fusionmapping.evaluation.bench.STAGE_MODULES`; :func:`bench_stages` returns the rows.
 """
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import itertools
 import numpy as np
 import torch
 
-from .data.mask import build_mask
-from .data.types import LaserScan
-from .errors import ConfigError
-from .knn import KnnIndex
-from .pipeline import (Pipeline, PipelineConfig, backproject_depth, default_depth_checkpoint,
+from ..data.mask import build_mask
+from ..data.types import LaserScan
+from ..errors import ConfigError
+from ..knn import KnnIndex
+from ..pipeline import (Pipeline, PipelineConfig, backproject_depth, default_depth_checkpoint,
                        default_refine_checkpoint, laser_only_depth)
 
 
@@ -25,9 +25,9 @@ def _bench_nets(ctx, size: tuple[int, int] | None = None):
     convolutional: the cost is that of a network trained at ``size``, and its predictions, unlike
     fresh weights', have the error distribution of a trained network, which the map searches'
     cost depends on); a fresh ResNet-18 ef2 when nothing is shipped."""
-    from .checkpoint import load_checkpoint
-    from .models.depth import DepthNetConfig, FusionDepthNet
-    from .models.refine import load_refine_checkpoint
+    from ..checkpoint import load_checkpoint
+    from ..models.depth import DepthNetConfig, FusionDepthNet
+    from ..models.refine import load_refine_checkpoint
 
     def make():
         d_path, r_path = default_depth_checkpoint("ef2"), default_refine_checkpoint("ef2")
@@ -45,7 +45,7 @@ def _bench_nets(ctx, size: tuple[int, int] | None = None):
             refine = load_refine_checkpoint(r_path)[0]
             what += f" + shipped {r_path.name}"
         else:
-            from .models.refine import RefineNet
+            from ..models.refine import RefineNet
 
             refine = RefineNet().eval()
             what += " + F_refine (default widths, fresh weights)"
@@ -67,7 +67,7 @@ def _bench_hat(ctx) -> tuple[np.ndarray, np.ndarray, LaserScan]:
 
 
 def _bench_refine(ctx):
-    from .models.refine import refine_points
+    from ..models.refine import refine_points
 
     pl, uv, laser = _bench_hat(ctx)
     refine = _bench_nets(ctx)[1]
@@ -129,7 +129,7 @@ def _bench_map_errors(library: str):
 
 def bench_stages() -> list[dict]:
     """Benchmark rows of this module as keyword arguments of
-    :func:`fusionmapping.bench.register_stage` (``for kw in bench_stages(): register_stage(**kw)``)."""
+    :func:`fusionmapping.evaluation.bench.register_stage` (``for kw in bench_stages(): register_stage(**kw)``)."""
     return [
         dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
              description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
