@@ -29,15 +29,7 @@ from . import panels as P
 from .state import NO_MODEL, FrameKey
 
 if TYPE_CHECKING:
-    from fusionmapping import Calibration
-    from fusionmapping import Frame
-    from fusionmapping import FusionResult
-    from fusionmapping import LaserScan
-    from fusionmapping import LocalMap
-    from fusionmapping import Mask3D
-    from fusionmapping import Pipeline
-    from fusionmapping import PointErrors
-    from fusionmapping import Sequence
+    from fusionmapping import Calibration, Frame, FusionResult, LaserScan, LocalMap, Mask3D, Pipeline, PointErrors, Sequence
 
 logger = logging.getLogger(__name__)
 

@@ -26,10 +26,7 @@ import fusionmapping as fm
 from . import rr_log
 
 if TYPE_CHECKING:
-    from fusionmapping import FrameSkips
-    from fusionmapping import FusionResult
-    from fusionmapping import Pipeline
-    from fusionmapping import Sequence
+    from fusionmapping import FrameSkips, FusionResult, Pipeline, Sequence
 
 from .session import (METRICS_NAME, RRD_NAME, RUN_NAME, PriorRecording,
                       SessionSummary, new_session_dir, record_session)

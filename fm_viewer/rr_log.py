@@ -41,8 +41,7 @@ import rerun.blueprint as rrb
 import fusionmapping as fm
 
 if TYPE_CHECKING:
-    from fusionmapping import Calibration
-    from fusionmapping import FusionResult
+    from fusionmapping import Calibration, FusionResult
 
 APPLICATION_ID = "fusionmapping"
 """Rerun application id: the default blueprint is stored per application id."""

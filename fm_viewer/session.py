@@ -41,8 +41,7 @@ import fusionmapping as fm
 from . import rr_log
 
 if TYPE_CHECKING:
-    from fusionmapping import FrameSkips
-    from fusionmapping import FusionResult
+    from fusionmapping import FrameSkips, FusionResult
 
 logger = logging.getLogger(__name__)
 
