@@ -49,7 +49,7 @@ from .gui.status import StatusArea, status_text
 from .scene import SceneLayers
 from .state import (
     NO_MODEL, BookmarkStore, FrameKey, MetricsHistory,
-    PickResult, Thresholds, ViewerState, now_s,
+    PickResult, Thresholds, ViewerState, assign, now_s,
 )
 from .worker import Failure, LRUCache, Precomputer
 
@@ -289,10 +289,10 @@ class ViewerApp:
         self.update_state(lambda s: s.layers.__setitem__(name, visible))
 
     def set_variant(self, variant: str) -> None:
-        self.update_state(lambda s: setattr(s, "variant", variant))
+        self.update_state(lambda s: assign(s, variant=variant))
 
     def set_thresholds(self, th: Thresholds) -> None:
-        self.update_state(lambda s: setattr(s, "thresholds", th))
+        self.update_state(lambda s: assign(s, thresholds=th))
 
     def retry_failed(self) -> None:
         with self._lock:
@@ -493,7 +493,7 @@ class ViewerApp:
         res = picked_point(*hit, op.state.playback.frame, op.state,
                            bundle if isinstance(bundle, FrameBundle) else None)
         self.inspect_gui.show(res)
-        self.update_state(lambda s: setattr(s, "pick", res))
+        self.update_state(lambda s: assign(s, pick=res))
         return res
 
     # ------------------------------------------------------------------ bookmarks / recording

@@ -131,6 +131,7 @@ def _wait(pred, timeout_s: float) -> bool:
 
 def run(cfg: BenchConfig) -> BenchResult:
     from .app import AppConfig, ViewerApp
+    from .state import assign
     from .cli import resolve_sequence
 
     root, seq_id = resolve_sequence(cfg)
@@ -181,8 +182,7 @@ def run(cfg: BenchConfig) -> BenchResult:
         res.points_per_cloud = shown
         # 3. playback over the cached frames (looping inside 0..n-1 via a shorter sequence view)
         for label, fps, speed in ((f"{cfg.fps:g} fps", cfg.fps, 1.0), ("fastest (60 fps x4)", 60.0, 4.0)):
-            app.update_state(lambda s: (setattr(s.playback, "base_fps", fps), setattr(s.playback, "speed", speed),
-                                setattr(s.playback, "loop", True), setattr(s.playback, "num_frames", n)))
+            app.update_state(lambda s: assign(s.playback, base_fps=fps, speed=speed, loop=True, num_frames=n))
             app.set_frame(0)
             _wait(lambda: app.drawn_key == st.key(0), 30)
             stalls0 = st.playback.stalls

@@ -17,7 +17,7 @@ import datetime as _dt
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Iterable, Literal, NamedTuple
 
@@ -506,6 +506,16 @@ class ViewerState:
         if name == "pl_tilde" and not self.refine:
             return False
         return bool(self.layers.get(name, False))
+
+
+def assign(obj: object, **values: object) -> None:
+    """Set fields of the dataclass ``obj`` by keyword; a name that is not one of its fields raises
+    TypeError (a GUI callback with a typo fails at once instead of adding an attribute)."""
+    unknown = set(values) - {f.name for f in fields(obj)}
+    if unknown:
+        raise TypeError(f"{type(obj).__name__} has no field(s) {sorted(unknown)}")
+    for name, value in values.items():
+        setattr(obj, name, value)
 
 
 def now_s() -> float:

@@ -17,7 +17,7 @@ from _session_data import NUM_FRAMES, SEQ_ID
 from viewer_helpers import REFINE_DZ_M, all_computed, free_port, synthetic_root, tiny_checkpoints
 
 from fm_viewer.app import AppConfig, ViewerApp
-from fm_viewer.state import NO_MODEL, FrameKey, Thresholds
+from fm_viewer.state import NO_MODEL, FrameKey, Thresholds, assign
 
 
 @pytest.fixture(scope="session")
@@ -102,7 +102,7 @@ def test_live_labels_counts_and_point_cap(model_app):
     st = app.opened.state
     # at the pipeline's thresholds, on hat PL_t (refinement off) with every point shown, the
     # viewer's live labels are exactly the pipeline's
-    app.update_state(lambda s: setattr(s, "refine", False))
+    app.update_state(lambda s: assign(s, refine=False))
     key = _drawn(app)
     assert not key.refine
     m = app.opened.worker.get(key).model
@@ -128,11 +128,11 @@ def test_live_labels_counts_and_point_cap(model_app):
     grown = len(app.scene.clouds["long_tail"].points) + len(app.scene.clouds["misaligned"].points)
     assert grown >= n_lt + n_mis and grown > 0     # a lower threshold labels at least as many
     # the point cap applies to what is sent, live
-    app.update_state(lambda s: setattr(s, "max_points", 1000))
+    app.update_state(lambda s: assign(s, max_points=1000))
     _drawn(app)
     sent = sum(len(app.scene.shown[k][0]) for k in ("pl_hat", "long_tail", "misaligned") if k in app.scene.shown)
     assert sent == 1000 and len(app.scene.clouds["map"].points) == 1000
-    app.update_state(lambda s: (setattr(s, "max_points", 200_000), setattr(s, "refine", True)))
+    app.update_state(lambda s: assign(s, max_points=200_000, refine=True))
     app.set_thresholds(Thresholds())
     _drawn(app)
 
@@ -140,7 +140,7 @@ def test_live_labels_counts_and_point_cap(model_app):
 @pytest.mark.slow
 def test_ab_mode_draws_the_second_variant(model_app):
     app = model_app
-    app.update_state(lambda s: (setattr(s, "ab_mode", True), setattr(s, "variant_b", "none")))
+    app.update_state(lambda s: assign(s, ab_mode=True, variant_b="none"))
     op = app.opened
     key_b = op.state.key(variant="none")
     assert _wait(lambda: op.worker.ready(key_b), 120)
@@ -153,7 +153,7 @@ def test_ab_mode_draws_the_second_variant(model_app):
                                   if b.model.tilde is not None else b.model.hat.points_velo)
     assert not np.array_equal(app.scene.clouds["pl_b"].points, app.scene.clouds["pl_hat"].points)
     assert "B: none" in app.metrics_gui.table.content and "A: ef2" in app.metrics_gui.table.content
-    app.update_state(lambda s: setattr(s, "ab_mode", False))
+    app.update_state(lambda s: assign(s, ab_mode=False))
     _drawn(app)
     assert not app.scene.clouds["pl_b"].visible
 
@@ -213,7 +213,7 @@ def test_points_stay_precise_far_from_the_origin(synth, tmp_path):
         bundle = op.worker.get(key)
         far = np.tile(np.eye(4), (NUM_FRAMES, 1, 1))
         far[:, :3, 3] = [5123.456, -3210.987, 12.345]
-        app.update_state(lambda s: setattr(s, "follow", False))
+        app.update_state(lambda s: assign(s, follow=False))
         # the render loop redraws with the sequence's own poses whenever the state changes: read
         # what this draw left while holding the draw lock, so that no redraw comes in between
         with app._draw_lock:
@@ -282,7 +282,7 @@ def test_failures_are_shown_and_the_server_keeps_serving(synth, ckpts, tmp_path)
         assert app.status_gui.errors_md.visible and "depth_ef2.pt" in app.status_gui.errors_md.content
         # a frame that fails mid-playback: shown, and playback goes on past it
         app.set_variant("none")
-        app.update_state(lambda s: setattr(s.playback, "loop", False))
+        app.update_state(lambda s: assign(s.playback, loop=False))
         app.toggle_play(True)
         assert _wait(lambda: app.opened.state.playback.frame == NUM_FRAMES - 1, 120), app.errors
         assert _wait(lambda: not app.opened.state.playback.playing, 10)

@@ -348,3 +348,14 @@ def test_mask_overlay_tints_masked_pixels_and_leaves_the_input_alone():
     assert out[15, 30, 1] > 80 and out[25, 30].max() == 0            # tinted inside, untouched outside
     assert tuple(out[20, 30]) != (0, 0, 0) and out[20, 30, 2] > 100  # lower boundary drawn (blue)
     assert P.mask_overlay(img, None, None, None, None, 30).shape == (15, 30, 3)
+
+
+def test_assign_sets_dataclass_fields_and_refuses_an_unknown_name():
+    from fm_viewer.state import Playback, assign
+
+    pb = Playback(num_frames=5)
+    assign(pb, speed=2.0, loop=False)
+    assert pb.speed == 2.0 and pb.loop is False
+    with pytest.raises(TypeError, match="speeed"):
+        assign(pb, speeed=3.0)
+    assert not hasattr(pb, "speeed")

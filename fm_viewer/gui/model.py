@@ -6,7 +6,7 @@ from typing import Any
 
 import viser
 
-from ..state import NO_MODEL, ViewerState
+from ..state import NO_MODEL, ViewerState, assign
 from . import Controller
 
 
@@ -19,16 +19,16 @@ class ModelTab:
             self.variant.on_update(lambda _: app.set_variant(self.variant.value))
 
             self.refine = gui.add_checkbox("Refinement (F_refine)", initial_value=refine)
-            self.refine.on_update(lambda _: app.update_state(lambda s: setattr(s, "refine", bool(self.refine.value))))
+            self.refine.on_update(lambda _: app.update_state(lambda s: assign(s, refine=bool(self.refine.value))))
 
             self.ab = gui.add_checkbox("A/B compare", initial_value=False,
                                        hint="show a second variant's cloud (orange) beside A")
-            self.ab.on_update(lambda _: app.update_state(lambda s: setattr(s, "ab_mode", bool(self.ab.value))))
+            self.ab.on_update(lambda _: app.update_state(lambda s: assign(s, ab_mode=bool(self.ab.value))))
 
             b_default = "none" if "none" in variants else variants[0]
             self.variant_b = gui.add_dropdown("Variant (B)", options, initial_value=b_default)
             self.variant_b.on_update(lambda _: app.update_state(
-                lambda s: setattr(s, "variant_b", self.variant_b.value)))
+                lambda s: assign(s, variant_b=self.variant_b.value)))
 
             self.retry = gui.add_button("Retry failed frames", icon=viser.Icon.REFRESH)
             self.retry.on_click(lambda _: app.retry_failed())

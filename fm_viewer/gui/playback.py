@@ -7,7 +7,7 @@ from typing import Any
 
 import viser
 
-from ..state import Playback
+from ..state import Playback, assign
 from . import Controller
 
 
@@ -26,15 +26,15 @@ class PlaybackFolder:
             self.speed = gui.add_slider("Speed", min=0.25, max=4.0, step=0.25, initial_value=1.0,
                                         hint="multiplier of the base frame rate")
             self.speed.on_update(lambda _: app.update_state(
-                lambda s: setattr(s.playback, "speed", float(self.speed.value))))
+                lambda s: assign(s.playback, speed=float(self.speed.value))))
 
             self.fps = gui.add_number("Base fps", initial_value=float(fps), min=1.0, max=60.0, step=1.0)
             self.fps.on_update(lambda _: app.update_state(
-                lambda s: setattr(s.playback, "base_fps", float(self.fps.value))))
+                lambda s: assign(s.playback, base_fps=float(self.fps.value))))
 
             self.loop = gui.add_checkbox("Loop", initial_value=True)
             self.loop.on_update(lambda _: app.update_state(
-                lambda s: setattr(s.playback, "loop", bool(self.loop.value))))
+                lambda s: assign(s.playback, loop=bool(self.loop.value))))
 
     def playback(self, num_frames: int) -> Playback:
         """A fresh :class:`Playback` of ``num_frames`` frames with the folder's settings."""

@@ -105,11 +105,9 @@ class TrainRefineConfig:
     """``ray`` loss: a hat point takes the Map_t depth of the nearest pixel with a projected Map_t
     return within this many pixels of its own (else it has no ray target)."""
     ray_min_height_m: float | None = None
-    """``ray`` loss: ray targets, or hat points, less than this above the ground (the platform's
-    ground height, else laser plane - 1.2 m) are dropped and those points get the point-to-plane
-    loss instead (the
-    road seen at grazing angles: LiDAR rings are several pixels apart there, so the nearest
-    projected ring is a poor depth); None: ray targets everywhere."""
+    """``ray`` loss: points (or their ray targets) less than this above the ground get the
+    point-to-plane loss instead: on the road seen at grazing angles the LiDAR rings are several
+    pixels apart, so the nearest projected ring is a poor depth. None: ray targets everywhere."""
     tangential_weight: float = 0.0
     """``plane`` loss: weight of the tangential rest of the squared distance."""
     offset_weight: float = 0.1
@@ -124,19 +122,13 @@ class TrainRefineConfig:
     fov_margin_deg: float = 0.5
     """Points more than this above the LiDAR's vertical field of view are not supervised."""
     coverage_weight: float = 0.0
-    """Weight of the reverse (coverage) term: for as many Map_t points as sampled hat points
-    (in view, within the crop radius), the squared distance to the nearest refined point. Eq. 10
-    alone only asks every refined point to lie near *some* map surface, which it can satisfy by
-    collapsing onto the nearest one; with this term the pair is a Chamfer distance, which also
-    asks every map surface to be covered (0: the paper's one-sided loss)."""
+    """Weight of the reverse (coverage) term: as many in-view Map_t points as sampled hat points,
+    each to its nearest refined point. Eq. 10 alone lets refined points collapse onto the nearest
+    map surface; with this term the pair is a Chamfer distance (0: the paper's one-sided loss)."""
     assign_weight: float = 0.0
-    """Weight of the transport term: per frame and step, ``assign_points`` refined points inside
-    the 3D-metric crop (drawn with probability inversely proportional to their 0.2 m voxel's
-    occupancy, as the EMD sample sees them) are matched one-to-one to as many 0.2 m voxels of
-    Map_t in the crop (exact assignment, scipy), and their mean matched distance is added. It is
-    Eq. 10 with ``W_ij`` taken from an optimal one-to-one matching instead of each point's
-    nearest map point (still ``sum_j W_ij = 1``): the nearest-point W lets many points collapse
-    onto one map surface, a matching does not. 0: off."""
+    """Weight of the transport term: Eq. 10 with ``W_ij`` from an exact one-to-one matching (scipy)
+    of ``assign_points`` refined points in the 3D-metric crop to as many 0.2 m Map_t voxels, points
+    drawn as the EMD sample draws them. A matching, unlike the nearest point, cannot collapse. 0: off."""
     assign_points: int = 256
     """Points per frame and step of the transport term."""
     unsupervised_weight: float = 1.0
