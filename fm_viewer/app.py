@@ -48,8 +48,15 @@ from .gui.sequence import SequenceTab
 from .gui.status import StatusArea, status_text
 from .scene import SceneLayers
 from .state import (
-    NO_MODEL, BookmarkStore, FrameKey, MetricsHistory,
-    PickResult, Thresholds, ViewerState, assign, now_s,
+    NO_MODEL,
+    BookmarkStore,
+    FrameKey,
+    MetricsHistory,
+    PickResult,
+    Thresholds,
+    ViewerState,
+    assign,
+    now_s,
 )
 from .worker import Failure, LRUCache, Precomputer
 

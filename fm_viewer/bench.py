@@ -35,7 +35,6 @@ from typing import Literal
 import fusionmapping as fm
 
 
-
 @dataclass
 class BenchConfig(fm.SequenceArgs):
     """Benchmark the viewer on one sequence."""
@@ -131,8 +130,8 @@ def _wait(pred, timeout_s: float) -> bool:
 
 def run(cfg: BenchConfig) -> BenchResult:
     from .app import AppConfig, ViewerApp
-    from .state import assign
     from .cli import resolve_sequence
+    from .state import assign
 
     root, seq_id = resolve_sequence(cfg)
     scratch = Path(tempfile.mkdtemp(prefix="fm-viewer-bench-"))

@@ -10,7 +10,6 @@ from typing import Callable, Literal
 import fusionmapping as fm
 
 
-
 @dataclass
 class AppConfig:
     """How the viewer runs. ``fm-viewer``'s flags are these fields (``fm_viewer.cli.ServeConfig``

@@ -28,8 +28,7 @@ from . import rr_log
 if TYPE_CHECKING:
     from fusionmapping import FrameSkips, FusionResult, Pipeline, Sequence
 
-from .session import (METRICS_NAME, RRD_NAME, RUN_NAME, PriorRecording,
-                      SessionSummary, new_session_dir, record_session)
+from .session import METRICS_NAME, RRD_NAME, RUN_NAME, PriorRecording, SessionSummary, new_session_dir, record_session
 
 logger = logging.getLogger(__name__)
 

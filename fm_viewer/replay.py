@@ -18,8 +18,8 @@ import contextlib
 import importlib.util
 import os
 import shutil
-import socket
 import signal
+import socket
 import subprocess
 import sys
 import tempfile

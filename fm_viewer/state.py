@@ -25,7 +25,6 @@ import numpy as np
 
 import fusionmapping as fm
 
-
 # --------------------------------------------------------------------------- model choices
 
 NO_MODEL = "no model"

@@ -111,19 +111,35 @@ if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table 
     from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for
     from .data.localmap import LocalMapConfig, build_local_map
     from .data.mask import MaskConfig, build_mask
-    from .data.selection import (FRAME_SYNTAX, SequenceArgs, SequenceFramesArgs, check_data_root, open_selected,
-        parse_frames, resolve_sequence)
+    from .data.selection import (
+        FRAME_SYNTAX,
+        SequenceArgs,
+        SequenceFramesArgs,
+        check_data_root,
+        open_selected,
+        parse_frames,
+        resolve_sequence,
+    )
     from .data.synth import SynthConfig, default_sequence, generate, generate_with_stats
     from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
     from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
+    from .errors import (
+        CheckpointError,
+        ConfigError,
+        DataError,
+        FusionMappingError,
+        OutputError,
+        bad_frame_spec,
+        frame_out_of_range,
+        no_frame_selected,
+        one_line,
+    )
     from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, discontinuity_band, label_errors
-    from .errors import (CheckpointError, ConfigError, DataError, FusionMappingError, OutputError, bad_frame_spec,
-        frame_out_of_range, no_frame_selected, one_line)
     from .evaluation.figures import PALETTE, boundary_polylines
+    from .evaluation.metrics import project_lidar_depth
     from .geometry import backproject, invert_T, make_T, project, transform_points
     from .io import atomic_write, atomic_write_json, cache_dir, check_output_dir, check_output_file
     from .knn import KnnIndex, grid_neighbours
-    from .evaluation.metrics import project_lidar_depth
     from .odometry.kiss import OdometryConfig, OdometryResult, load_or_run_odometry
     from .pipeline import Pipeline, PipelineConfig, default_depth_checkpoint, default_refine_checkpoint
     from .result import FrameMetrics, FusionResult, PointErrors

@@ -47,17 +47,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
 from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
 from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
-from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .errors import CheckpointError, ConfigError, DataError
-from .geometry import backproject_pixels, transform_points
-from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
-from .knn import KnnIndex
+from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .evaluation.metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
+from .geometry import backproject_pixels, transform_points
+from .knn import KnnIndex
 from .odometry.kiss import OdometryConfig, load_or_run_odometry
 from .result import FrameMetrics, FusionResult
 

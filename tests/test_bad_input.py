@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kitti_fixtures import SEQ00_CALIB, snapshot, write_object, write_odometry, write_raw
 
 from fusionmapping import cli
 from fusionmapping.data import open_sequence
 from fusionmapping.errors import DataError
-from kitti_fixtures import SEQ00_CALIB, snapshot, write_object, write_odometry, write_raw
 
 
 @pytest.fixture

@@ -28,8 +28,16 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from fusionmapping.evaluation.diagnostics import (DiagnosticsConfig, band_score, diagnose, discontinuity_band, erroneous,
-                                       label_points, plane_residual, point_errors)
+from fusionmapping.evaluation.diagnostics import (
+    DiagnosticsConfig,
+    band_score,
+    diagnose,
+    discontinuity_band,
+    erroneous,
+    label_points,
+    plane_residual,
+    point_errors,
+)
 from fusionmapping.pipeline import backproject_depth
 
 SMEAR_PX = 3

@@ -13,7 +13,6 @@ import json
 
 import numpy as np
 import pytest
-
 from _session_data import laser_only_pipeline, small_sequence, trained_refine_checkpoint
 
 A, B = "laser-only/extracted", "laser-only/native+refine"
@@ -222,8 +221,8 @@ def test_figures_cli_writes_png_and_pdf_with_descriptive_names(setup, tmp_path):
 
 
 def test_frame_and_variant_specs_are_checked():
-    from fusionmapping.errors import ConfigError
     from fusionmapping.data.selection import parse_frames
+    from fusionmapping.errors import ConfigError
     from fusionmapping.evaluation.figures_cli import parse_variant
 
     assert parse_frames("12,40", 60) == [12, 40]

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kitti_fixtures import SEQ03_CALIB, SEQ03_SIZE, write_odometry
 
 from fusionmapping import cli
 from fusionmapping.data import open_sequence
 from fusionmapping.geometry import invert_T, project, transform_points
-from kitti_fixtures import SEQ03_CALIB, SEQ03_SIZE, write_odometry
 
 KITTI_REAL = Path(os.environ.get("FM_KITTI_REAL") or Path(__file__).resolve().parents[1].parent / "shared" / "kitti-real")
 RAW_ROOT = KITTI_REAL / "raw"

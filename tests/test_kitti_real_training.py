@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_kitti_real import KITTI_REAL, OBJECT_ROOT, RAW_DRIVE, RAW_ROOT
 
 from fusionmapping import cli
-from test_kitti_real import KITTI_REAL, OBJECT_ROOT, RAW_DRIVE, RAW_ROOT
 
 ODO_ROOT = KITTI_REAL / "odometry"
 
@@ -140,8 +140,9 @@ def test_figures_on_real_04(tmp_path):
 
 @pytest.mark.slow
 def test_viewer_opens_real_04_with_the_shipped_weights(tmp_path):
-    from fm_viewer.app import AppConfig, ViewerApp
     from viewer_helpers import free_port
+
+    from fm_viewer.app import AppConfig, ViewerApp
 
     app = ViewerApp(AppConfig(port=free_port(), bookmarks=tmp_path / "bookmarks.json",
                               sessions_dir=tmp_path / "sessions", variant="ef2"))

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _sensor_scene import LIDAR_HEIGHT_M, street, velo_pose
 
 from fusionmapping.data.laser import (
     LaserConfig,
@@ -21,7 +22,6 @@ from fusionmapping.data.laser import (
     laser_scan_from_polar,
 )
 from fusionmapping.errors import ConfigError
-from _sensor_scene import LIDAR_HEIGHT_M, street, velo_pose
 
 KITTI_REAL = Path(os.environ.get("FM_KITTI_REAL") or Path(__file__).resolve().parents[1].parent / "shared" / "kitti-real")
 RAW_DRIVE = "2011_09_26_drive_unknown_sync"

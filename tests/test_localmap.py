@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
 
 from fusionmapping.data import open_sequence
 from fusionmapping.data.localmap import (
@@ -17,7 +18,6 @@ from fusionmapping.data.localmap import (
 from fusionmapping.errors import ConfigError
 from fusionmapping.geometry import invert_T, transform_points
 from fusionmapping.odometry.kiss import load_or_run_odometry
-from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
 
 GROUND_CUT = -LIDAR_HEIGHT_M + 0.25
 

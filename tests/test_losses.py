@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from _fest_scene import CorridorSequence, intrinsics, relative_pose, render_planes, rot_y
+
 from fusionmapping.geometry import make_T
+from fusionmapping.models.depth import DepthOutput, disp_to_depth
 from fusionmapping.train.losses import (
     DepthLossConfig,
     backproject,
@@ -17,7 +18,6 @@ from fusionmapping.train.losses import (
     ssim_dissimilarity,
     warp,
 )
-from fusionmapping.models.depth import DepthOutput, disp_to_depth
 
 
 def _t(a) -> torch.Tensor:

@@ -9,13 +9,13 @@ import time
 
 import numpy as np
 import pytest
+from _sensor_scene import LIDAR_HEIGHT_M, kitti_calib, street, velo_pose
 
 from fusionmapping.data.laser import LaserConfig, bin_angles_rad, extract_laser_scan, laser_config_for, laser_scan_from_polar
 from fusionmapping.data.mask import MaskConfig, _rasterise, build_mask, build_mask_with_source
 from fusionmapping.data.types import LaserScan
 from fusionmapping.errors import ConfigError
 from fusionmapping.geometry import invert_T, project, transform_points
-from _sensor_scene import LIDAR_HEIGHT_M, kitti_calib, street, velo_pose
 
 PLANE_Z = -LIDAR_HEIGHT_M + 1.2
 ANGLES = bin_angles_rad(LaserConfig()).astype(np.float64)

@@ -8,9 +8,17 @@ import numpy as np
 import pytest
 
 from fusionmapping.data.types import Calibration
+from fusionmapping.evaluation.metrics import (
+    CloudEvalConfig,
+    cloud_metrics,
+    crop_cloud,
+    depth_metrics,
+    efs_m2,
+    emd_m,
+    mean_depth_metrics,
+    project_lidar_depth,
+)
 from fusionmapping.geometry import invert_T
-from fusionmapping.evaluation.metrics import (CloudEvalConfig, cloud_metrics, crop_cloud, depth_metrics, efs_m2, emd_m,
-                                   mean_depth_metrics, project_lidar_depth)
 
 # Velodyne (x fwd, y left, z up) -> camera (x right, y down, z fwd)
 T_CAM_VELO = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float64)

@@ -12,16 +12,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
+from kitti_fixtures import write_odometry
 
 from fusionmapping import cli
 from fusionmapping.data import open_sequence
 from fusionmapping.errors import DataError
 from fusionmapping.geometry import invert_T, make_T, rotation_about_z
-from fusionmapping.odometry.kiss import OdometryConfig, load_or_run_odometry, odometry_config_for, run_odometry
 from fusionmapping.odometry.cache import cache_key
+from fusionmapping.odometry.kiss import OdometryConfig, load_or_run_odometry, odometry_config_for, run_odometry
 from fusionmapping.odometry.metrics import ate_m, kitti_drift
-from _sensor_scene import LIDAR_HEIGHT_M, MemorySequence, street, velo_pose
-from kitti_fixtures import write_odometry
 
 KITTI_REAL = Path(os.environ.get("FM_KITTI_REAL") or Path(__file__).resolve().parents[1].parent / "shared" / "kitti-real")
 RAW_DRIVE = "2011_09_26_drive_unknown_sync"

@@ -30,11 +30,10 @@ def test_viewer_thresholds_are_the_pipelines():
 
 
 def test_viewer_labels_are_the_diagnostics_labels():
-    from fusionmapping.evaluation.diagnostics import label_points
-    from fusionmapping.result import PointErrors
-
     from fm_viewer.state import Thresholds
     from fm_viewer.state import label_points as viewer_label_points
+    from fusionmapping.evaluation.diagnostics import label_points
+    from fusionmapping.result import PointErrors
 
     rng = np.random.default_rng(0)
     n = 4000
@@ -56,8 +55,8 @@ def test_viewer_labels_are_the_diagnostics_labels():
 def test_one_laser_config_for_everywhere():
     """A synthetic sequence made with a 0.5-degree laser is sliced at 0.5 degrees by the
     pipeline, the bench and ``fm.laser_config_for`` alike."""
-    from fusionmapping.evaluation.bench import BenchContext
     from fusionmapping.data import laser
+    from fusionmapping.evaluation.bench import BenchContext
 
     meta = {"lidar_height_m": 1.5, "laser_height_m": 0.9, "laser_resolution_deg": 0.5, "laser_fov_deg": 180.0}
     seq = SimpleNamespace(synth_meta=meta)
@@ -76,11 +75,10 @@ def test_platform_height_has_one_value():
 
 
 def test_depth_cap_has_one_value():
-    from fusionmapping.evaluation import metrics
-    from fusionmapping import pipeline
-    from fusionmapping.evaluation.diagnostics import crop_map_to_view
-
     from fm_viewer.panels import depth_panel
+    from fusionmapping import pipeline
+    from fusionmapping.evaluation import metrics
+    from fusionmapping.evaluation.diagnostics import crop_map_to_view
 
     assert metrics.MAX_DEPTH_M == fm.MAX_DEPTH_M
     assert fm.PipelineConfig().max_depth_m == fm.MAX_DEPTH_M
@@ -90,10 +88,9 @@ def test_depth_cap_has_one_value():
 
 
 def test_checkpoint_names_come_from_one_function(tmp_path):
-    from fusionmapping.evaluation.evaluate import EvalConfig, row_specs
-
     from fm_viewer.config import available_variants
     from fm_viewer.record import RecordConfig, default_variant
+    from fusionmapping.evaluation.evaluate import EvalConfig, row_specs
 
     assert fm.checkpoint_path("depth", "ef2") == fm.WEIGHTS_DIR / "depth_ef2.pt"
     assert fm.default_refine_checkpoint("ef2") == fm.checkpoint_path("refine", "ef2")
@@ -126,12 +123,11 @@ def test_no_checkpoint_name_is_built_by_hand():
 def test_variant_names_have_one_list():
     import typing
 
-    from fusionmapping.evaluation.evaluate import ROWS
-    from fusionmapping.models.depth import FusionVariant
-
     from fm_viewer.bench import BenchConfig
     from fm_viewer.config import AppConfig
     from fm_viewer.state import NO_MODEL
+    from fusionmapping.evaluation.evaluate import ROWS
+    from fusionmapping.models.depth import FusionVariant
 
     assert fm.VARIANTS == fm.FUSION_VARIANTS + (fm.LASER_ONLY,)
     assert typing.get_args(FusionVariant) == fm.FUSION_VARIANTS

@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from fusionmapping.checkpoint_paths import checkpoint_path
+from fusionmapping.cloud_io import read_bin, save_bin, save_ply
 from fusionmapping.data.laser import LaserConfig
 from fusionmapping.errors import CheckpointError
 from fusionmapping.geometry import project, transform_points
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
-from fusionmapping.cloud_io import read_bin, save_bin, save_ply
 from fusionmapping.pipeline import Pipeline, PipelineConfig
 
 

@@ -8,17 +8,6 @@ import logging
 
 import numpy as np
 import pytest
-
-from fusionmapping import cli
-from fusionmapping.data import (
-    KittiObjectSequence,
-    KittiOdometrySequence,
-    KittiRawSequence,
-    available_sequences,
-    open_sequence,
-)
-from fusionmapping.data import kitti as kitti_mod
-from fusionmapping.geometry import invert_T, make_T, rotation_about_z, transform_points
 from kitti_fixtures import (
     OBJECT_CALIB_A,
     SEQ00_CALIB,
@@ -33,6 +22,17 @@ from kitti_fixtures import (
     write_raw,
     write_synth_extras,
 )
+
+from fusionmapping import cli
+from fusionmapping.data import (
+    KittiObjectSequence,
+    KittiOdometrySequence,
+    KittiRawSequence,
+    available_sequences,
+    open_sequence,
+)
+from fusionmapping.data import kitti as kitti_mod
+from fusionmapping.geometry import invert_T, make_T, rotation_about_z, transform_points
 
 
 def _calib_floats(text: str, key: str) -> np.ndarray:

@@ -16,9 +16,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from _session_data import (initialised_refine_checkpoint, laser_only_pipeline, read_component, read_points, read_rrd,
-                           rerun_cli, small_sequence)
+from _session_data import (
+    initialised_refine_checkpoint,
+    laser_only_pipeline,
+    read_component,
+    read_points,
+    read_rrd,
+    rerun_cli,
+    small_sequence,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,9 +147,8 @@ def test_record_cli_recording_reads_back_through_rerun(cli_fresh):
 
 def test_record_session_api_bookmarks_latest_and_failures(seq_root, tmp_path):
     """What the viewer's Record button calls: results it already has, bookmarks, `latest` moves."""
-    from fusionmapping.data import open_sequence
-
     from fm_viewer.session import new_session_dir, record_session
+    from fusionmapping.data import open_sequence
 
     root, seq_id = seq_root
     seq = open_sequence(root, seq_id)
@@ -232,9 +237,8 @@ def test_recording_killed_mid_way_opens_up_to_last_flushed_frame(seq_root, tmp_p
 
 
 def test_record_cli_bad_input_names_the_problem(seq_root, tmp_path):
-    from fusionmapping.errors import ConfigError, DataError
-
     from fm_viewer import record
+    from fusionmapping.errors import ConfigError, DataError
 
     root, seq_id = seq_root
     base = ["--data-root", str(root), "--sequence", seq_id, "--sessions-dir", str(tmp_path), "--no-progress"]
@@ -251,7 +255,6 @@ def test_record_cli_bad_input_names_the_problem(seq_root, tmp_path):
 
 def test_rerun_colours_are_the_figure_palette():
     import fusionmapping as fm
-
     from fm_viewer.rr_log import COLORS_RGB
 
     assert set(COLORS_RGB) == set(fm.PALETTE)
@@ -261,7 +264,6 @@ def test_rerun_colours_are_the_figure_palette():
 
 def test_boundary_polylines_split_on_segments_and_gaps():
     import fusionmapping as fm
-
     from fm_viewer.rr_log import point_classes
 
     uv = np.array([[0, 0], [1, 0], [2, 0], [np.nan, np.nan], [4, 0], [5, 0], [6, 0], [7, 0]], np.float32)

@@ -7,8 +7,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from fusionmapping.models.refine import (RefineConfig, RefineNet, bev_confidence, compute_features,
-                                         refine_loss, refine_points)
+from fusionmapping.models.refine import RefineConfig, RefineNet, bev_confidence, compute_features, refine_loss, refine_points
 
 
 def _brute_knn(q: np.ndarray, ref: np.ndarray, k: int) -> np.ndarray:

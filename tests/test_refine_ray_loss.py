@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _sensor_scene import kitti_calib
 from scipy.spatial import cKDTree
 
-from _sensor_scene import kitti_calib
 from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.train.refine import RefineFrame, TrainRefineConfig, frame_loss, ray_targets
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from _session_data import laser_only_pipeline, small_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,10 +28,9 @@ CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swi
 def session_dir(tmp_path_factory):
     """A 2-frame laser-only session recorded with record_session, as `sessions/<name>` + latest
     (logged sparsely: the browser test's cost is the software rasteriser drawing it)."""
-    from fusionmapping.data import open_sequence
-
-    from fm_viewer.session import new_session_dir, record_session
     from fm_viewer.rr_log import LogOptions
+    from fm_viewer.session import new_session_dir, record_session
+    from fusionmapping.data import open_sequence
 
     root, seq_id = small_sequence()
     seq = open_sequence(root, seq_id)
@@ -64,9 +62,8 @@ def _listening(port: int) -> list[str]:
 
 
 def test_resolve_rrd_names_what_is_wrong(tmp_path, session_dir):
-    from fusionmapping.errors import DataError
-
     from fm_viewer.replay import resolve_rrd
+    from fusionmapping.errors import DataError
 
     assert resolve_rrd(session_dir) == (session_dir / "session.rrd").resolve()
     assert resolve_rrd(session_dir / "session.rrd") == (session_dir / "session.rrd").resolve()

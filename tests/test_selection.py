@@ -12,15 +12,14 @@ from fusionmapping.errors import ConfigError, DataError
 
 
 def _command_configs() -> dict[str, type]:
-    from fusionmapping.evaluation.bench import BenchCommand
-    from fusionmapping.commands import InfoConfig
-    from fusionmapping.evaluation.evaluate import EvalConfig
-    from fusionmapping.evaluation.figures_cli import FiguresConfig
-    from fusionmapping.odometry.cli import OdometryCommand
-
     from fm_viewer.bench import BenchConfig
     from fm_viewer.cli import ServeConfig
     from fm_viewer.record import RecordConfig
+    from fusionmapping.commands import InfoConfig
+    from fusionmapping.evaluation.bench import BenchCommand
+    from fusionmapping.evaluation.evaluate import EvalConfig
+    from fusionmapping.evaluation.figures_cli import FiguresConfig
+    from fusionmapping.odometry.cli import OdometryCommand
 
     return {"info": InfoConfig, "odometry": OdometryCommand, "bench": BenchCommand, "eval": EvalConfig,
             "figures": FiguresConfig, "fm-viewer": ServeConfig, "record": RecordConfig, "viewer bench": BenchConfig}

@@ -13,17 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from _fest_scene import CorridorSequence, band_mask
+
 from fusionmapping.checkpoint import load_checkpoint
 from fusionmapping.data import open_sequence
 from fusionmapping.data.synth import SynthConfig, generate
-from fusionmapping.train.datasets import DepthDataset, collate_depth
 from fusionmapping.errors import ConfigError
-from fusionmapping.train.losses import DepthLossConfig, self_supervised_loss
 from fusionmapping.models.depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet, load_depth_checkpoint
-from fusionmapping.train.depth import TrainDepthConfig, main, train
 from fusionmapping.train.common import DataConfig, batch_indices, check_resumable, jsonable
+from fusionmapping.train.datasets import DepthDataset, collate_depth
+from fusionmapping.train.depth import TrainDepthConfig, main, train
+from fusionmapping.train.losses import DepthLossConfig, self_supervised_loss
 
 TINY = ["--height", "64", "--width", "192", "--width-mult", "0.25", "--batch-size", "2", "--threads", "1",
         "--no-progress"]
@@ -43,8 +43,8 @@ def _data_args(root: Path) -> list[str]:
 def test_warp_with_synthetic_ground_truth(synth_root):
     """The warp test again, on the generator's own images, depth and poses."""
     from fusionmapping.geometry import invert_T
-    from fusionmapping.train.losses import photometric_error, warp
     from fusionmapping.train.common import camera_poses
+    from fusionmapping.train.losses import photometric_error, warp
 
     seq = open_sequence(synth_root, "00")
     P = camera_poses(seq, "gt")
@@ -259,8 +259,8 @@ def test_dataset_samples_match_the_scene(synth_root):
 
 def test_encoder_weights_option_starts_the_image_branch_from_the_file(tmp_path):
     from fusionmapping.models.resnet import ResNet
-    from fusionmapping.train.depth import _build_model
     from fusionmapping.train.common import Dist
+    from fusionmapping.train.depth import _build_model
 
     torch.manual_seed(5)
     donor = ResNet("resnet18")

@@ -9,15 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from fusionmapping.train.augment import AugmentConfig, augment_batch, flip_batch, jitter_colors
-from fusionmapping.train.datasets import DepthBatch, DepthDataset
 from fusionmapping.errors import CheckpointError, ConfigError
-from fusionmapping.train.losses import DepthLossConfig, self_supervised_loss, warp
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 from fusionmapping.models.mobilenet import MobileNetV2, load_mobilenet_state_dict
-from fusionmapping.train.sources import SourceSpec, parse_source, read_sources_file, sample_probabilities
+from fusionmapping.train.augment import AugmentConfig, augment_batch, flip_batch, jitter_colors
 from fusionmapping.train.common import DataConfig, batch_indices
-
+from fusionmapping.train.datasets import DepthBatch, DepthDataset
+from fusionmapping.train.losses import DepthLossConfig, self_supervised_loss, warp
+from fusionmapping.train.sources import SourceSpec, parse_source, read_sources_file, sample_probabilities
 
 # -- the source syntax -------------------------------------------------------------------------
 

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from _session_data import NUM_FRAMES, SEQ_ID
 from viewer_helpers import REFINE_DZ_M, all_computed, free_port, synthetic_root, tiny_checkpoints
 

@@ -16,7 +16,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from _session_data import SEQ_ID
 from viewer_helpers import CHROMIUM, CHROMIUM_ARGS, all_computed, free_port, synthetic_root, tiny_checkpoints
 

@@ -14,7 +14,14 @@ from fm_viewer import panels as P
 from fm_viewer.frames import Cloud, boundary_segments, shuffled_order
 from fm_viewer.scene import cloud_colors, colors_for, live_labels
 from fm_viewer.state import (
-    BookmarkStore, FrameKey, MetricsHistory, Playback, Thresholds, ViewerState, frames_ahead, label_points,
+    BookmarkStore,
+    FrameKey,
+    MetricsHistory,
+    Playback,
+    Thresholds,
+    ViewerState,
+    frames_ahead,
+    label_points,
     pick_on_ray,
 )
 from fm_viewer.worker import Failure, LRUCache, Precomputer

@@ -49,9 +49,9 @@ from ..errors import ConfigError, DataError
 from ..geometry import invert_T, make_T
 from ..io import atomic_write_bytes, cache_dir
 from . import synth_scene as ss
+from .laser import KITTI_GROUND_Z_VELO_M
 from .synth_frames import FRAME_FOLDERS, FrameJob, FramePool, render_frames
 from .synth_render import Renderer
-from .laser import KITTI_GROUND_Z_VELO_M
 
 log = logging.getLogger(__name__)
 

@@ -15,8 +15,14 @@ from ..data.mask import build_mask
 from ..data.types import LaserScan
 from ..errors import ConfigError
 from ..knn import KnnIndex
-from ..pipeline import (Pipeline, PipelineConfig, backproject_depth, default_depth_checkpoint,
-                       default_refine_checkpoint, laser_only_depth)
+from ..pipeline import (
+    Pipeline,
+    PipelineConfig,
+    backproject_depth,
+    default_depth_checkpoint,
+    default_refine_checkpoint,
+    laser_only_depth,
+)
 
 
 def _bench_nets(ctx, size: tuple[int, int] | None = None):

@@ -32,13 +32,12 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from ..defaults import PSEUDO_LIDAR_STRIDE
-from ..io import atomic_write_json, check_output_file
 from ..data.readable import FrameSkips
 from ..data.selection import SequenceFramesArgs, parse_frames, resolve_sequence
+from ..defaults import PSEUDO_LIDAR_STRIDE
 from ..errors import ConfigError, DataError
-from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, \
-    project_lidar_depth
+from ..io import atomic_write_json, check_output_file
+from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, project_lidar_depth
 
 logger = logging.getLogger(__name__)
 
@@ -168,8 +167,8 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 def _evaluate(cfg: EvalConfig) -> dict:
     from ..data import open_sequence
-    from .diagnostics import label_points, point_errors
     from ..pipeline import Pipeline, PipelineConfig
+    from .diagnostics import label_points, point_errors
 
     root, seq_id = resolve_sequence(cfg)
     seq = open_sequence(root, seq_id)

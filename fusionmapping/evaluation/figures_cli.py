@@ -9,13 +9,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Sequence as Seq
+from typing import TYPE_CHECKING, Any, Literal
+from typing import Sequence as Seq
 
 import numpy as np
 
+from ..checkpoint_paths import VARIANTS
 from ..data.readable import FrameSkips
 from ..data.selection import SequenceFramesArgs, open_selected, parse_frames
-from ..checkpoint_paths import VARIANTS
 from ..errors import ConfigError, DataError
 from ..io import atomic_write_json, check_output_dir
 
@@ -24,8 +25,19 @@ if TYPE_CHECKING:
     from ..data.types import Sequence
     from ..result import FusionResult
 
-from .figures import (FIGURE_KINDS, PALETTE, Style, figure_grid, figure_gt_vs_prediction, figure_mask, metrics_text,
-                      figure_problem, figure_refinement, save_figure)
+from .figures import (
+    FIGURE_KINDS,
+    PALETTE,
+    Style,
+    figure_grid,
+    figure_gt_vs_prediction,
+    figure_mask,
+    figure_problem,
+    figure_refinement,
+    metrics_text,
+    save_figure,
+)
+
 
 @dataclass
 class FiguresConfig(SequenceFramesArgs):

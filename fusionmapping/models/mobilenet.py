@@ -25,8 +25,8 @@ from typing import Mapping
 import torch
 from torch import Tensor, nn
 
-from .trunk import StagedTrunk
 from ..errors import CheckpointError, ConfigError
+from .trunk import StagedTrunk
 
 # (expand ratio t, output channels c, repeats n, first stride s) of the 7 bottleneck groups
 _BOTTLENECKS: tuple[tuple[int, int, int, int], ...] = (

@@ -18,8 +18,8 @@ from typing import Literal, Mapping
 import torch
 from torch import Tensor, nn
 
-from .trunk import StagedTrunk
 from ..errors import CheckpointError, ConfigError
+from .trunk import StagedTrunk
 
 ResNetName = Literal["resnet18", "resnet34"]
 

@@ -24,10 +24,10 @@ from typing import Literal
 
 import numpy as np
 
-from ..errors import ConfigError, DataError
-from ..geometry import invert_T
 from ..data.readable import FrameSkips
 from ..data.types import Sequence
+from ..errors import ConfigError, DataError
+from ..geometry import invert_T
 from .cache import cache_key, cache_path_for, read_cache, write_cache
 
 logger = logging.getLogger(__name__)

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 import tyro
 
-from .datasets import LaserSource
 from ..errors import ConfigError, DataError
+from .datasets import LaserSource
 
 logger = logging.getLogger(__name__)
 

@@ -41,18 +41,28 @@ from typing import Callable, Iterator, Literal
 
 import numpy as np
 import torch
-
 import tyro
 
-from .augment import AugmentConfig, augment_batch
 from ..data.laser import laser_config_for
-from .datasets import DepthBatch, DepthDataset, LaserMask, MaskFn, MixedDepthDataset, collate_depth
 from ..errors import ConfigError, FusionMappingError
 from ..io import atomic_write_json
-from .losses import DepthLossConfig, LossTerms, self_supervised_loss
 from ..models.depth import DEPTH_CHECKPOINT_KIND, DepthNetConfig, FusionDepthNet
-from .common import DataConfig, Dist, barrier, batch_indices, camera_poses, check_resumable, init_distributed, \
-    jsonable, open_training_sources, replicas_in_sync, seed_everything
+from .augment import AugmentConfig, augment_batch
+from .common import (
+    DataConfig,
+    Dist,
+    barrier,
+    batch_indices,
+    camera_poses,
+    check_resumable,
+    init_distributed,
+    jsonable,
+    open_training_sources,
+    replicas_in_sync,
+    seed_everything,
+)
+from .datasets import DepthBatch, DepthDataset, LaserMask, MaskFn, MixedDepthDataset, collate_depth
+from .losses import DepthLossConfig, LossTerms, self_supervised_loss
 
 logger = logging.getLogger(__name__)
 

@@ -54,17 +54,33 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..data.localmap import LocalMapConfig, build_local_map
 from ..checkpoint_paths import checkpoint_path
+from ..data.localmap import LocalMapConfig, build_local_map
 from ..defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from ..errors import ConfigError, DataError, FusionMappingError
 from ..evaluation.diagnostics import crop_map_to_view
 from ..io import atomic_write_json
-from ..models.refine import REFINE_CHECKPOINT_KIND, RefineConfig, RefineNet, compute_features, map_normals, \
-    refine_loss, save_refine_checkpoint
+from ..models.refine import (
+    REFINE_CHECKPOINT_KIND,
+    RefineConfig,
+    RefineNet,
+    compute_features,
+    map_normals,
+    refine_loss,
+    save_refine_checkpoint,
+)
+from .common import (
+    DataConfig,
+    barrier,
+    batch_indices,
+    check_resumable,
+    init_distributed,
+    jsonable,
+    open_training_sources,
+    replicas_in_sync,
+    seed_everything,
+)
 from .sources import sample_probabilities
-from .common import DataConfig, barrier, check_resumable, init_distributed, jsonable, replicas_in_sync, \
-    seed_everything, batch_indices, open_training_sources
 
 logger = logging.getLogger(__name__)
 

@@ -105,8 +105,8 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     """Open a source's sequence, get its poses, and choose the frames training may use."""
     from ..data import open_sequence
     from ..data.readable import FrameSkips, readable_frames
-    from ..data.splits import evaluation_only
     from ..data.selection import parse_frames
+    from ..data.splits import evaluation_only
     from .common import camera_poses
 
     sequence = open_sequence(spec.root, spec.sequence)
