@@ -5,7 +5,7 @@
 # photometric loss, the LiDAR term and Monodepth2's augmentations; then F_refine behind the new ef2.
 #
 #   bash scripts/train_weights.sh          # data, 4 depth variants, F_refine, export (runs that exist resume)
-#   STEPS=3000 REFINE_STEPS=0 WORK=DIR bash scripts/train_weights.sh   # longer F_est schedule, no F_refine run
+#   REFINE_STEPS=0 bash scripts/train_weights.sh   # the F_est variants only: how the shipped ones were made
 #
 # Sources (fusionmapping/train/sources.py syntax; validation and evaluation frames are never listed):
 #   real raw drive frames 0-39 and odometry 04 frames 0-29, each sample weighted 3x, and the
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 FM=.venv/bin/fusionmapping
 WORK=${WORK:-${FM_CACHE_DIR:-$HOME/.cache/fusionmapping}/train-weights-real}
 KITTI_REAL=${FM_KITTI_REAL:-$(cd .. && pwd)/shared/kitti-real}
-STEPS=${STEPS:-1200}
+STEPS=${STEPS:-3000}
 REFINE_STEPS=${REFINE_STEPS:-1000}
 DRIVE=2011_09_26_drive_unknown_sync
 mkdir -p "$WORK"
