@@ -8,6 +8,7 @@
     bench_depth     the fusion variants' inference cost side by side
     bench_pipeline  the pipeline's bench rows (F_refine, sweeps, nearest-point search, EMD / EFS)
 
-``metrics`` and ``diagnostics`` score one frame and sit below :mod:`fusionmapping.pipeline`, which
-reports them per frame; the others run the pipeline over many frames and sit above it.
+``metrics`` and ``diagnostics`` score one frame and ``figures`` draws one; they sit below
+:mod:`fusionmapping.pipeline`, which reports the scores per frame. ``evaluate``, ``figures_cli`` and
+the bench modules run the pipeline over many frames and sit above it.
 """
