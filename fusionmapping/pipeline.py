@@ -48,10 +48,11 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
-from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for
+from .data.laser import LaserConfig, extract_laser_scan, ground_z_velo, laser_config_for
+from .data.laser_prior import laser_only_depth
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
-from .data.types import Calibration, Frame, LaserScan, LocalMap, Mask3D, Sequence
+from .data.types import Calibration, Frame, LaserScan, LocalMap, Sequence
 from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .errors import CheckpointError, ConfigError, DataError
 from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
@@ -119,49 +120,6 @@ class PipelineConfig:
             raise ConfigError(f"stride must be >= 1, got {self.stride}")
         if not 0 < self.min_depth_m < self.max_depth_m:
             raise ConfigError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}")
-
-
-def laser_only_depth(mask: Mask3D, calib: Calibration, ground_z_velo_m: float, *,
-                     max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
-    """A network-free depth image from the 3D-Mask and a ground plane ("laser-only" baseline).
-
-    The world is modelled as a flat ground at ``z_velo = ground_z_velo_m`` plus, in every image
-    column, a fronto-parallel wall at the laser's depth in that column (median 3D-Mask depth of the
-    column; columns without a mask take the nearest masked column's). Masked pixels keep the
-    mask depth; other pixels see whichever of ground and wall their ray meets first; rays that
-    meet neither (sky, no laser at all) get ``max_depth_m``.
-
-    Returns:
-        (H, W) float32 depth in metres at ``calib``'s resolution.
-    """
-    H, W = calib.height, calib.width
-    md = np.asarray(mask.depth_m, dtype=np.float64)
-    # ground: ray d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the z-depth)
-    Kinv = np.linalg.inv(calib.K)
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T                 # (H, W, 3)
-    T = calib.T_velo_cam2
-    dz = rays @ T[2, :3]                                                      # velo z per unit depth
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_ground = (ground_z_velo_m - T[2, 3]) / dz
-    t_ground = np.where((dz < 0) & (t_ground > 0), t_ground, np.inf)
-    # walls: per-column median mask depth, gaps filled from the nearest masked column
-    masked = md > 0
-    col = np.full(W, np.inf)
-    has = masked.any(axis=0)
-    if has.any():
-        med = np.array([np.median(md[masked[:, c], c]) for c in np.flatnonzero(has)])
-        cols = np.flatnonzero(has)
-        nearest = cols[np.clip(np.searchsorted(cols, np.arange(W)), 0, len(cols) - 1)]
-        left = cols[np.clip(np.searchsorted(cols, np.arange(W)) - 1, 0, len(cols) - 1)]
-        pick = np.where(np.abs(left - np.arange(W)) < np.abs(nearest - np.arange(W)), left, nearest)
-        col = np.full(W, np.nan)
-        col[cols] = med
-        col = col[pick]
-    depth = np.minimum(t_ground, col[None, :])
-    depth = np.where(masked, md, depth)
-    depth = np.where(np.isfinite(depth), np.minimum(depth, max_depth_m), max_depth_m)
-    return depth.astype(np.float32)
 
 
 def lift_pixels(uv: np.ndarray, depth_m: np.ndarray, calib: Calibration) -> np.ndarray:
@@ -305,31 +263,30 @@ class Pipeline:
         return scan
 
     def ground_z_velo(self, sequence: Sequence, laser: LaserScan) -> float:
-        """Ground height for the laser-only baseline: the platform's, else laser plane - 1.2 m."""
-        cfg = self.laser_config(sequence)
-        if cfg.ground_z_velo_m is not None:
-            return float(cfg.ground_z_velo_m)
-        if np.isfinite(laser.plane_z_velo_m):
-            return float(laser.plane_z_velo_m - cfg.laser_height_m)
-        return KITTI_GROUND_Z_VELO_M
+        """Ground height (LiDAR frame, metres) of the laser-only depth: :func:`ground_z_velo` of the platform."""
+        return ground_z_velo(self.laser_config(sequence), laser)
 
-    def predict_depth(self, frame: Frame, laser: LaserScan) -> np.ndarray:
+    def predict_depth(self, frame: Frame, laser: LaserScan, sequence: Sequence) -> np.ndarray:
         """F_est at network resolution, upsampled (bilinear in disparity) to the image: (H, W) metres."""
-        return self.predict_depths(frame, laser)[0]
+        return self.predict_depths(frame, laser, sequence)[0]
 
     @torch.no_grad()
-    def predict_depths(self, frame: Frame, laser: LaserScan) -> tuple[np.ndarray, np.ndarray]:
+    def predict_depths(self, frame: Frame, laser: LaserScan, sequence: Sequence) -> tuple[np.ndarray, np.ndarray]:
         """F_est's depth ``(at the image size (H, W), at network resolution (h, w))``, metres,
-        float32; the first is the second upsampled bilinearly in disparity."""
+        float32; the first is the second upsampled bilinearly in disparity. ``sequence`` gives
+        the platform's ground height, which a network with the laser prior needs."""
         from .models.inputs import image_to_tensor
 
         c = self.depth_net.config
+        calib = frame.calib.scaled(c.width, c.height)
         img = image_to_tensor(frame.image, c.height, c.width)[None]                # (1, 3, h, w)
-        mask = None
+        mask = prior = None
         if self.depth_net.uses_mask:
-            m = build_mask(laser, frame.calib.scaled(c.width, c.height), self.config.mask).depth_m
+            m = build_mask(laser, calib, self.config.mask).depth_m
             mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
-        net = self.depth_net(img, mask, scales=1).depth_full_m                      # (1, 1, h, w)
+            if self.depth_net.uses_prior:
+                prior = torch.from_numpy(laser_only_depth(m, calib, self.ground_z_velo(sequence, laser)))[None, None]
+        net = self.depth_net(img, mask, prior_depth_m=prior, scales=1).depth_full_m  # (1, 1, h, w)
         depth = net
         H, W = frame.calib.height, frame.calib.width
         if (c.height, c.width) != (H, W):
@@ -423,10 +380,10 @@ class Pipeline:
                 notes.append("empty 3D-Mask: F_est sees no laser constraint")
         with timer("f_est"):
             if self.depth_net is None:
-                depth = depth_net = laser_only_depth(mask, frame.calib, self.ground_z_velo(sequence, laser),
+                depth = depth_net = laser_only_depth(mask.depth_m, frame.calib, self.ground_z_velo(sequence, laser),
                                                      max_depth_m=cfg.max_depth_m)
             else:
-                depth, depth_net = self.predict_depths(frame, laser)
+                depth, depth_net = self.predict_depths(frame, laser, sequence)
         with timer("backproject"):
             pl_hat, uv = backproject_depth(depth, frame.calib, stride=cfg.stride, min_depth_m=cfg.min_depth_m,
                                            max_depth_m=cfg.max_depth_m)

@@ -105,6 +105,28 @@ def test_untrained_network_starts_at_init_depth():
     assert float(default.median()) < 1.0  # PyTorch's bias: sigmoid ~0.5 = 0.2 m (Monodepth2)
 
 
+def test_untrained_network_with_the_laser_prior_returns_the_prior():
+    """prior="laser": the heads correct the prior's disparity logit and start at zero, so an
+    untrained network copies the laser-only depth, at every scale (area-averaged in disparity)."""
+    torch.manual_seed(0)
+    img, mask = torch.rand(2, 3, 64, 192), torch.zeros(2, 1, 64, 192)
+    mask[..., 30:34, 20:150] = 7.5
+    prior = 2.0 + 60.0 * torch.rand(2, 1, 64, 192)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="laser", **TINY)).eval()
+    assert net.uses_prior
+    with torch.no_grad():
+        out = net(img, mask, prior_depth_m=prior)
+    torch.testing.assert_close(out.depth_full_m, prior, rtol=1e-4, atol=0)
+    coarse = torch.nn.functional.avg_pool2d(1 / prior - 1 / 100.0, 4) + 1 / 100.0   # disparity averages
+    torch.testing.assert_close(out.depth_m[2], 1 / coarse, rtol=1e-4, atol=0)
+    with pytest.raises(ValueError, match="needs prior_depth_m"):
+        net(img, mask)
+    with pytest.raises(ConfigError, match="needs a fused variant"):
+        DepthNetConfig(fusion="none", prior="laser")
+    with pytest.raises(ConfigError, match="unknown depth prior"):
+        DepthNetConfig(prior="mono")  # type: ignore[arg-type]
+
+
 def test_mask_encoding_and_disp_to_depth():
     d = torch.tensor([0.0, 0.5, 1.0, 4.0, 50.0])
     assert torch.allclose(encode_mask(d, 1.0), torch.tensor([0.0, 1.0, 1.0, 0.25, 0.02]))

@@ -76,14 +76,14 @@ def test_platform_height_has_one_value():
 
 def test_depth_cap_has_one_value():
     from fm_viewer.panels import depth_panel
-    from fusionmapping import pipeline
+    from fusionmapping.data.laser_prior import laser_only_depth
     from fusionmapping.evaluation import metrics
     from fusionmapping.evaluation.diagnostics import crop_map_to_view
 
     assert metrics.MAX_DEPTH_M == fm.MAX_DEPTH_M
     assert fm.PipelineConfig().max_depth_m == fm.MAX_DEPTH_M
     defaults = [inspect.signature(f).parameters["max_depth_m"].default
-                for f in (metrics.depth_metrics, crop_map_to_view, depth_panel, pipeline.laser_only_depth)]
+                for f in (metrics.depth_metrics, crop_map_to_view, depth_panel, laser_only_depth)]
     assert defaults == [fm.MAX_DEPTH_M] * len(defaults)
 
 

@@ -102,7 +102,7 @@ def test_process_network_variant_band_and_labels_are_the_diagnostics(seq, ef2_re
     # computed on F_est's network-resolution output and is close to the band of the upsampled depth
     from fusionmapping.evaluation.diagnostics import band_score, discontinuity_band, label_points
 
-    full, net = pipe.predict_depths(r.frame, r.laser)
+    full, net = pipe.predict_depths(r.frame, r.laser, seq)
     np.testing.assert_array_equal(full, r.depth_m)
     assert net.shape == pipe.network_size
     np.testing.assert_array_equal(r.band_score, band_score(net, pipe.config.diagnostics, image_size=(H, W)))
@@ -122,6 +122,25 @@ def test_process_network_variant_metrics_and_timings(ef2_result):
     assert m.num_long_tail == int(r.long_tail.sum())
     assert {"load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view", "errors",
             "labels", "metrics"} == set(r.timings_ms)
+
+
+def test_an_untrained_network_with_the_laser_prior_predicts_the_laser_only_depth(seq, tmp_path):
+    """The pipeline feeds a prior="laser" F_est the laser-only depth of the network-resolution
+    3D-Mask, with the platform's ground: untrained, the network returns exactly that."""
+    from fusionmapping.data.laser_prior import laser_only_depth
+    from fusionmapping.data.mask import build_mask
+
+    torch.manual_seed(0)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="laser", width_mult=0.25, height=64, width=208))
+    net.save_checkpoint(tmp_path / "depth_ef2.pt")
+    pipe = Pipeline.from_checkpoints(depth_ckpt=tmp_path / "depth_ef2.pt", refine_ckpt=None, config=GT)
+    frame = seq[1]
+    laser = pipe.laser_scan(frame, seq, [])
+    calib = frame.calib.scaled(208, 64)
+    expected = laser_only_depth(build_mask(laser, calib).depth_m, calib, pipe.ground_z_velo(seq, laser))
+    _, net_depth = pipe.predict_depths(frame, laser, seq)
+    np.testing.assert_allclose(net_depth, expected, rtol=1e-4)
+    assert (build_mask(laser, calib).depth_m > 0).any()
 
 
 def test_laser_only_is_exact_on_the_flat_synthetic_road(seq):

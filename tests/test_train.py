@@ -248,6 +248,13 @@ def test_dataset_samples_match_the_scene(synth_root):
     both = (lidar > 0) & (gt_small > 0)
     assert both.sum() > 100
     assert np.median(np.abs(lidar[both] - gt_small[both]) / gt_small[both]) < 0.05
+    # the laser prior: the laser-only depth of that mask, ground at the platform's height
+    from fusionmapping.data.laser_prior import laser_only_depth
+
+    with_prior = DepthDataset(seq, P, height=64, width=192, prior_ground_z_velo_m=-1.73)
+    expected = laser_only_depth(mask, seq.calib.scaled(192, 64), -1.73)
+    np.testing.assert_array_equal(with_prior[0].prior_depth_m[0].numpy(), expected)
+    assert s.prior_depth_m is None
     # the cache is bounded
     for i in range(len(ds)):
         ds[i]
@@ -282,6 +289,19 @@ def test_user_errors_are_one_line_messages(tmp_path, capsys):
     assert "nothing to resume" in capsys.readouterr().err
     assert cli.main(["train-depth", "--steps", "0"]) == 2
     assert "must be positive" in capsys.readouterr().err
+
+
+def test_laser_prior_option_trains_and_is_stored_in_the_checkpoint(synth_root, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main([*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--prior", "laser",
+                 "--no-cost-probe", "--flip", "--steps", "2", "--run-dir", str(run)]) == 0
+    model = FusionDepthNet.from_checkpoint(run / "checkpoints" / "last.pt")
+    assert model.config.prior == "laser" and model.uses_prior
+    assert any(float(h.weight.abs().max()) > 0 for h in model.decoder.disp_heads)  # the correction trained
+    from fusionmapping import cli
+
+    assert cli.main(["train-depth", "--fusion", "none", "--prior", "laser", "--run-dir", str(tmp_path / "x")]) == 2
+    assert "needs a fused variant" in capsys.readouterr().err
 
 
 def test_init_from_starts_a_new_run_from_a_checkpoints_weights(synth_root, tmp_path):

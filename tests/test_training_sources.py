@@ -149,7 +149,8 @@ def _batch(B=2, H=24, W=40) -> DepthBatch:
     return DepthBatch(image=torch.rand(B, 3, H, W, generator=g), sources=torch.rand(B, 2, 3, H, W, generator=g),
                       K=K, T_source_target=T, index=torch.arange(B),
                       mask_depth_m=torch.rand(B, 1, H, W, generator=g) * 20,
-                      lidar_depth_m=torch.rand(B, 1, H, W, generator=g) * 20)
+                      lidar_depth_m=torch.rand(B, 1, H, W, generator=g) * 20,
+                      prior_depth_m=1 + torch.rand(B, 1, H, W, generator=g) * 20)
 
 
 def test_flip_keeps_the_warp_exact():
@@ -175,6 +176,8 @@ def test_flip_touches_only_the_chosen_samples():
     torch.testing.assert_close(f.image[0], b.image[0])
     torch.testing.assert_close(f.image[1], b.image[1].flip(-1))
     torch.testing.assert_close(f.lidar_depth_m[1], b.lidar_depth_m[1].flip(-1))
+    torch.testing.assert_close(f.prior_depth_m[1], b.prior_depth_m[1].flip(-1))
+    torch.testing.assert_close(f.prior_depth_m[0], b.prior_depth_m[0])
 
 
 def test_color_jitter_changes_only_what_the_network_sees():

@@ -252,3 +252,14 @@ def laser_config_for(sequence, **overrides) -> LaserConfig:
             fields["fov_deg"] = float(meta["laser_fov_deg"])
         cfg = replace(cfg, **fields)
     return replace(cfg, **overrides) if overrides else cfg
+
+
+def ground_z_velo(config: LaserConfig, scan: LaserScan | None = None) -> float:
+    """Ground height in the LiDAR frame (metres) for a platform: ``config.ground_z_velo_m`` where
+    the platform states it, else the scan's laser plane minus ``laser_height_m`` (the plane was
+    fitted to the ground), else KITTI's."""
+    if config.ground_z_velo_m is not None:
+        return float(config.ground_z_velo_m)
+    if scan is not None and np.isfinite(scan.plane_z_velo_m):
+        return float(scan.plane_z_velo_m - config.laser_height_m)
+    return KITTI_GROUND_Z_VELO_M

@@ -29,6 +29,18 @@ Mask input encoding: the 3D-Mask holds the camera depth ``s`` (metres) of masked
 elsewhere; the branch sees the inverse depth ``mask_near_m / s`` clipped to [0, 1] (1 at
 ``mask_near_m`` or closer, towards 0 far away, exactly 0 where the mask is empty), the same
 "near is large" parametrisation as the disparity the decoder predicts.
+
+Output parametrisation (``DepthNetConfig.prior``, a departure from the paper): with ``"none"``
+each disparity head's output is the disparity, as in the paper and Monodepth2. With ``"laser"``
+the fused variants also take the laser-only depth ``P`` (3D-Mask + ground plane + a wall per
+column, :func:`fusionmapping.data.laser_prior.laser_only_depth`) and each head predicts a
+correction to it in logit space::
+
+    disp_s = sigmoid(logit(disp(P)_s) + head_s(x))        disp(P)_s: P's disparity, area-averaged to scale s
+
+The heads start at zero, so the untrained network returns ``P``: by default F_est copies the
+laser where it has one and predicts the ground and the walls the laser implies elsewhere;
+training learns where the image says otherwise.
 """
 
 from __future__ import annotations
@@ -53,6 +65,8 @@ FusionVariant = Literal["none", "ef1", "ef2", "ef3"]
 FUSION_VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3")
 FUSION_STAGES: dict[str, int] = {"none": 0, "ef1": 1, "ef2": 2, "ef3": 3}
 """How many encoder stages each variant fuses (stage boundaries in the module docstring)."""
+DepthPrior = Literal["none", "laser"]
+DEPTH_PRIORS: tuple[str, ...] = ("none", "laser")
 
 MIN_INPUT_SIZE = 64
 """Smallest input side: the 1/32 features must be >= 2 pixels for reflection padding."""
@@ -86,6 +100,10 @@ class DepthNetConfig:
     slowly from scratch."""
     mask_near_m: float = 1.0
     """3D-Mask encoding: the branch sees ``clip(mask_near_m / depth, 0, 1)``, 0 where unmasked."""
+    prior: DepthPrior = "none"
+    """``none``: the heads predict disparity (the paper). ``laser``: they predict a logit-space
+    correction to the laser-only depth, which the network returns untrained (module docstring;
+    fused variants only)."""
     height: int = 192
     """Input height the network is trained and run at (pixels; images are resized to it)."""
     width: int = 640
@@ -110,6 +128,11 @@ class DepthNetConfig:
                               f"got {self.init_depth_m}")
         if self.mask_near_m <= 0:
             raise ConfigError(f"mask_near_m must be positive, got {self.mask_near_m}")
+        if self.prior not in DEPTH_PRIORS:
+            raise ConfigError(f"unknown depth prior {self.prior!r}; choose one of {list(DEPTH_PRIORS)}")
+        if self.prior == "laser" and self.fusion == "none":
+            raise ConfigError("the laser prior is built from the 3D-Mask: it needs a fused variant (ef1/ef2/ef3), "
+                              "not 'none'")
 
     @property
     def fusion_stages(self) -> int:
@@ -153,8 +176,8 @@ def disp_to_depth(disp: Tensor, min_depth_m: float, max_depth_m: float) -> Tenso
     return 1.0 / (min_disp + (max_disp - min_disp) * disp)
 
 
-def depth_to_disp(depth_m: float, min_depth_m: float, max_depth_m: float) -> float:
-    """Inverse of :func:`disp_to_depth` for one value."""
+def depth_to_disp(depth_m, min_depth_m: float, max_depth_m: float):
+    """Inverse of :func:`disp_to_depth`, for a value or a tensor of depths (metres)."""
     min_disp, max_disp = 1.0 / max_depth_m, 1.0 / min_depth_m
     return (1.0 / depth_m - min_disp) / (max_disp - min_disp)
 
@@ -233,9 +256,11 @@ class DepthDecoder(nn.Module):
             nn.Conv2d(dec_channels[s], 1, 3, padding=1, padding_mode="reflect") for s in range(num_scales)
         )
 
-    def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None) -> list[Tensor]:
+    def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None,
+                prior_disp: Tensor | None = None) -> list[Tensor]:
         """Disparities of scales ``0 .. scales - 1`` (default: all ``num_scales``); inference needs
-        only scale 0, and skips the coarser heads."""
+        only scale 0, and skips the coarser heads. ``prior_disp`` (B, 1, H, W) in (0, 1): the heads
+        correct its logit instead of predicting the disparity outright."""
         scales = self.num_scales if scales is None else min(int(scales), self.num_scales)
         disps: list[Tensor] = [None] * scales  # type: ignore[list-item]
         x = feats[4]  # (B, c5, H/32, W/32)
@@ -247,7 +272,11 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, feats[i - 1]], dim=1)
             x = self.upconv_b[i](x)
             if i < scales:
-                disps[i] = torch.sigmoid(self.disp_heads[i](x))  # (B, 1, H/2**i, W/2**i)
+                logit = self.disp_heads[i](x)  # (B, 1, H/2**i, W/2**i)
+                if prior_disp is not None:
+                    p = F.interpolate(prior_disp, size=logit.shape[-2:], mode="area")
+                    logit = logit + torch.logit(p, eps=1e-6)
+                disps[i] = torch.sigmoid(logit)
         return disps
 
 
@@ -272,7 +301,11 @@ class FusionDepthNet(nn.Module):
         self.encoder = FusionEncoder(config.encoder, width_mult=config.width_mult,
                                      fusion_stages=config.fusion_stages)
         self.decoder = DepthDecoder(self.encoder.channels, dec, config.num_scales)
-        if config.init_depth_m is not None:
+        if config.prior == "laser":  # zero correction: the untrained network returns the prior
+            for head in self.decoder.disp_heads:
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
+        elif config.init_depth_m is not None:
             disp = depth_to_disp(config.init_depth_m, config.min_depth_m, config.max_depth_m)
             for head in self.decoder.disp_heads:
                 nn.init.constant_(head.bias, math.log(disp / (1.0 - disp)))  # sigmoid^-1
@@ -281,13 +314,21 @@ class FusionDepthNet(nn.Module):
     def uses_mask(self) -> bool:
         return self.config.fusion_stages > 0
 
-    def forward(self, image: Tensor, mask_depth_m: Tensor | None = None, *, scales: int | None = None) -> DepthOutput:
+    @property
+    def uses_prior(self) -> bool:
+        """Whether ``forward`` needs ``prior_depth_m`` (the laser-only depth)."""
+        return self.config.prior == "laser"
+
+    def forward(self, image: Tensor, mask_depth_m: Tensor | None = None, *, prior_depth_m: Tensor | None = None,
+                scales: int | None = None) -> DepthOutput:
         """Predict depth.
 
         Args:
             image: (B, 3, H, W) RGB in [0, 1].
             mask_depth_m: (B, 1, H, W) 3D-Mask depth in metres, 0 where unmasked. Required by
                 the fused variants, ignored by ``none``.
+            prior_depth_m: (B, 1, H, W) laser-only depth in metres (positive everywhere).
+                Required when ``config.prior == "laser"``, ignored otherwise.
             scales: predict scales ``0 .. scales - 1`` only (default all ``config.num_scales``:
                 training's multi-scale loss); ``1`` for inference.
         """
@@ -301,6 +342,13 @@ class FusionDepthNet(nn.Module):
                 raise ValueError(f"mask_depth_m must be {(image.shape[0], 1, *image.shape[2:])}, "
                                  f"got {tuple(mask_depth_m.shape)}")
             mask = encode_mask(mask_depth_m, self.config.mask_near_m)  # (B, 1, H, W)
+        c = self.config
+        prior_disp = None
+        if self.uses_prior:
+            if prior_depth_m is None or prior_depth_m.shape != mask_depth_m.shape:
+                raise ValueError(f"prior {c.prior!r} needs prior_depth_m of shape {tuple(mask_depth_m.shape)}, got "
+                                 f"{None if prior_depth_m is None else tuple(prior_depth_m.shape)}")
+            prior_disp = depth_to_disp(prior_depth_m.clamp(c.min_depth_m, c.max_depth_m), c.min_depth_m, c.max_depth_m)
         x = (image - self.image_mean) / self.image_std
         first = next(self.encoder.image.parameters())  # the first convolution's weight
         if first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous():
@@ -309,8 +357,7 @@ class FusionDepthNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
             mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
         feats = self.encoder(x, mask)
-        disps = self.decoder(feats, image.shape[-2:], scales)
-        c = self.config
+        disps = self.decoder(feats, image.shape[-2:], scales, prior_disp)
         return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps])
 
     # -- checkpoints -------------------------------------------------------------------------

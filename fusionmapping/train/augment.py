@@ -4,7 +4,7 @@
   [0.8, 1.2] and a hue rotation of up to +-0.1 turn, the same for the target and its sources. Only
   the network's input changes (``DepthBatch.network_image``); the photometric loss compares the
   original colours, as in Monodepth2.
-* **Horizontal flip** (probability 0.5 per sample): target, sources, 3D-Mask and LiDAR depth are
+* **Horizontal flip** (probability 0.5 per sample): target, sources, 3D-Mask, prior and LiDAR depth are
   mirrored together, so is the geometry: with ``S = diag(-1, 1, 1, 1)`` the relative pose becomes
   ``S T S`` and the principal point ``cx -> W - 1 - cx`` (pixel centres at integer u), which keeps
   the warp exact (a flipped pixel ``u' = W - 1 - u`` of the point ``(-x, y, z)``).
@@ -84,6 +84,7 @@ def flip_batch(batch: DepthBatch, which: Tensor) -> DepthBatch:
     T[which] = S @ T[which] @ S
     return replace(batch, image=flip(batch.image), sources=flip(batch.sources), K=K, T_source_target=T,
                    mask_depth_m=flip(batch.mask_depth_m), lidar_depth_m=flip(batch.lidar_depth_m),
+                   prior_depth_m=flip(batch.prior_depth_m),
                    network_image=flip(batch.network_image))
 
 

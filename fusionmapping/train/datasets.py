@@ -10,6 +10,8 @@ sources ``t - 1`` and ``t + 1``:
   transform taking target-camera points into each source camera (what the warp needs);
 * the 3D-Mask drawn directly at network resolution (laser scan -> :func:`build_mask` with the
   scaled calibration), metres, 0 = unmasked;
+* for a network with the laser prior, the laser-only depth of that mask at network resolution
+  (:func:`~fusionmapping.data.laser_prior.laser_only_depth`, the ground at the platform's height);
 * optionally a sparse LiDAR depth image at network resolution (for the optional LiDAR term);
 * ``photometric``: whether the platform moved enough between the target and each source for the
   photometric loss (Monodepth2 leaves static frames out of training; here a static target still
@@ -29,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..data.laser_prior import laser_only_depth
 from ..data.types import Calibration, Frame, Sequence
 from ..errors import DataError
 from ..geometry import invert_T, project, transform_points
@@ -57,6 +60,8 @@ class DepthBatch:
     """(B, 1, H, W) float32 3D-Mask depth (metres, 0 = unmasked); None when not requested."""
     lidar_depth_m: Tensor | None = None
     """(B, 1, H, W) float32 sparse LiDAR depth (0 = no point), when requested."""
+    prior_depth_m: Tensor | None = None
+    """(B, 1, H, W) float32 laser-only depth of the 3D-Mask (metres), when requested."""
     photometric: Tensor | None = None
     """(B,) bool: the platform moved between the target and every source (the photometric loss
     applies); None: every sample."""
@@ -137,6 +142,8 @@ class DepthDataset(torch.utils.data.Dataset):
         source_offsets: neighbours used as sources (Monodepth2: -1, +1).
         with_mask: build the 3D-Mask (not needed by the ``none`` variant).
         with_lidar: also return the sparse LiDAR depth image.
+        prior_ground_z_velo_m: also return the laser-only depth of the 3D-Mask, with the ground at
+            this height in the LiDAR frame (metres); None: no prior. Needs ``with_mask``.
         limit: use only the first ``limit`` frames of the sequence (None: all).
         frames: the frames training may use (None: all); a target needs itself and its sources
             among them, so an evaluation-only frame is never even a source.
@@ -150,8 +157,9 @@ class DepthDataset(torch.utils.data.Dataset):
 
     def __init__(self, sequence: Sequence, poses_world_cam2: np.ndarray, *, height: int, width: int,
                  mask_fn: MaskFn | None = None, source_offsets: tuple[int, ...] = (-1, 1),
-                 with_mask: bool = True, with_lidar: bool = False, limit: int | None = None,
-                 frames: np.ndarray | None = None, min_motion_m: float = 0.0, cache_frames: int = 512):
+                 with_mask: bool = True, with_lidar: bool = False, prior_ground_z_velo_m: float | None = None,
+                 limit: int | None = None, frames: np.ndarray | None = None, min_motion_m: float = 0.0,
+                 cache_frames: int = 512):
         poses = np.asarray(poses_world_cam2, dtype=np.float64)
         n = len(sequence)
         if poses.shape != (len(sequence), 4, 4):
@@ -176,6 +184,9 @@ class DepthDataset(torch.utils.data.Dataset):
         self.source_offsets = tuple(source_offsets)
         self.with_mask = with_mask
         self.with_lidar = with_lidar
+        if prior_ground_z_velo_m is not None and not with_mask:
+            raise ValueError("the laser prior is built from the 3D-Mask: prior_ground_z_velo_m needs with_mask")
+        self.prior_ground_z_velo_m = prior_ground_z_velo_m
         targets = np.arange(lo, n - hi)
         if frames is not None:
             allowed = np.zeros(len(sequence), dtype=bool)
@@ -213,6 +224,9 @@ class DepthDataset(torch.utils.data.Dataset):
             out.is_target = True
             if self.with_mask:
                 out.mask = torch.from_numpy(self.mask_fn(frame, calib)).reshape(1, self.height, self.width)
+            if self.prior_ground_z_velo_m is not None:
+                out.prior = torch.from_numpy(laser_only_depth(out.mask[0].numpy(), calib,
+                                                              self.prior_ground_z_velo_m))[None]
             if self.with_lidar:
                 out.lidar = torch.from_numpy(sparse_lidar_depth(frame.points_velo, calib))[None]
         if self.cache_frames > 0:
@@ -232,7 +246,7 @@ class DepthDataset(torch.utils.data.Dataset):
         return DepthBatch(image=to_unit_float(target.image), sources=sources, K=target.K,
                           T_source_target=torch.from_numpy(T.astype(np.float32)),
                           mask_depth_m=target.mask, index=torch.tensor(t, dtype=torch.int64),
-                          lidar_depth_m=target.lidar, photometric=torch.tensor(bool(self.moving[i])))
+                          lidar_depth_m=target.lidar, prior_depth_m=target.prior, photometric=torch.tensor(bool(self.moving[i])))
 
 
 class MixedDepthDataset(torch.utils.data.ConcatDataset):
@@ -251,4 +265,5 @@ class _FrameTensors:
     K: Tensor
     mask: Tensor | None = None
     lidar: Tensor | None = None
+    prior: Tensor | None = None
     is_target: bool = False

@@ -238,7 +238,7 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
         frame = sequence[i]
         notes: list[str] = []
         laser = pipe.laser_scan(frame, sequence, notes)
-        depth = pipe.predict_depth(frame, laser)
+        depth = pipe.predict_depth(frame, laser, sequence)
         pl, uv = backproject_depth(depth, frame.calib, stride=config.stride, max_depth_m=config.max_depth_m)
         lm = build_local_map(sequence, i, poses_world_velo, config.local_map)
         if len(lm.points_velo) == 0 or laser.num_hits == 0:

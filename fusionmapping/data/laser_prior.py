@@ -1,0 +1,56 @@
+"""The laser-only depth: a dense depth image from the 3D-Mask and a ground plane, no network.
+
+It is the ``laser-only`` row of the evaluation (what copying the laser gives) and the prior that
+F_est corrects when it is built with ``DepthNetConfig.prior = "laser"``
+(:mod:`fusionmapping.models.depth`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..defaults import MAX_DEPTH_M
+from .types import Calibration
+
+
+def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo_m: float, *,
+                     max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
+    """A network-free depth image from the 3D-Mask and a ground plane ("laser-only" baseline).
+
+    The world is modelled as a flat ground at ``z_velo = ground_z_velo_m`` plus, in every image
+    column, a fronto-parallel wall at the laser's depth in that column (median 3D-Mask depth of the
+    column; columns without a mask take the nearest masked column's). Masked pixels keep the
+    mask depth; other pixels see whichever of ground and wall their ray meets first; rays that
+    meet neither (sky, no laser at all) get ``max_depth_m``.
+
+    Returns:
+        (H, W) float32 depth in metres at ``calib``'s resolution.
+    """
+    H, W = calib.height, calib.width
+    md = np.asarray(mask_depth_m, dtype=np.float64)
+    # ground: ray d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the z-depth)
+    Kinv = np.linalg.inv(calib.K)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T                 # (H, W, 3)
+    T = calib.T_velo_cam2
+    dz = rays @ T[2, :3]                                                      # velo z per unit depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = (ground_z_velo_m - T[2, 3]) / dz
+    t_ground = np.where((dz < 0) & (t_ground > 0), t_ground, np.inf)
+    # walls: per-column median mask depth, gaps filled from the nearest masked column
+    masked = md > 0
+    col = np.full(W, np.inf)
+    has = masked.any(axis=0)
+    if has.any():
+        med = np.array([np.median(md[masked[:, c], c]) for c in np.flatnonzero(has)])
+        cols = np.flatnonzero(has)
+        nearest = cols[np.clip(np.searchsorted(cols, np.arange(W)), 0, len(cols) - 1)]
+        left = cols[np.clip(np.searchsorted(cols, np.arange(W)) - 1, 0, len(cols) - 1)]
+        pick = np.where(np.abs(left - np.arange(W)) < np.abs(nearest - np.arange(W)), left, nearest)
+        col = np.full(W, np.nan)
+        col[cols] = med
+        col = col[pick]
+    depth = np.minimum(t_ground, col[None, :])
+    depth = np.where(masked, md, depth)
+    depth = np.where(np.isfinite(depth), np.minimum(depth, max_depth_m), max_depth_m)
+    return depth.astype(np.float32)
