@@ -294,7 +294,7 @@ def test_user_errors_are_one_line_messages(tmp_path, capsys):
 def test_laser_prior_option_trains_and_is_stored_in_the_checkpoint(synth_root, tmp_path, capsys):
     run = tmp_path / "run"
     assert main([*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--prior", "laser",
-                 "--no-cost-probe", "--flip", "--steps", "2", "--run-dir", str(run)]) == 0
+                 "--prior-weight", "0.5", "--no-cost-probe", "--flip", "--steps", "2", "--run-dir", str(run)]) == 0
     model = FusionDepthNet.from_checkpoint(run / "checkpoints" / "last.pt")
     assert model.config.prior == "laser" and model.uses_prior
     assert any(float(h.weight.abs().max()) > 0 for h in model.decoder.disp_heads)  # the correction trained
@@ -302,6 +302,8 @@ def test_laser_prior_option_trains_and_is_stored_in_the_checkpoint(synth_root, t
 
     assert cli.main(["train-depth", "--fusion", "none", "--prior", "laser", "--run-dir", str(tmp_path / "x")]) == 2
     assert "needs a fused variant" in capsys.readouterr().err
+    assert cli.main(["train-depth", "--fusion", "ef2", "--prior-weight", "0.5", "--run-dir", str(tmp_path / "x")]) == 2
+    assert "needs --prior laser" in capsys.readouterr().err
 
 
 def test_init_from_starts_a_new_run_from_a_checkpoints_weights(synth_root, tmp_path):

@@ -161,6 +161,9 @@ class DepthOutput:
     """Sigmoid disparity per scale, (B, 1, H/2**s, W/2**s), in [0, 1]."""
     depth_m: list[Tensor]
     """Depth per scale, (B, 1, H/2**s, W/2**s), metres in [min_depth_m, max_depth_m]."""
+    correction: list[Tensor] | None = None
+    """With the laser prior: what each head adds to the prior's disparity logit, per scale,
+    (B, 1, H/2**s, W/2**s); None without a prior."""
 
     @property
     def depth_full_m(self) -> Tensor:
@@ -257,12 +260,14 @@ class DepthDecoder(nn.Module):
         )
 
     def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None,
-                prior_disp: Tensor | None = None) -> list[Tensor]:
-        """Disparities of scales ``0 .. scales - 1`` (default: all ``num_scales``); inference needs
-        only scale 0, and skips the coarser heads. ``prior_disp`` (B, 1, H, W) in (0, 1): the heads
-        correct its logit instead of predicting the disparity outright."""
+                prior_disp: Tensor | None = None) -> tuple[list[Tensor], list[Tensor]]:
+        """``(disparities, head outputs)`` of scales ``0 .. scales - 1`` (default: all
+        ``num_scales``); inference needs only scale 0, and skips the coarser heads.
+        ``prior_disp`` (B, 1, H, W) in (0, 1): the heads correct its logit instead of predicting
+        the disparity outright."""
         scales = self.num_scales if scales is None else min(int(scales), self.num_scales)
         disps: list[Tensor] = [None] * scales  # type: ignore[list-item]
+        heads: list[Tensor] = [None] * scales  # type: ignore[list-item]
         x = feats[4]  # (B, c5, H/32, W/32)
         for i in range(4, -1, -1):
             x = self.upconv_a[i](x)
@@ -272,12 +277,12 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, feats[i - 1]], dim=1)
             x = self.upconv_b[i](x)
             if i < scales:
-                logit = self.disp_heads[i](x)  # (B, 1, H/2**i, W/2**i)
+                heads[i] = logit = self.disp_heads[i](x)  # (B, 1, H/2**i, W/2**i)
                 if prior_disp is not None:
                     p = F.interpolate(prior_disp, size=logit.shape[-2:], mode="area")
                     logit = logit + torch.logit(p, eps=1e-6)
                 disps[i] = torch.sigmoid(logit)
-        return disps
+        return disps, heads
 
 
 class FusionDepthNet(nn.Module):
@@ -357,8 +362,9 @@ class FusionDepthNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
             mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
         feats = self.encoder(x, mask)
-        disps = self.decoder(feats, image.shape[-2:], scales, prior_disp)
-        return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps])
+        disps, heads = self.decoder(feats, image.shape[-2:], scales, prior_disp)
+        return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps],
+                           correction=heads if self.uses_prior else None)
 
     # -- checkpoints -------------------------------------------------------------------------
 

@@ -125,6 +125,8 @@ class TrainDepthConfig:
             raise ConfigError("steps, batch_size and checkpoint_every must be positive")
         if self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
+        if self.loss.prior_weight > 0 and self.model.prior != "laser":
+            raise ConfigError("--prior-weight penalises the correction to the laser prior: it needs --prior laser")
         if self.loss.mask_weight > 0 and self.model.fusion_stages == 0:
             raise ConfigError(f"--mask-weight needs a fused variant (ef1/ef2/ef3); {self.model.fusion!r} "
                               "has no 3D-Mask input")

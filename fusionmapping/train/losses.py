@@ -52,13 +52,18 @@ class DepthLossConfig:
     """Weight of an optional 3D-Mask consistency term: mean relative error ``|d - m| / m`` of the
     prediction on the pixels where the 3D-Mask gives F_est the laser's depth m (0 = off, the
     paper). It uses nothing beyond F_est's own input; fused variants only."""
+    prior_weight: float = 0.0
+    """Weight of an L1 penalty on the correction a network with the laser prior adds to it (mean
+    |head output| in logit units over scales and pixels; 0 = off): the network departs from the
+    laser-only depth only where the other terms pay for it."""
 
     def __post_init__(self) -> None:
         from ..errors import ConfigError
 
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ConfigError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
-        if min(self.smoothness_weight, self.lidar_weight, self.mask_weight, self.photometric_weight) < 0:
+        if min(self.smoothness_weight, self.lidar_weight, self.mask_weight, self.photometric_weight,
+               self.prior_weight) < 0:
             raise ConfigError("loss weights must be non-negative")
 
 
@@ -72,12 +77,14 @@ class LossTerms:
     lidar: Tensor
     mask: Tensor
     """The 3D-Mask consistency term (0 when ``mask_weight`` is 0)."""
+    prior: Tensor
+    """The laser-prior correction penalty (0 when ``prior_weight`` is 0)."""
     automask_fraction: Tensor
     """Share of pixels kept by auto-masking (1.0 when auto-masking is off)."""
 
     def as_floats(self) -> dict[str, float]:
         return {k: float(getattr(self, k).detach()) for k in
-                ("total", "photometric", "smoothness", "lidar", "mask", "automask_fraction")}
+                ("total", "photometric", "smoothness", "lidar", "mask", "prior", "automask_fraction")}
 
 
 # -- geometry -------------------------------------------------------------------------------
@@ -299,5 +306,11 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
             raise ValueError("mask_weight > 0 needs the 3D-Mask in the batch (a fused variant)")
         mask = _sparse_depth_error(output.depth_full_m, mask_depth_m, error="relative")
         total = total + config.mask_weight * mask
+    prior = target.new_zeros(())
+    if config.prior_weight > 0:
+        if output.correction is None:
+            raise ValueError("prior_weight > 0 needs a network with the laser prior (--prior laser)")
+        prior = sum(c.abs().mean() for c in output.correction) / len(output.correction)
+        total = total + config.prior_weight * prior
     return LossTerms(total=total, photometric=photometric, smoothness=smooth, lidar=lidar, mask=mask,
-                     automask_fraction=kept)
+                     prior=prior, automask_fraction=kept)
