@@ -12,7 +12,8 @@ One object for the viewer, the recorder, the figures and the evaluation::
 2. 2D laser scan L_t (the frame's native planar scan when ``laser_source="native"`` and it
    has one, else sliced out of the Velodyne scan);
 3. 3D-Mask at image resolution (returned) and at network resolution (fed to F_est);
-4. F_est at network resolution, disparity upsampled bilinearly to the image size;
+4. F_est at network resolution, disparity upsampled bilinearly to the image size (a network
+   with the laser prior also gets the laser-only depth at network resolution);
    the ``laser-only`` variant (no network) instead fills the image from the 3D-Mask plus a
    ground plane at the platform height (see :func:`laser_only_depth`);
 5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, default 4,

@@ -42,8 +42,8 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
     col = np.full(W, np.inf)
     has = masked.any(axis=0)
     if has.any():
-        med = np.array([np.median(md[masked[:, c], c]) for c in np.flatnonzero(has)])
         cols = np.flatnonzero(has)
+        med = np.nanmedian(np.where(masked, md, np.nan)[:, cols], axis=0)
         nearest = cols[np.clip(np.searchsorted(cols, np.arange(W)), 0, len(cols) - 1)]
         left = cols[np.clip(np.searchsorted(cols, np.arange(W)) - 1, 0, len(cols) - 1)]
         pick = np.where(np.abs(left - np.arange(W)) < np.abs(nearest - np.arange(W)), left, nearest)
