@@ -2,7 +2,9 @@
 # Trains the shipped checkpoints in fusionmapping/weights/ with the project's own commands, on the
 # CPU (no GPU was lent): every F_est variant with an ImageNet-initialised MobileNetV2 image branch,
 # trained on the real KITTI development frames plus the synthetic training sequence, with the
-# photometric loss, the LiDAR term and Monodepth2's augmentations; then F_refine behind the new ef2.
+# photometric loss, the LiDAR term and Monodepth2's augmentations; the fused variants predict a
+# penalised correction to the laser-only depth (--prior laser --prior-weight 1.0); then F_refine
+# behind the new ef2.
 #
 #   bash scripts/train_weights.sh          # data, 4 depth variants, F_refine, export (runs that exist resume)
 #   REFINE_STEPS=0 bash scripts/train_weights.sh   # the F_est variants only: how the shipped ones were made
@@ -19,7 +21,8 @@ cd "$(dirname "$0")/.."
 FM=.venv/bin/fusionmapping
 WORK=${WORK:-${FM_CACHE_DIR:-$HOME/.cache/fusionmapping}/train-weights-real}
 KITTI_REAL=${FM_KITTI_REAL:-$(cd .. && pwd)/shared/kitti-real}
-STEPS=${STEPS:-3000}
+STEPS=${STEPS:-1200}            # the fused variants (ef1, ef2, ef3)
+NONE_STEPS=${NONE_STEPS:-3000}  # the Monodepth2 baseline (no laser prior to stay near: a longer schedule helps it)
 REFINE_STEPS=${REFINE_STEPS:-1000}
 DRIVE=2011_09_26_drive_unknown_sync
 mkdir -p "$WORK"
@@ -35,13 +38,15 @@ REFINE_SOURCES=(--source "$KITTI_REAL/raw:$DRIVE:0:40@3" --source "$KITTI_REAL/o
 for s in "raw $DRIVE" "odometry 04"; do set -- $s; $FM odometry --data-root "$KITTI_REAL/$1" --sequence "$2" > /dev/null; done
 $FM odometry --data-root "$WORK/urban_s1" --sequence 00 > /dev/null
 
-COMMON=(--steps "$STEPS" --batch-size 4 --lr 2e-4 --encoder mobilenetv2 --decoder-channels 8 16 32 64 128
+COMMON=(--batch-size 4 --lr 2e-4 --encoder mobilenetv2 --decoder-channels 8 16 32 64 128
         --pretrained --height 96 --width 320 --poses odometry --lidar-weight 1 --lidar-error log
         ${AUGMENT---color-jitter --flip} --checkpoint-every 100 --seed 0 --threads 1 --no-progress)
 train() {  # $1 = fusion variant; an interrupted run resumes from its last checkpoint
   local start=(); [ -f "$WORK/depth-$1/checkpoints/last.pt" ] && start=(--resume)
-  local mask=(); [ "$1" != none ] && mask=(--mask-weight 0.1)   # the fused variants keep their laser input
-  $FM train-depth "${COMMON[@]}" "${mask[@]}" --fusion "$1" "${SOURCES[@]}" --run-dir "$WORK/depth-$1" \
+  # the fused variants keep their laser input: 3D-Mask term, and a penalised correction to the laser-only depth
+  local own=(--steps "$STEPS" --mask-weight 0.1 --prior laser --prior-weight 1.0)
+  [ "$1" = none ] && own=(--steps "$NONE_STEPS")
+  $FM train-depth "${COMMON[@]}" "${own[@]}" --fusion "$1" "${SOURCES[@]}" --run-dir "$WORK/depth-$1" \
       "${start[@]}" >> "$WORK/depth-$1.log" 2>&1
 }
 # F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses)

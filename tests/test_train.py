@@ -297,7 +297,7 @@ def test_laser_prior_option_trains_and_is_stored_in_the_checkpoint(synth_root, t
                  "--prior-weight", "0.5", "--no-cost-probe", "--flip", "--steps", "2", "--run-dir", str(run)]) == 0
     model = FusionDepthNet.from_checkpoint(run / "checkpoints" / "last.pt")
     assert model.config.prior == "laser" and model.uses_prior
-    assert any(float(h.weight.abs().max()) > 0 for h in model.decoder.disp_heads)  # the correction trained
+    assert any(float(h.weight.detach().abs().max()) > 0 for h in model.decoder.disp_heads)  # the correction trained
     from fusionmapping import cli
 
     assert cli.main(["train-depth", "--fusion", "none", "--prior", "laser", "--run-dir", str(tmp_path / "x")]) == 2
