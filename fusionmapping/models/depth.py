@@ -41,8 +41,8 @@ correction to it in logit space::
 The heads start at zero, so the untrained network returns ``P``: by default F_est copies the
 laser where it has one and predicts the ground and the walls the laser implies elsewhere;
 training learns where the image says otherwise (an L1 penalty on the correction,
-``DepthLossConfig.prior_weight``, makes it pay for every departure, which is what carries it to
-drives it has not seen).
+``DepthLossConfig.prior_weight``, makes it pay for every departure, so it keeps the laser-only
+depth wherever the image gives no strong reason to leave it).
 """
 
 from __future__ import annotations
