@@ -28,12 +28,11 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
     """
     H, W = calib.height, calib.width
     md = np.asarray(mask_depth_m, dtype=np.float64)
-    # ground: ray d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the z-depth)
-    Kinv = np.linalg.inv(calib.K)
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T                 # (H, W, 3)
+    # ground: the ray of pixel (u, v) is d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the
+    # z-depth); its velo z per unit depth is linear in (u, v): dz = T[2, :3] K^-1 [u, v, 1]
     T = calib.T_velo_cam2
-    dz = rays @ T[2, :3]                                                      # velo z per unit depth
+    a, b, c = T[2, :3] @ np.linalg.inv(calib.K)
+    dz = a * np.arange(W, dtype=np.float64)[None, :] + (b * np.arange(H, dtype=np.float64)[:, None] + c)  # (H, W)
     with np.errstate(divide="ignore", invalid="ignore"):
         t_ground = (ground_z_velo_m - T[2, 3]) / dz
     t_ground = np.where((dz < 0) & (t_ground > 0), t_ground, np.inf)
@@ -43,7 +42,11 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
     has = masked.any(axis=0)
     if has.any():
         cols = np.flatnonzero(has)
-        med = np.nanmedian(np.where(masked, md, np.nan)[:, cols], axis=0)
+        # median of each masked column's mask depths: sort with the unmasked pixels last (inf)
+        vals = np.sort(np.where(masked, md, np.inf).T[cols], axis=1)           # (n_cols, H)
+        n = masked.sum(axis=0)[cols]
+        j = np.arange(len(cols))
+        med = 0.5 * (vals[j, (n - 1) // 2] + vals[j, n // 2])
         nearest = cols[np.clip(np.searchsorted(cols, np.arange(W)), 0, len(cols) - 1)]
         left = cols[np.clip(np.searchsorted(cols, np.arange(W)) - 1, 0, len(cols) - 1)]
         pick = np.where(np.abs(left - np.arange(W)) < np.abs(nearest - np.arange(W)), left, nearest)
