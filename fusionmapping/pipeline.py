@@ -12,8 +12,10 @@ One object for the viewer, the recorder, the figures and the evaluation::
 2. 2D laser scan L_t (the frame's native planar scan when ``laser_source="native"`` and it
    has one, else sliced out of the Velodyne scan);
 3. 3D-Mask at image resolution (returned) and at network resolution (fed to F_est);
-4. F_est at network resolution, disparity upsampled bilinearly to the image size (a network
-   with the laser prior also gets the laser-only depth at network resolution);
+4. F_est at network resolution, disparity upsampled bilinearly to the image size; a network
+   with the laser prior gets the laser-only depth at network resolution, and its correction,
+   upsampled, is applied to the laser-only depth at the image's resolution
+   (``PipelineConfig.prior_resolution``);
    the ``laser-only`` variant (no network) instead fills the image from the 3D-Mask plus a
    ground plane at the platform height (see :func:`laser_only_depth`);
 5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, default 4,
@@ -115,12 +117,18 @@ class PipelineConfig:
     """If set, a depth checkpoint of another fusion variant is refused (CheckpointError)."""
     network_size: tuple[int, int] | None = None
     """If set, (height, width) the depth checkpoint must have been trained at."""
+    prior_resolution: Literal["image", "network"] = "image"
+    """For a network with the laser prior: ``image`` applies its correction (upsampled bilinearly)
+    to the laser-only depth computed at the image's resolution (:meth:`FusionDepthNet.correct_depth`);
+    ``network`` upsamples the corrected network-resolution depth like any other network's."""
 
     def __post_init__(self) -> None:
         if self.stride < 1:
             raise ConfigError(f"stride must be >= 1, got {self.stride}")
         if not 0 < self.min_depth_m < self.max_depth_m:
             raise ConfigError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}")
+        if self.prior_resolution not in ("image", "network"):
+            raise ConfigError(f"prior_resolution must be 'image' or 'network', got {self.prior_resolution!r}")
 
 
 def lift_pixels(uv: np.ndarray, depth_m: np.ndarray, calib: Calibration) -> np.ndarray:
@@ -268,14 +276,18 @@ class Pipeline:
         return ground_z_velo(self.laser_config(sequence), laser)
 
     def predict_depth(self, frame: Frame, laser: LaserScan, sequence: Sequence) -> np.ndarray:
-        """F_est at network resolution, upsampled (bilinear in disparity) to the image: (H, W) metres."""
+        """F_est's depth at the image size, (H, W) metres (:meth:`predict_depths`)."""
         return self.predict_depths(frame, laser, sequence)[0]
 
     @torch.no_grad()
-    def predict_depths(self, frame: Frame, laser: LaserScan, sequence: Sequence) -> tuple[np.ndarray, np.ndarray]:
-        """F_est's depth ``(at the image size (H, W), at network resolution (h, w))``, metres,
-        float32; the first is the second upsampled bilinearly in disparity. ``sequence`` gives
-        the platform's ground height, which a network with the laser prior needs."""
+    def predict_depths(self, frame: Frame, laser: LaserScan, sequence: Sequence, *,
+                       mask_depth_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """F_est's depth ``(at the image size (H, W), at network resolution (h, w))``, metres, float32.
+
+        The first is the second upsampled bilinearly in disparity, except for a network with the
+        laser prior under ``prior_resolution="image"``: its correction is applied to the laser-only
+        depth of the image-resolution 3D-Mask (``mask_depth_m``, (H, W) metres, built here when
+        not given). ``sequence`` gives the platform's ground height, which the prior needs."""
         from .models.inputs import image_to_tensor
 
         c = self.depth_net.config
@@ -287,12 +299,17 @@ class Pipeline:
             mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
             if self.depth_net.uses_prior:
                 prior = torch.from_numpy(laser_only_depth(m, calib, self.ground_z_velo(sequence, laser)))[None, None]
-        net = self.depth_net(img, mask, prior_depth_m=prior, scales=1).depth_full_m  # (1, 1, h, w)
-        depth = net
+        out = self.depth_net(img, mask, prior_depth_m=prior, scales=1)
+        net = depth = out.depth_full_m                                               # (1, 1, h, w)
         H, W = frame.calib.height, frame.calib.width
         if (c.height, c.width) != (H, W):
-            disp = F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)
-            depth = 1.0 / disp
+            if self.depth_net.uses_prior and self.config.prior_resolution == "image":
+                if mask_depth_m is None:
+                    mask_depth_m = build_mask(laser, frame.calib, self.config.mask).depth_m
+                full = laser_only_depth(mask_depth_m, frame.calib, self.ground_z_velo(sequence, laser))
+                depth = self.depth_net.correct_depth(torch.from_numpy(full)[None, None], out.correction[0])
+            else:
+                depth = 1.0 / F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)
         return depth[0, 0].numpy().astype(np.float32), net[0, 0].numpy().astype(np.float32)
 
     def poses_world_velo(self, sequence: Sequence) -> tuple[np.ndarray | None, str, str | None]:
@@ -384,7 +401,7 @@ class Pipeline:
                 depth = depth_net = laser_only_depth(mask.depth_m, frame.calib, self.ground_z_velo(sequence, laser),
                                                      max_depth_m=cfg.max_depth_m)
             else:
-                depth, depth_net = self.predict_depths(frame, laser, sequence)
+                depth, depth_net = self.predict_depths(frame, laser, sequence, mask_depth_m=mask.depth_m)
         with timer("backproject"):
             pl_hat, uv = backproject_depth(depth, frame.calib, stride=cfg.stride, min_depth_m=cfg.min_depth_m,
                                            max_depth_m=cfg.max_depth_m)

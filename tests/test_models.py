@@ -127,6 +127,26 @@ def test_untrained_network_with_the_laser_prior_returns_the_prior():
         DepthNetConfig(prior="mono")  # type: ignore[arg-type]
 
 
+def test_correct_depth_reproduces_the_network_and_moves_a_full_resolution_prior_alike():
+    """correct_depth applies a head's correction to a laser-only depth of any size: at the
+    network's resolution it is the network's own depth; on a 2x prior whose pixels repeat the
+    network's, with a constant correction, every 2x2 block gets its network pixel's depth."""
+    torch.manual_seed(0)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="laser", **TINY)).eval()
+    for head in net.decoder.disp_heads:                          # a correction that is not zero
+        torch.nn.init.normal_(head.weight, std=0.3)
+    img, mask = torch.rand(1, 3, 64, 192), torch.zeros(1, 1, 64, 192)
+    prior = 2.0 + 60.0 * torch.rand(1, 1, 64, 192)
+    with torch.no_grad():
+        out = net(img, mask, prior_depth_m=prior, scales=1)
+        torch.testing.assert_close(net.correct_depth(prior, out.correction[0]), out.depth_full_m, rtol=1e-5, atol=0)
+        assert (out.depth_full_m - prior).abs().max() > 1.0
+        c = torch.full_like(prior, 0.7)
+        big = net.correct_depth(prior.repeat_interleave(2, -1).repeat_interleave(2, -2), c)
+        torch.testing.assert_close(big[..., ::2, ::2], net.correct_depth(prior, c), rtol=1e-5, atol=0)
+        assert big.shape == (1, 1, 128, 384) and bool((big < prior.repeat_interleave(2, -1).repeat_interleave(2, -2)).all())
+
+
 def test_mask_encoding_and_disp_to_depth():
     d = torch.tensor([0.0, 0.5, 1.0, 4.0, 50.0])
     assert torch.allclose(encode_mask(d, 1.0), torch.tensor([0.0, 1.0, 1.0, 0.25, 0.02]))

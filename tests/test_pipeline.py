@@ -126,7 +126,13 @@ def test_process_network_variant_metrics_and_timings(ef2_result):
 
 def test_an_untrained_network_with_the_laser_prior_predicts_the_laser_only_depth(seq, tmp_path):
     """The pipeline feeds a prior="laser" F_est the laser-only depth of the network-resolution
-    3D-Mask, with the platform's ground: untrained, the network returns exactly that."""
+    3D-Mask, with the platform's ground: untrained, the network returns exactly that, and at the
+    image size the laser-only depth of the image-resolution 3D-Mask (prior_resolution="image"),
+    or the network's depth upsampled (prior_resolution="network")."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
     from fusionmapping.data.laser_prior import laser_only_depth
     from fusionmapping.data.mask import build_mask
 
@@ -138,9 +144,17 @@ def test_an_untrained_network_with_the_laser_prior_predicts_the_laser_only_depth
     laser = pipe.laser_scan(frame, seq, [])
     calib = frame.calib.scaled(208, 64)
     expected = laser_only_depth(build_mask(laser, calib).depth_m, calib, pipe.ground_z_velo(seq, laser))
-    _, net_depth = pipe.predict_depths(frame, laser, seq)
+    full_depth, net_depth = pipe.predict_depths(frame, laser, seq)
     np.testing.assert_allclose(net_depth, expected, rtol=1e-4)
     assert (build_mask(laser, calib).depth_m > 0).any()
+    at_image = laser_only_depth(build_mask(laser, frame.calib).depth_m, frame.calib, pipe.ground_z_velo(seq, laser))
+    np.testing.assert_allclose(full_depth, at_image, rtol=1e-4)
+    assert np.abs(full_depth - at_image).max() < 1e-3 * at_image.max()
+    pipe.config = dataclasses.replace(GT, prior_resolution="network")
+    upsampled = 1.0 / F.interpolate(torch.from_numpy(1.0 / net_depth)[None, None], size=full_depth.shape,
+                                    mode="bilinear", align_corners=False)[0, 0].numpy()
+    np.testing.assert_allclose(pipe.predict_depths(frame, laser, seq)[0], upsampled, rtol=1e-5)
+    assert np.abs(upsampled - at_image).max() > 1.0           # the two differ at the band edges
 
 
 def test_laser_only_is_exact_on_the_flat_synthetic_road(seq):

@@ -80,6 +80,9 @@ class EvalConfig(SequenceFramesArgs):
     """Poses of Map_t: kiss-icp odometry or the sequence's ground truth."""
     stride: int = PSEUDO_LIDAR_STRIDE
     """Pseudo-LiDAR pixel stride (default: the pipeline's and train-refine's)."""
+    prior_resolution: Literal["image", "network"] = "image"
+    """Where a laser-prior network's correction is applied: to the laser-only depth at the image's
+    resolution (the pipeline's default) or at the network's (see PipelineConfig.prior_resolution)."""
     emd_points: int = 1024
     """EMD subsample size per cloud (see fusionmapping.evaluation.metrics)."""
     emd_draws: int = 3
@@ -175,7 +178,7 @@ def _evaluate(cfg: EvalConfig) -> dict:
     frames = parse_frames(cfg.frames, len(seq))
     cloud_cfg = CloudEvalConfig(num_points=cfg.emd_points, emd_draws=cfg.emd_draws)
     pcfg = PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
-                          compute_metrics=False, cloud_eval=cloud_cfg)
+                          prior_resolution=cfg.prior_resolution, compute_metrics=False, cloud_eval=cloud_cfg)
     specs = row_specs(cfg)
     pipes: dict[str, Pipeline] = {}
     results: dict[str, RowResult] = {}

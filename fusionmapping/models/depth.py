@@ -187,6 +187,13 @@ def depth_to_disp(depth_m, min_depth_m: float, max_depth_m: float):
     return (1.0 / depth_m - min_disp) / (max_disp - min_disp)
 
 
+def corrected_disp(prior_disp: Tensor, correction: Tensor) -> Tensor:
+    """The laser prior's parametrisation (module docstring): ``sigmoid(logit(prior_disp) + correction)``.
+
+    ``prior_disp`` in (0, 1) and ``correction`` (a head's output, logit units) share one shape."""
+    return torch.sigmoid(torch.logit(prior_disp, eps=1e-6) + correction)
+
+
 def encode_mask(mask_depth_m: Tensor, near_m: float) -> Tensor:
     """3D-Mask depth (metres, 0 = unmasked) -> the mask branch input: ``clip(near_m / s, 0, 1)``."""
     valid = mask_depth_m > 0
@@ -280,10 +287,10 @@ class DepthDecoder(nn.Module):
             x = self.upconv_b[i](x)
             if i < scales:
                 heads[i] = logit = self.disp_heads[i](x)  # (B, 1, H/2**i, W/2**i)
-                if prior_disp is not None:
-                    p = F.interpolate(prior_disp, size=logit.shape[-2:], mode="area")
-                    logit = logit + torch.logit(p, eps=1e-6)
-                disps[i] = torch.sigmoid(logit)
+                if prior_disp is None:
+                    disps[i] = torch.sigmoid(logit)
+                else:
+                    disps[i] = corrected_disp(F.interpolate(prior_disp, size=logit.shape[-2:], mode="area"), logit)
         return disps, heads
 
 
@@ -355,7 +362,7 @@ class FusionDepthNet(nn.Module):
             if prior_depth_m is None or prior_depth_m.shape != mask_depth_m.shape:
                 raise ValueError(f"prior {c.prior!r} needs prior_depth_m of shape {tuple(mask_depth_m.shape)}, got "
                                  f"{None if prior_depth_m is None else tuple(prior_depth_m.shape)}")
-            prior_disp = depth_to_disp(prior_depth_m.clamp(c.min_depth_m, c.max_depth_m), c.min_depth_m, c.max_depth_m)
+            prior_disp = self._prior_disp(prior_depth_m)
         x = (image - self.image_mean) / self.image_std
         first = next(self.encoder.image.parameters())  # the first convolution's weight
         if first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous():
@@ -367,6 +374,24 @@ class FusionDepthNet(nn.Module):
         disps, heads = self.decoder(feats, image.shape[-2:], scales, prior_disp)
         return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps],
                            correction=heads if self.uses_prior else None)
+
+    def _prior_disp(self, prior_depth_m: Tensor) -> Tensor:
+        c = self.config
+        return depth_to_disp(prior_depth_m.clamp(c.min_depth_m, c.max_depth_m), c.min_depth_m, c.max_depth_m)
+
+    def correct_depth(self, prior_depth_m: Tensor, correction: Tensor) -> Tensor:
+        """Apply a scale-0 correction (``DepthOutput.correction[0]``, (B, 1, h, w)) to a laser-only
+        depth of any resolution, (B, 1, H, W) metres -> (B, 1, H, W) metres.
+
+        The correction is resized bilinearly to (H, W) and added to the prior's disparity logit
+        exactly as the heads do at network resolution, so at (h, w) this returns the network's own
+        depth. At the image's resolution the laser-only depth keeps what the network-resolution one
+        blurs (band edges, thin masked segments); the pipeline uses it there
+        (``PipelineConfig.prior_resolution``)."""
+        c = self.config
+        if correction.shape[-2:] != prior_depth_m.shape[-2:]:
+            correction = F.interpolate(correction, size=prior_depth_m.shape[-2:], mode="bilinear", align_corners=False)
+        return disp_to_depth(corrected_disp(self._prior_disp(prior_depth_m), correction), c.min_depth_m, c.max_depth_m)
 
     # -- checkpoints -------------------------------------------------------------------------
 
