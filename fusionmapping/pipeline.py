@@ -15,7 +15,8 @@ One object for the viewer, the recorder, the figures and the evaluation::
 4. F_est at network resolution, disparity upsampled bilinearly to the image size; a network
    with the laser prior gets the laser-only depth at network resolution, and its correction,
    upsampled, is applied to the laser-only depth at the image's resolution
-   (``PipelineConfig.prior_resolution``);
+   (``PipelineConfig.prior_resolution``); the pixels of the 3D-Mask then take the mask's depth
+   (``PipelineConfig.keep_laser_depth``);
    the ``laser-only`` variant (no network) instead fills the image from the 3D-Mask plus a
    ground plane at the platform height (see :func:`laser_only_depth`);
 5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, default 4,
@@ -121,6 +122,12 @@ class PipelineConfig:
     """For a network with the laser prior: ``image`` applies its correction (upsampled bilinearly)
     to the laser-only depth computed at the image's resolution (:meth:`FusionDepthNet.correct_depth`);
     ``network`` upsamples the corrected network-resolution depth like any other network's."""
+    keep_laser_depth: bool = True
+    """For a fused F_est (ef1/ef2/ef3): the pixels of the image-resolution 3D-Mask take the mask's
+    depth (the laser's, extruded over the band) instead of F_est's. What a network trained on one
+    or two drives learns to change inside the mask does not carry to another drive (weights
+    README, cross-drive rows), while its prediction outside the mask does. False: F_est's own
+    depth everywhere (the paper)."""
 
     def __post_init__(self) -> None:
         if self.stride < 1:
@@ -287,7 +294,8 @@ class Pipeline:
         The first is the second upsampled bilinearly in disparity, except for a network with the
         laser prior under ``prior_resolution="image"``: its correction is applied to the laser-only
         depth of the image-resolution 3D-Mask (``mask_depth_m``, (H, W) metres, built here when
-        not given). ``sequence`` gives the platform's ground height, which the prior needs."""
+        not given). With ``keep_laser_depth`` a fused network's masked pixels then take the mask's
+        depth. ``sequence`` gives the platform's ground height, which the prior needs."""
         from .models.inputs import image_to_tensor
 
         c = self.depth_net.config
@@ -300,17 +308,21 @@ class Pipeline:
             if self.depth_net.uses_prior:
                 prior = torch.from_numpy(laser_only_depth(m, calib, self.ground_z_velo(sequence, laser)))[None, None]
         out = self.depth_net(img, mask, prior_depth_m=prior, scales=1)
-        net = depth = out.depth_full_m                                               # (1, 1, h, w)
+        net = out.depth_full_m                                                       # (1, 1, h, w)
         H, W = frame.calib.height, frame.calib.width
-        if (c.height, c.width) != (H, W):
-            if self.depth_net.uses_prior and self.config.prior_resolution == "image":
-                if mask_depth_m is None:
-                    mask_depth_m = build_mask(laser, frame.calib, self.config.mask).depth_m
-                full = laser_only_depth(mask_depth_m, frame.calib, self.ground_z_velo(sequence, laser))
-                depth = self.depth_net.correct_depth(torch.from_numpy(full)[None, None], out.correction[0])
-            else:
-                depth = 1.0 / F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)
-        return depth[0, 0].numpy().astype(np.float32), net[0, 0].numpy().astype(np.float32)
+        at_image = self.depth_net.uses_prior and self.config.prior_resolution == "image"
+        if (at_image or self.config.keep_laser_depth) and self.depth_net.uses_mask and mask_depth_m is None:
+            mask_depth_m = build_mask(laser, frame.calib, self.config.mask).depth_m
+        if (c.height, c.width) == (H, W):
+            depth = net[0, 0].numpy()
+        elif at_image:
+            full = laser_only_depth(mask_depth_m, frame.calib, self.ground_z_velo(sequence, laser))
+            depth = self.depth_net.correct_depth(torch.from_numpy(full)[None, None], out.correction[0])[0, 0].numpy()
+        else:
+            depth = 1.0 / F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)[0, 0].numpy()
+        if self.config.keep_laser_depth and self.depth_net.uses_mask:
+            depth = np.where(mask_depth_m > 0, mask_depth_m, depth)
+        return depth.astype(np.float32), net[0, 0].numpy().astype(np.float32)
 
     def poses_world_velo(self, sequence: Sequence) -> tuple[np.ndarray | None, str, str | None]:
         """(poses or None, source name, note) for ``sequence``; computed once and kept."""

@@ -100,6 +100,9 @@ def test_process_network_variant_band_and_labels_are_the_diagnostics(seq, ef2_re
     H, W = seq.calib.height, seq.calib.width
     # one band score image: the labels' band, and what the viewer's live slider thresholds; it is
     # computed on F_est's network-resolution output and is close to the band of the upsampled depth
+    # (F_est's own, before the masked pixels take the laser's depth)
+    import dataclasses
+
     from fusionmapping.evaluation.diagnostics import band_score, discontinuity_band, label_points
 
     full, net = pipe.predict_depths(r.frame, r.laser, seq)
@@ -108,7 +111,9 @@ def test_process_network_variant_band_and_labels_are_the_diagnostics(seq, ef2_re
     np.testing.assert_array_equal(r.band_score, band_score(net, pipe.config.diagnostics, image_size=(H, W)))
     band = r.band_score > pipe.config.diagnostics.band_rel_residual
     assert band.shape == (H, W)
-    assert (band == discontinuity_band(r.depth_m, pipe.config.diagnostics)).mean() > 0.95
+    own, _ = Pipeline(pipe.depth_net, None, config=dataclasses.replace(pipe.config, keep_laser_depth=False)
+                      ).predict_depths(r.frame, r.laser, seq)
+    assert (band == discontinuity_band(own, pipe.config.diagnostics)).mean() > 0.95
     lt, ma = label_points(r.errors_hat, r.pl_hat_velo, r.pl_uv, r.band_score > pipe.config.diagnostics.band_rel_residual,
                           pipe.config.diagnostics)
     np.testing.assert_array_equal(lt, r.long_tail)
@@ -150,11 +155,26 @@ def test_an_untrained_network_with_the_laser_prior_predicts_the_laser_only_depth
     at_image = laser_only_depth(build_mask(laser, frame.calib).depth_m, frame.calib, pipe.ground_z_velo(seq, laser))
     np.testing.assert_allclose(full_depth, at_image, rtol=1e-4)
     assert np.abs(full_depth - at_image).max() < 1e-3 * at_image.max()
-    pipe.config = dataclasses.replace(GT, prior_resolution="network")
+    pipe.config = dataclasses.replace(GT, prior_resolution="network", keep_laser_depth=False)
     upsampled = 1.0 / F.interpolate(torch.from_numpy(1.0 / net_depth)[None, None], size=full_depth.shape,
                                     mode="bilinear", align_corners=False)[0, 0].numpy()
     np.testing.assert_allclose(pipe.predict_depths(frame, laser, seq)[0], upsampled, rtol=1e-5)
     assert np.abs(upsampled - at_image).max() > 1.0           # the two differ at the band edges
+
+
+def test_a_fused_network_keeps_the_laser_depth_inside_the_3d_mask(seq, ef2_result):
+    """keep_laser_depth (default): the masked pixels of the image-resolution 3D-Mask take the mask's
+    depth, the others F_est's; off, F_est's depth everywhere."""
+    import dataclasses
+
+    pipe, r = ef2_result
+    masked = r.mask.depth_m > 0
+    assert masked.sum() > 1000 and (~masked).sum() > 1000
+    np.testing.assert_array_equal(r.depth_m[masked], r.mask.depth_m[masked])
+    free = Pipeline(pipe.depth_net, None, config=dataclasses.replace(pipe.config, keep_laser_depth=False))
+    own, _ = free.predict_depths(r.frame, r.laser, seq)
+    np.testing.assert_array_equal(r.depth_m[~masked], own[~masked])
+    assert np.abs(own[masked] - r.mask.depth_m[masked]).max() > 0.1
 
 
 def test_laser_only_is_exact_on_the_flat_synthetic_road(seq):

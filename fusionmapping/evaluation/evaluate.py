@@ -83,6 +83,9 @@ class EvalConfig(SequenceFramesArgs):
     prior_resolution: Literal["image", "network"] = "image"
     """Where a laser-prior network's correction is applied: to the laser-only depth at the image's
     resolution (the pipeline's default) or at the network's (see PipelineConfig.prior_resolution)."""
+    keep_laser_depth: bool = True
+    """Fused rows: the 3D-Mask's pixels take the mask's depth (the pipeline's default; see
+    PipelineConfig.keep_laser_depth); ``--no-keep-laser-depth``: F_est's own depth everywhere."""
     emd_points: int = 1024
     """EMD subsample size per cloud (see fusionmapping.evaluation.metrics)."""
     emd_draws: int = 3
@@ -178,7 +181,8 @@ def _evaluate(cfg: EvalConfig) -> dict:
     frames = parse_frames(cfg.frames, len(seq))
     cloud_cfg = CloudEvalConfig(num_points=cfg.emd_points, emd_draws=cfg.emd_draws)
     pcfg = PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
-                          prior_resolution=cfg.prior_resolution, compute_metrics=False, cloud_eval=cloud_cfg)
+                          prior_resolution=cfg.prior_resolution, keep_laser_depth=cfg.keep_laser_depth,
+                          compute_metrics=False, cloud_eval=cloud_cfg)
     specs = row_specs(cfg)
     pipes: dict[str, Pipeline] = {}
     results: dict[str, RowResult] = {}
