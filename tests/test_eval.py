@@ -96,12 +96,25 @@ def test_eval_table_has_every_row_with_2d_and_3d_metrics(data, weights_with_refi
     # inside the 3D-Mask laser-only copies the mask depth (the laser's): its best region
     lo = rows["laser-only"]["metrics_2d"]
     assert lo["dense/inside_mask/metric"]["abs_rel"] < lo["dense/all/metric"]["abs_rel"], lo
+    # and the fused rows keep the laser's depth there (keep_laser_depth, the default); none does not
+    for name in ("ef1", "ef2", "ef3"):
+        assert rows[name]["metrics_2d"]["dense/inside_mask/metric"] == lo["dense/inside_mask/metric"], name
+    assert rows["none"]["metrics_2d"]["dense/inside_mask/metric"] != lo["dense/inside_mask/metric"]
     ref = rows["ef2+refine"]
     assert ref["metrics_2d"]["lidar/all/metric"] is None          # NA, as in the paper
     assert ref["emd_hat_m"] == pytest.approx(rows["ef2"]["emd_m"]) and ref["efs_m2"] is not None
     md = markdown(res)
     assert "| ef2+refine |" in md and "depth_ef3.pt" in md and "dense ground-truth" in md
     assert "inside the 3D-Mask" in md
+
+
+def test_eval_without_keep_laser_depth_scores_the_networks_own_depth_inside_the_mask(data, weights):
+    root, seq = data
+    cfg = EvalConfig(data_root=root, sequence=seq, frames="2:3", weights_dir=weights, rows=("laser-only", "ef2"),
+                     pose_source="ground-truth", no_emd=True, keep_laser_depth=False, threads=1, progress=False)
+    rows = {r["name"]: r["metrics_2d"] for r in evaluate(cfg)["rows"]}
+    inside = "dense/inside_mask/metric"
+    assert rows["ef2"][inside]["abs_rel"] > rows["laser-only"][inside]["abs_rel"] + 0.05   # an untrained ef2
 
 
 def test_eval_cli_skips_a_row_without_default_weights_and_fails_on_a_missing_named_one(data, weights, tmp_path,
