@@ -43,6 +43,9 @@ class AppConfig:
     """Compute EMD per frame too (the slowest metric; see ``fusionmapping bench``); EFS is always computed."""
     laser_source: Literal["extracted", "native"] = "extracted"
     """2D laser scan: sliced from the Velodyne scan, or the synthetic planar scanner's own."""
+    keep_laser_depth: bool = True
+    """Fused variants: the 3D-Mask's pixels show the laser's depth (``fusionmapping.PipelineConfig.
+    keep_laser_depth``); ``--no-keep-laser-depth`` shows what F_est itself predicts there."""
     bookmarks: Path | None = None
     """Bookmarks file; default ``sessions/bookmarks/<sequence>.json`` under the working folder."""
     sessions_dir: Path = Path("sessions")
@@ -72,7 +75,8 @@ def available_variants(checkpoints: Path | None) -> list[str]:
 
 def pipeline_factory(config: AppConfig) -> Callable[[str, bool], "fm.Pipeline"]:
     """variant, refine -> Pipeline (the checkpoints of ``config``; raises CheckpointError)."""
-    base_cfg = fm.PipelineConfig(laser_source=config.laser_source, compute_emd=config.emd)
+    base_cfg = fm.PipelineConfig(laser_source=config.laser_source, compute_emd=config.emd,
+                                 keep_laser_depth=config.keep_laser_depth)
     loaded: dict[str, "fm.Pipeline"] = {}
     lock = threading.Lock()
 

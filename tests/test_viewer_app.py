@@ -327,3 +327,12 @@ def test_bookmarks_are_saved_and_listed_again(synth, tmp_path):
         assert app.opened.state.playback.frame == 3
     finally:
         app.stop()
+
+
+def test_keep_laser_depth_flag_reaches_every_variants_pipeline(ckpts):
+    from fm_viewer.config import pipeline_factory
+
+    for keep in (True, False):
+        make = pipeline_factory(AppConfig(checkpoints=ckpts, keep_laser_depth=keep))
+        assert make("ef2", True).config.keep_laser_depth is keep
+        assert make("ef2", False).config.keep_laser_depth is keep    # the refine toggle keeps it
