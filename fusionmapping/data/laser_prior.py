@@ -7,6 +7,8 @@ F_est corrects when it is built with ``DepthNetConfig.prior = "laser"``
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..defaults import MAX_DEPTH_M
@@ -27,15 +29,9 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
         (H, W) float32 depth in metres at ``calib``'s resolution.
     """
     H, W = calib.height, calib.width
-    md = np.asarray(mask_depth_m, dtype=np.float64)
-    # ground: the ray of pixel (u, v) is d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the
-    # z-depth); its velo z per unit depth is linear in (u, v): dz = T[2, :3] K^-1 [u, v, 1]
-    T = calib.T_velo_cam2
-    a, b, c = T[2, :3] @ np.linalg.inv(calib.K)
-    dz = a * np.arange(W, dtype=np.float64)[None, :] + (b * np.arange(H, dtype=np.float64)[:, None] + c)  # (H, W)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_ground = (ground_z_velo_m - T[2, 3]) / dz
-    t_ground = np.where((dz < 0) & (t_ground > 0), t_ground, np.inf)
+    md = np.asarray(mask_depth_m, dtype=np.float32)
+    t_ground = _ground_depth(np.asarray(calib.K, np.float64).tobytes(), np.asarray(calib.T_velo_cam2[2], np.float64).tobytes(),
+                             H, W, float(ground_z_velo_m))
     # walls: per-column median mask depth, gaps filled from the nearest masked column
     masked = md > 0
     col = np.full(W, np.inf)
@@ -53,7 +49,24 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
         col = np.full(W, np.nan)
         col[cols] = med
         col = col[pick]
-    depth = np.minimum(t_ground, col[None, :])
+    depth = np.minimum(t_ground, col[None, :].astype(np.float32))
     depth = np.where(masked, md, depth)
-    depth = np.where(np.isfinite(depth), np.minimum(depth, max_depth_m), max_depth_m)
-    return depth.astype(np.float32)
+    return np.where(np.isfinite(depth), np.minimum(depth, np.float32(max_depth_m)), np.float32(max_depth_m))
+
+
+@functools.lru_cache(maxsize=16)
+def _ground_depth(K: bytes, T_row_z: bytes, H: int, W: int, ground_z_velo_m: float) -> np.ndarray:
+    """(H, W) float32 camera depth at which each pixel's ray meets the ground ``z_velo =
+    ground_z_velo_m``, inf where it never does; read-only, cached per camera (a sweep has one).
+
+    The ray of pixel (u, v) is d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the z-depth);
+    its velo z per unit depth is linear in (u, v): dz = T[2, :3] K^-1 [u, v, 1], T = T_velo_cam2."""
+    k = np.frombuffer(K, dtype=np.float64).reshape(3, 3)
+    t = np.frombuffer(T_row_z, dtype=np.float64)                     # row z of T_velo_cam2
+    a, b, c = t[:3] @ np.linalg.inv(k)
+    dz = a * np.arange(W, dtype=np.float64)[None, :] + (b * np.arange(H, dtype=np.float64)[:, None] + c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = (ground_z_velo_m - t[3]) / dz
+    depth = np.where((dz < 0) & (depth > 0), depth, np.inf).astype(np.float32)
+    depth.flags.writeable = False
+    return depth
