@@ -124,10 +124,9 @@ class PipelineConfig:
     ``network`` upsamples the corrected network-resolution depth like any other network's."""
     keep_laser_depth: bool = True
     """For a fused F_est (ef1/ef2/ef3): the pixels of the image-resolution 3D-Mask take the mask's
-    depth (the laser's, extruded over the band) instead of F_est's. What a network trained on one
+    depth (the laser's, extruded over the band) instead of F_est's: what a network trained on one
     or two drives learns to change inside the mask does not carry to another drive (weights
-    README, cross-drive rows), while its prediction outside the mask does. False: F_est's own
-    depth everywhere (the paper)."""
+    README, cross-drive rows). False: F_est's own depth everywhere (the paper)."""
 
     def __post_init__(self) -> None:
         if self.stride < 1:
