@@ -147,6 +147,28 @@ def test_correct_depth_reproduces_the_network_and_moves_a_full_resolution_prior_
         assert big.shape == (1, 1, 128, 384) and bool((big < prior.repeat_interleave(2, -1).repeat_interleave(2, -2)).all())
 
 
+def test_a_prior_corrected_outside_the_mask_keeps_the_laser_depth_inside_it_at_every_scale():
+    torch.manual_seed(0)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="laser", prior_outside_mask=True, **TINY)).eval()
+    for head in net.decoder.disp_heads:
+        torch.nn.init.normal_(head.weight, std=0.3)
+    img, mask = torch.rand(1, 3, 64, 192), torch.zeros(1, 1, 64, 192)
+    mask[..., 16:40, 16:96] = 8.0                                # 8 m inside, a block of whole coarse pixels
+    prior = torch.where(mask > 0, mask, 2.0 + 60.0 * torch.rand(1, 1, 64, 192))
+    with torch.no_grad():
+        out = net(img, mask, prior_depth_m=prior)
+    inside = mask > 0
+    torch.testing.assert_close(out.depth_full_m[inside], prior[inside], rtol=1e-5, atol=0)
+    assert (out.depth_full_m - prior)[~inside].abs().max() > 1.0
+    for s in range(1, 4):                                        # coarse pixels wholly inside the block
+        f = 2 ** s
+        block = out.depth_m[s][..., 16 // f:40 // f, 16 // f:96 // f]
+        torch.testing.assert_close(block, torch.full_like(block, 8.0), rtol=1e-5, atol=0)
+        assert float(out.correction[s][..., 16 // f:40 // f, 16 // f:96 // f].abs().max()) == 0.0
+    with pytest.raises(ConfigError, match="needs prior='laser'"):
+        DepthNetConfig(fusion="ef2", prior_outside_mask=True)
+
+
 def test_mask_encoding_and_disp_to_depth():
     d = torch.tensor([0.0, 0.5, 1.0, 4.0, 50.0])
     assert torch.allclose(encode_mask(d, 1.0), torch.tensor([0.0, 1.0, 1.0, 0.25, 0.02]))

@@ -106,6 +106,11 @@ class DepthNetConfig:
     """``none``: the heads predict disparity (the paper). ``laser``: they predict a logit-space
     correction to the laser-only depth, which the network returns untrained (module docstring;
     fused variants only)."""
+    prior_outside_mask: bool = False
+    """With the laser prior: correct it outside the 3D-Mask only. Each head's correction is scaled
+    by the unmasked fraction of its pixel (area-averaged at coarser scales), so masked pixels keep
+    the laser's depth in training as the pipeline keeps it at inference
+    (``PipelineConfig.keep_laser_depth``), and no loss asks the network to change them."""
     height: int = 192
     """Input height the network is trained and run at (pixels; images are resized to it)."""
     width: int = 640
@@ -135,6 +140,8 @@ class DepthNetConfig:
         if self.prior == "laser" and self.fusion == "none":
             raise ConfigError("the laser prior is built from the 3D-Mask: it needs a fused variant (ef1/ef2/ef3), "
                               "not 'none'")
+        if self.prior_outside_mask and self.prior != "laser":
+            raise ConfigError("prior_outside_mask limits the laser prior's correction: it needs prior='laser'")
 
     @property
     def fusion_stages(self) -> int:
@@ -165,7 +172,8 @@ class DepthOutput:
     """Depth per scale, (B, 1, H/2**s, W/2**s), metres in [min_depth_m, max_depth_m]."""
     correction: list[Tensor] | None = None
     """With the laser prior: what each head adds to the prior's disparity logit, per scale,
-    (B, 1, H/2**s, W/2**s); None without a prior."""
+    (B, 1, H/2**s, W/2**s) (with ``prior_outside_mask``, already scaled by the unmasked fraction);
+    None without a prior."""
 
     @property
     def depth_full_m(self) -> Tensor:
@@ -269,11 +277,12 @@ class DepthDecoder(nn.Module):
         )
 
     def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None,
-                prior_disp: Tensor | None = None) -> tuple[list[Tensor], list[Tensor]]:
+                prior_disp: Tensor | None = None, free: Tensor | None = None) -> tuple[list[Tensor], list[Tensor]]:
         """``(disparities, head outputs)`` of scales ``0 .. scales - 1`` (default: all
         ``num_scales``); inference needs only scale 0, and skips the coarser heads.
         ``prior_disp`` (B, 1, H, W) in (0, 1): the heads correct its logit instead of predicting
-        the disparity outright."""
+        the disparity outright; ``free`` (B, 1, H, W) in [0, 1], if given, scales each correction
+        (area-averaged to its scale), and the head outputs returned are the scaled corrections."""
         scales = self.num_scales if scales is None else min(int(scales), self.num_scales)
         disps: list[Tensor] = [None] * scales  # type: ignore[list-item]
         heads: list[Tensor] = [None] * scales  # type: ignore[list-item]
@@ -290,6 +299,8 @@ class DepthDecoder(nn.Module):
                 if prior_disp is None:
                     disps[i] = torch.sigmoid(logit)
                 else:
+                    if free is not None:
+                        heads[i] = logit = logit * F.interpolate(free, size=logit.shape[-2:], mode="area")
                     disps[i] = corrected_disp(F.interpolate(prior_disp, size=logit.shape[-2:], mode="area"), logit)
         return disps, heads
 
@@ -357,12 +368,14 @@ class FusionDepthNet(nn.Module):
                                  f"got {tuple(mask_depth_m.shape)}")
             mask = encode_mask(mask_depth_m, self.config.mask_near_m)  # (B, 1, H, W)
         c = self.config
-        prior_disp = None
+        prior_disp = free = None
         if self.uses_prior:
             if prior_depth_m is None or prior_depth_m.shape != mask_depth_m.shape:
                 raise ValueError(f"prior {c.prior!r} needs prior_depth_m of shape {tuple(mask_depth_m.shape)}, got "
                                  f"{None if prior_depth_m is None else tuple(prior_depth_m.shape)}")
             prior_disp = self._prior_disp(prior_depth_m)
+            if c.prior_outside_mask:
+                free = (mask_depth_m <= 0).to(prior_disp.dtype)                # (B, 1, H, W): 1 outside the mask
         x = (image - self.image_mean) / self.image_std
         first = next(self.encoder.image.parameters())  # the first convolution's weight
         if first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous():
@@ -371,7 +384,7 @@ class FusionDepthNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
             mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
         feats = self.encoder(x, mask)
-        disps, heads = self.decoder(feats, image.shape[-2:], scales, prior_disp)
+        disps, heads = self.decoder(feats, image.shape[-2:], scales, prior_disp, free)
         return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps],
                            correction=heads if self.uses_prior else None)
 
