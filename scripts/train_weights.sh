@@ -21,7 +21,7 @@ cd "$(dirname "$0")/.."
 FM=.venv/bin/fusionmapping
 WORK=${WORK:-${FM_CACHE_DIR:-$HOME/.cache/fusionmapping}/train-weights-real}
 KITTI_REAL=${FM_KITTI_REAL:-$(cd .. && pwd)/shared/kitti-real}
-STEPS=${STEPS:-1200}            # the fused variants (ef1, ef2, ef3)
+STEPS=${STEPS:-500}             # the fused variants (ef1, ef2, ef3): longer fits the training drives, transfers worse
 NONE_STEPS=${NONE_STEPS:-3000}  # the Monodepth2 baseline (no laser prior to stay near: a longer schedule helps it)
 REFINE_STEPS=${REFINE_STEPS:-1000}
 DRIVE=2011_09_26_drive_unknown_sync
