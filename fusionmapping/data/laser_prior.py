@@ -30,8 +30,8 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
     """
     H, W = calib.height, calib.width
     md = np.asarray(mask_depth_m, dtype=np.float32)
-    t_ground = _ground_depth(np.asarray(calib.K, np.float64).tobytes(), np.asarray(calib.T_velo_cam2[2], np.float64).tobytes(),
-                             H, W, float(ground_z_velo_m))
+    K, T_z = (np.asarray(a, np.float64).tobytes() for a in (calib.K, calib.T_velo_cam2[2]))
+    t_ground = _ground_depth(K, T_z, H, W, float(ground_z_velo_m))            # (H, W), cached per camera
     # walls: per-column median mask depth, gaps filled from the nearest masked column
     masked = md > 0
     col = np.full(W, np.inf)
