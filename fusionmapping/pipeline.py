@@ -301,11 +301,13 @@ class Pipeline:
         calib = frame.calib.scaled(c.width, c.height)
         img = image_to_tensor(frame.image, c.height, c.width)[None]                # (1, 3, h, w)
         mask = prior = None
+        # the platform's ground, for the laser-only depth at both resolutions (a fitted plane is fitted once)
+        ground = self.ground_z_velo(sequence, laser) if self.depth_net.uses_prior else None
         if self.depth_net.uses_mask:
             m = build_mask(laser, calib, self.config.mask).depth_m
             mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
             if self.depth_net.uses_prior:
-                prior = torch.from_numpy(laser_only_depth(m, calib, self.ground_z_velo(sequence, laser)))[None, None]
+                prior = torch.from_numpy(laser_only_depth(m, calib, ground))[None, None]
         out = self.depth_net(img, mask, prior_depth_m=prior, scales=1)
         net = out.depth_full_m                                                       # (1, 1, h, w)
         H, W = frame.calib.height, frame.calib.width
@@ -315,7 +317,7 @@ class Pipeline:
         if (c.height, c.width) == (H, W):
             depth = net[0, 0].numpy()
         elif at_image:
-            full = laser_only_depth(mask_depth_m, frame.calib, self.ground_z_velo(sequence, laser))
+            full = laser_only_depth(mask_depth_m, frame.calib, ground)
             depth = self.depth_net.correct_depth(torch.from_numpy(full)[None, None], out.correction[0])[0, 0].numpy()
         else:
             depth = 1.0 / F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)[0, 0].numpy()
