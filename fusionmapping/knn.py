@@ -76,29 +76,35 @@ def grid_neighbours(points: np.ndarray, pixel_uv: np.ndarray, stride: int, k: in
     n = len(p)
     if n == 0:
         return np.zeros((0, k), np.int64)
-    # torch for the gathers and the top-k (multi-threaded)
+    # torch for the grid arithmetic and the top-k (multi-threaded)
     g = torch.from_numpy(np.asarray(pixel_uv, dtype=np.int64).reshape(-1, 2)) // int(stride)
     r = int(radius)
-    width = int(g[:, 0].max()) + 1 + 2 * r
-    lut = torch.full(((int(g[:, 1].max()) + 1 + 2 * r) * width,), -1, dtype=torch.int64)   # flat (rows, width)
+    rows, cols = int(g[:, 1].max()) + 1, int(g[:, 0].max()) + 1
+    offsets = [(dv, du) for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)]
+    # the points as a (3, rows, cols) image padded by r, NaN in empty cells: the squared distance
+    # to the candidate at one offset is a difference of two shifted views of it, contiguous
+    # element-wise work instead of an (N, C) gather per axis
+    img = torch.full((3, rows + 2 * r, cols + 2 * r), float("nan"))
+    img[:, g[:, 1] + r, g[:, 0] + r] = torch.from_numpy(np.ascontiguousarray(p.T))
+    centre_img = img[:, r:r + rows, r:r + cols]
+    d2_img = torch.empty((rows, cols, len(offsets)))
+    diff = torch.empty((3, rows, cols))
+    for j, (dv, du) in enumerate(offsets):
+        torch.sub(img[:, r + dv:r + dv + rows, r + du:r + du + cols], centre_img, out=diff)
+        d2_img[:, :, j] = diff.square_().sum(0)
+    d2 = d2_img.view(rows * cols, -1)[g[:, 1] * cols + g[:, 0]]                  # (N, C)
+    d2 = torch.nan_to_num_(d2, nan=float("inf"))                              # empty cell: never picked
+    kk = min(k, d2.shape[1])
+    dist, order = torch.topk(d2, kk, dim=1, largest=False, sorted=True)       # nearest first
+    # the point index of each picked cell, from a flat (padded rows, padded cols) lookup table
+    width = cols + 2 * r
+    lut = torch.full(((rows + 2 * r) * width,), -1, dtype=torch.int64)
     centre = (g[:, 1] + r) * width + (g[:, 0] + r)
     self_idx = torch.arange(n)
     lut[centre] = self_idx
-    steps = torch.tensor([dv * width + du for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)])
-    cand = lut[centre[:, None] + steps[None, :]]                                 # (N, C), -1 = empty cell
-    empty = cand < 0
-    cand = torch.where(empty, self_idx[:, None], cand)
-    # squared 3D distance, one axis at a time: three (N, C) gathers are cheaper than the
-    # (N, C, 3) form with a sum over its short last axis
-    pt = torch.from_numpy(np.ascontiguousarray(p.T))                            # (3, N)
-    d2 = torch.zeros(cand.shape)
-    for axis in pt:
-        d2.add_((axis[cand] - axis[:, None]).square_())
-    d2.masked_fill_(empty, float("inf"))
-    kk = min(k, cand.shape[1])
-    dist, order = torch.topk(d2, kk, dim=1, largest=False, sorted=True)       # nearest first
-    idx = torch.gather(cand, 1, order)
+    steps = torch.tensor([dv * width + du for dv, du in offsets])
     found = torch.isfinite(dist)
+    idx = torch.where(found, lut[centre[:, None] + steps[order]], self_idx[:, None])
     if not bool(found.all()):
         # pad with the farthest neighbour found; a point with none is its own neighbour
         last = (found.sum(dim=1) - 1).clamp_(min=0)
