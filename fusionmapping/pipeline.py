@@ -221,7 +221,7 @@ class Pipeline:
         depth_net = None
         variant, size = LASER_ONLY, None
         if depth_ckpt is not None:
-            depth_net, _ = load_depth_checkpoint(depth_ckpt)
+            depth_net = load_depth_checkpoint(depth_ckpt)[0].fold_batchnorm()   # F_est only predicts here
             variant = depth_net.config.fusion
             size = (depth_net.config.height, depth_net.config.width)
             if config.expected_variant is not None and variant != config.expected_variant:

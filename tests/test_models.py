@@ -244,6 +244,36 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path):
     assert not loaded.training
 
 
+@pytest.mark.parametrize("encoder", ["resnet18", "mobilenetv2"])
+def test_folding_the_batch_norms_keeps_the_predictions(tmp_path, encoder):
+    torch.manual_seed(0)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", encoder=encoder, prior="laser", **TINY))
+    for m in net.modules():   # trained-looking statistics and affine terms, far from the (0, 1) init
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.5, 2)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.5, 0.5)
+    for head in net.decoder.disp_heads:   # a non-zero correction, so the encoder matters
+        torch.nn.init.normal_(head.weight, std=0.1)
+    net = net.eval().to(memory_format=torch.channels_last)
+    img, mask = torch.rand(1, 3, 64, 192), torch.rand(1, 1, 64, 192) * 20
+    prior = torch.rand(1, 1, 64, 192) * 30 + 1
+    with torch.no_grad():
+        before = net(img, mask, prior_depth_m=prior).depth_full_m
+        n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.encoder.modules())
+        folded = net.fold_batchnorm()
+        assert folded is net and n_bn > 0
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.encoder.modules())
+        torch.testing.assert_close(net(img, mask, prior_depth_m=prior).depth_full_m, before, rtol=1e-5, atol=1e-5)
+    with pytest.raises(RuntimeError, match="folded"):
+        net.train()
+    with pytest.raises(RuntimeError, match="folded"):
+        net.save_checkpoint(tmp_path / "x.pt")
+    with pytest.raises(RuntimeError, match="eval mode"):
+        FusionDepthNet(DepthNetConfig(fusion="none", **TINY)).fold_batchnorm()
+
+
 def test_checkpoint_rejects_files_that_are_not_checkpoints(tmp_path):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"this is not a torch file")

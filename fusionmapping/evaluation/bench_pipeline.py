@@ -46,7 +46,7 @@ def _bench_nets(ctx, size: tuple[int, int] | None = None):
             what = f"shipped {d_path.name}" + (f" run at {h}x{w}" if size else "")
         else:
             what = f"{cfg.fusion} {cfg.encoder} x{cfg.width_mult:g} at {h}x{w}, fresh weights"
-        depth = depth.eval().to(memory_format=torch.channels_last)
+        depth = depth.eval().to(memory_format=torch.channels_last).fold_batchnorm()   # as Pipeline.from_checkpoints
         if r_path.is_file():
             refine = load_refine_checkpoint(r_path)[0]
             what += f" + shipped {r_path.name}"

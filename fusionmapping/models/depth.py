@@ -60,6 +60,7 @@ from torch import Tensor, nn
 from ..errors import CheckpointError, ConfigError
 from .mobilenet import IMAGENET_MEAN, IMAGENET_STD, MobileNetV2, mobilenet_stage_channels
 from .resnet import BLOCKS_PER_LAYER, ResNet, stage_channels
+from .trunk import fold_batchnorm
 
 EncoderName = Literal["resnet18", "resnet34", "mobilenetv2"]
 ENCODERS: tuple[str, ...] = (*BLOCKS_PER_LAYER, "mobilenetv2")
@@ -406,6 +407,28 @@ class FusionDepthNet(nn.Module):
             correction = F.interpolate(correction, size=prior_depth_m.shape[-2:], mode="bilinear", align_corners=False)
         return disp_to_depth(corrected_disp(self._prior_disp(prior_depth_m), correction), c.min_depth_m, c.max_depth_m)
 
+    # -- inference -------------------------------------------------------------------------
+
+    batchnorm_folded: bool = False
+    """Whether :meth:`fold_batchnorm` ran: such a model only predicts (no training, no saving)."""
+
+    def fold_batchnorm(self) -> "FusionDepthNet":
+        """Fold the encoder's batch norms into its convolutions, in place, for inference (the
+        pipeline's networks; :func:`.trunk.fold_batchnorm`): the same predictions up to float
+        rounding, one pass over every encoder feature map less. Needs eval mode; returns ``self``."""
+        if self.training:
+            raise RuntimeError("fold_batchnorm needs a model in eval mode (its batch norms use running statistics)")
+        first = next(self.encoder.image.parameters())
+        channels_last = first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous()
+        fold_batchnorm(self.encoder)
+        self.batchnorm_folded = True
+        return self.to(memory_format=torch.channels_last) if channels_last else self
+
+    def train(self, mode: bool = True) -> "FusionDepthNet":
+        if mode and self.batchnorm_folded:
+            raise RuntimeError("this F_est has its batch norms folded for inference (fold_batchnorm): it cannot be trained")
+        return super().train(mode)
+
     # -- checkpoints -------------------------------------------------------------------------
 
     def save_checkpoint(self, path: str | Path, *, step: int = 0,
@@ -413,6 +436,9 @@ class FusionDepthNet(nn.Module):
         """Write this model (config + weights) atomically to ``path``."""
         from ..checkpoint import save_checkpoint
 
+        if self.batchnorm_folded:
+            raise RuntimeError("this F_est has its batch norms folded for inference (fold_batchnorm): its weights "
+                               "do not fit the architecture a checkpoint records")
         save_checkpoint(path, kind=DEPTH_CHECKPOINT_KIND, model_config=self.config.to_dict(),
                         model_state=self.state_dict(), step=step,
                         optimizer_state=optimizer_state, extra=extra)

@@ -437,7 +437,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
         torch.set_num_threads(config.threads)
     seed_everything(config.seed)
     say = report if dist.is_main else (lambda _msg: None)
-    depth_net, _ = load_depth_checkpoint(config.depth_ckpt)
+    depth_net = load_depth_checkpoint(config.depth_ckpt)[0].fold_batchnorm()   # F_est only predicts here
     variant = depth_net.config.fusion
     resolution = [depth_net.config.height, depth_net.config.width]
     run_dir = Path(config.run_dir) if config.run_dir is not None else Path("sessions") / f"train-refine-{variant}"
