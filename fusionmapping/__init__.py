@@ -72,6 +72,8 @@ _EXPORTS: dict[str, str] = {
     "extract_laser_scan": "fusionmapping.data.laser",
     "laser_config_for": "fusionmapping.data.laser",
     "KITTI_GROUND_Z_VELO_M": "fusionmapping.data.laser",
+    "KITTI_GROUND_SLOPE_VELO": "fusionmapping.data.laser",
+    "GroundPlane": "fusionmapping.data.laser",
     "MaskConfig": "fusionmapping.data.mask",
     "build_mask": "fusionmapping.data.mask",
     "OdometryConfig": "fusionmapping.odometry.kiss",
@@ -108,7 +110,14 @@ if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table 
     from .checkpoint_paths import FUSION_VARIANTS, LASER_ONLY, VARIANTS, WEIGHTS_DIR, checkpoint_path
     from .cloud_io import save_bin, save_ply
     from .data import FrameSkips, available_sequences, describe, open_sequence, readable_frames
-    from .data.laser import KITTI_GROUND_Z_VELO_M, LaserConfig, extract_laser_scan, laser_config_for
+    from .data.laser import (
+        KITTI_GROUND_SLOPE_VELO,
+        KITTI_GROUND_Z_VELO_M,
+        GroundPlane,
+        LaserConfig,
+        extract_laser_scan,
+        laser_config_for,
+    )
     from .data.localmap import LocalMapConfig, build_local_map
     from .data.mask import MaskConfig, build_mask
     from .data.selection import (

@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
-from .data.laser import LaserConfig, extract_laser_scan, ground_z_velo, laser_config_for
+from .data.laser import GroundPlane, LaserConfig, extract_laser_scan, ground_plane_velo, laser_config_for
 from .data.laser_prior import laser_only_depth
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
@@ -277,9 +277,9 @@ class Pipeline:
             notes.append("empty laser scan: no Velodyne points at the laser plane")
         return scan
 
-    def ground_z_velo(self, sequence: Sequence, laser: LaserScan) -> float:
-        """Ground height (LiDAR frame, metres) of the laser-only depth: :func:`ground_z_velo` of the platform."""
-        return ground_z_velo(self.laser_config(sequence), laser)
+    def ground_plane(self, sequence: Sequence, laser: LaserScan) -> GroundPlane:
+        """The ground plane (LiDAR frame) of the laser-only depth: :func:`ground_plane_velo` of the platform."""
+        return ground_plane_velo(self.laser_config(sequence), laser)
 
     def predict_depth(self, frame: Frame, laser: LaserScan, sequence: Sequence) -> np.ndarray:
         """F_est's depth at the image size, (H, W) metres (:meth:`predict_depths`)."""
@@ -302,7 +302,7 @@ class Pipeline:
         img = image_to_tensor(frame.image, c.height, c.width)[None]                # (1, 3, h, w)
         mask = prior = None
         # the platform's ground, for the laser-only depth at both resolutions (a fitted plane is fitted once)
-        ground = self.ground_z_velo(sequence, laser) if self.depth_net.uses_prior else None
+        ground = self.ground_plane(sequence, laser) if self.depth_net.uses_prior else None
         if self.depth_net.uses_mask:
             m = build_mask(laser, calib, self.config.mask).depth_m
             mask = torch.from_numpy(np.ascontiguousarray(m, dtype=np.float32))[None, None]  # (1, 1, h, w)
@@ -411,7 +411,7 @@ class Pipeline:
                 notes.append("empty 3D-Mask: F_est sees no laser constraint")
         with timer("f_est"):
             if self.depth_net is None:
-                depth = depth_net = laser_only_depth(mask.depth_m, frame.calib, self.ground_z_velo(sequence, laser),
+                depth = depth_net = laser_only_depth(mask.depth_m, frame.calib, self.ground_plane(sequence, laser),
                                                      max_depth_m=cfg.max_depth_m)
             else:
                 depth, depth_net = self.predict_depths(frame, laser, sequence, mask_depth_m=mask.depth_m)

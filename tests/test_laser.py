@@ -17,6 +17,7 @@ from fusionmapping.data.laser import (
     LaserConfig,
     bin_angles_rad,
     extract_laser_scan,
+    fit_ground_plane_velo,
     fit_ground_z_velo,
     laser_config_for,
     laser_scan_from_polar,
@@ -135,6 +136,23 @@ def test_ground_plane_fit(world):
     assert extract_laser_scan(walls, LaserConfig(ground_z_velo_m=None)).num_hits == 0
 
 
+def test_ground_plane_fit_follows_a_pitched_sensor(world):
+    # a sensor pitched nose-down by 0.6 degrees and rolled by 0.3: in its own frame the road ahead
+    # rises, z = z_m + slope_x x + slope_y y, with the plane the world's z = 0 moved into that frame
+    T = velo_pose(30.0)
+    pitch, roll = math.radians(0.6), math.radians(0.3)
+    Ry = np.array([[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0], [-math.sin(pitch), 0, math.cos(pitch)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(roll), -math.sin(roll)], [0, math.sin(roll), math.cos(roll)]])
+    T[:3, :3] = Ry @ Rx
+    n = T[:3, :3].T @ np.array([0.0, 0.0, 1.0])           # the world's up in the sensor frame
+    d = -T[2, 3]                                          # n . p = d on the ground (world z = 0)
+    plane = fit_ground_plane_velo(world.lidar(T))
+    assert plane.slope_x == pytest.approx(-n[0] / n[2], abs=1e-3)
+    assert plane.slope_y == pytest.approx(-n[1] / n[2], abs=1e-3)
+    assert plane.z_m == pytest.approx(d / n[2], abs=0.02)
+    assert abs(plane.slope_x) > 0.008                     # the pitch is visible at all
+
+
 def test_config_is_validated():
     with pytest.raises(ConfigError):
         LaserConfig(resolution_deg=0.0)
@@ -204,3 +222,26 @@ def test_real_kitti_scans_are_plausible_on_every_frame():
     last = extract_laser_scan(seq.load_points(77), replace(cfg, ground_z_velo_m=None))
     assert last.plane_z_velo_m == pytest.approx(-0.53, abs=0.1)
     assert last.num_hits > 700
+
+
+def test_laser_only_depth_puts_the_ground_on_the_sloped_plane():
+    """Without a laser return every pixel below the horizon sees the ground: lifted back into the
+    LiDAR frame at the laser-only depth, it lies on the platform's plane, slopes included."""
+    from fusionmapping.data.laser import GroundPlane
+    from fusionmapping.data.laser_prior import laser_only_depth
+    from fusionmapping.data.types import Calibration
+    from fusionmapping.pipeline import lift_pixels
+
+    K = np.array([[720.0, 0, 620], [0, 720.0, 187], [0, 0, 1]])
+    T_cam_velo = np.array([[0, -1, 0, 0.02], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
+    calib = Calibration(K=K, T_cam2_velo=T_cam_velo, image_size=(1240, 375))
+    for ground in (GroundPlane(-1.73), GroundPlane(-1.73, 0.0091, 0.0056), GroundPlane(-1.6, -0.02, 0.01)):
+        depth = laser_only_depth(np.zeros((375, 1240), np.float32), calib, ground, max_depth_m=80.0)
+        v, u = np.nonzero(depth < 79.0)
+        assert len(v) > 0.3 * depth.size                 # the lower part of the image
+        p = lift_pixels(np.stack([u, v], axis=1), depth[v, u], calib)
+        np.testing.assert_allclose(p[:, 2], ground.z_at(p), atol=1e-4 * np.abs(p[:, 0]).max())
+    # a slope moves the far road: where the road rises ahead it is seen nearer
+    flat = laser_only_depth(np.zeros((375, 1240), np.float32), calib, GroundPlane(-1.73))
+    up = laser_only_depth(np.zeros((375, 1240), np.float32), calib, GroundPlane(-1.73, 0.01))
+    assert (up[300, 620] < flat[300, 620]) and (up[200, 620] < 0.8 * flat[200, 620])

@@ -67,11 +67,15 @@ def test_one_laser_config_for_everywhere():
     assert BenchContext(seq, 0, 1).laser_config() == want
 
 
-def test_platform_height_has_one_value():
+def test_platform_ground_has_one_value():
     assert fm.LaserConfig().ground_z_velo_m == fm.KITTI_GROUND_Z_VELO_M
+    assert fm.LaserConfig().ground_slope_velo == fm.KITTI_GROUND_SLOPE_VELO
     pipe = fm.Pipeline(None, None, config=fm.PipelineConfig(laser=fm.LaserConfig(ground_z_velo_m=None)))
     no_plane = SimpleNamespace(plane_z_velo_m=float("nan"))
-    assert pipe.ground_z_velo(SimpleNamespace(synth_meta=None), no_plane) == fm.KITTI_GROUND_Z_VELO_M
+    assert pipe.ground_plane(SimpleNamespace(synth_meta=None), no_plane) == fm.GroundPlane(
+        fm.KITTI_GROUND_Z_VELO_M, *fm.KITTI_GROUND_SLOPE_VELO)
+    # a synthetic platform's ground is flat
+    assert fm.laser_config_for(SimpleNamespace(synth_meta={"lidar_height_m": 1.5})).ground_slope_velo == (0.0, 0.0)
 
 
 def test_depth_cap_has_one_value():

@@ -148,11 +148,11 @@ def test_an_untrained_network_with_the_laser_prior_predicts_the_laser_only_depth
     frame = seq[1]
     laser = pipe.laser_scan(frame, seq, [])
     calib = frame.calib.scaled(208, 64)
-    expected = laser_only_depth(build_mask(laser, calib).depth_m, calib, pipe.ground_z_velo(seq, laser))
+    expected = laser_only_depth(build_mask(laser, calib).depth_m, calib, pipe.ground_plane(seq, laser))
     full_depth, net_depth = pipe.predict_depths(frame, laser, seq)
     np.testing.assert_allclose(net_depth, expected, rtol=1e-4)
     assert (build_mask(laser, calib).depth_m > 0).any()
-    at_image = laser_only_depth(build_mask(laser, frame.calib).depth_m, frame.calib, pipe.ground_z_velo(seq, laser))
+    at_image = laser_only_depth(build_mask(laser, frame.calib).depth_m, frame.calib, pipe.ground_plane(seq, laser))
     np.testing.assert_allclose(full_depth, at_image, rtol=1e-4)
     assert np.abs(full_depth - at_image).max() < 1e-3 * at_image.max()
     pipe.config = dataclasses.replace(GT, prior_resolution="network", keep_laser_depth=False)

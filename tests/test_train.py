@@ -248,11 +248,13 @@ def test_dataset_samples_match_the_scene(synth_root):
     both = (lidar > 0) & (gt_small > 0)
     assert both.sum() > 100
     assert np.median(np.abs(lidar[both] - gt_small[both]) / gt_small[both]) < 0.05
-    # the laser prior: the laser-only depth of that mask, ground at the platform's height
+    # the laser prior: the laser-only depth of that mask on the given ground plane
+    from fusionmapping.data.laser import GroundPlane
     from fusionmapping.data.laser_prior import laser_only_depth
 
-    with_prior = DepthDataset(seq, P, height=64, width=192, prior_ground_z_velo_m=-1.73)
-    expected = laser_only_depth(mask, seq.calib.scaled(192, 64), -1.73)
+    ground = GroundPlane(-1.73, 0.01, 0.005)
+    with_prior = DepthDataset(seq, P, height=64, width=192, prior_ground=ground)
+    expected = laser_only_depth(mask, seq.calib.scaled(192, 64), ground)
     np.testing.assert_array_equal(with_prior[0].prior_depth_m[0].numpy(), expected)
     assert s.prior_depth_m is None
     # the cache is bounded

@@ -25,6 +25,30 @@ logger = logging.getLogger(__name__)
 KITTI_GROUND_Z_VELO_M = -1.73
 """Ground height in KITTI's Velodyne frame (metres): the HDL-64E sits 1.73 m above the road."""
 
+KITTI_GROUND_SLOPE_VELO = (0.0095, 0.0036)
+"""(dz/dx, dz/dy) of the road in the camera's view, in KITTI's Velodyne frame: it rises by about
+1 cm per metre ahead (the sensor is not mounted quite level), so a flat plane puts the far road
+too far. ``python scripts/fit_ground_plane.py`` on the training frames of both development drives
+(raw 0-39, odometry 04 0-29): slope_x 0.0105 and 0.0086, which agree; slope_y 0.0088 and -0.0016,
+which do not (road camber); the constant is their mean."""
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    """The road as a plane in the LiDAR frame: ``z = z_m + slope_x * x + slope_y * y`` (metres)."""
+
+    z_m: float
+    """Height of the road under the sensor (at x = y = 0)."""
+    slope_x: float = 0.0
+    """dz/dx: rise per metre forward."""
+    slope_y: float = 0.0
+    """dz/dy: rise per metre to the left."""
+
+    def z_at(self, points_velo: np.ndarray) -> np.ndarray:
+        """(N,) height of the plane under each of (N, 2+) LiDAR-frame points (metres)."""
+        p = np.asarray(points_velo)
+        return self.z_m + self.slope_x * p[:, 0] + self.slope_y * p[:, 1]
+
 
 @dataclass(frozen=True)
 class LaserConfig:
@@ -35,6 +59,10 @@ class LaserConfig:
     ground_z_velo_m: float | None = KITTI_GROUND_Z_VELO_M
     """Ground height in the LiDAR frame (KITTI HDL-64: 1.73 m below the sensor); ``None`` fits
     a ground plane to each scan instead."""
+    ground_slope_velo: tuple[float, float] = KITTI_GROUND_SLOPE_VELO
+    """(dz/dx, dz/dy) of the ground plane in the LiDAR frame (:class:`GroundPlane`), which the
+    laser-only depth uses; the laser plane itself stays horizontal at ``ground_z_velo_m +
+    laser_height_m``. Synthetic sequences: (0, 0), their ground is flat."""
     band_m: float = 0.1
     """Half-thickness of the slice: points with ``|z - plane_z| <= band_m`` are laser returns."""
     core_m: float | None = 0.05
@@ -111,21 +139,26 @@ def laser_scan_from_polar(angles_rad: np.ndarray, ranges_m: np.ndarray, plane_z_
                      plane_z_velo_m=float(plane_z_velo_m), source=source)  # type: ignore[arg-type]
 
 
-def fit_ground_z_velo(points_velo: np.ndarray, *, max_range_m: float = 40.0,
-                      distance_threshold_m: float = 0.08, max_tilt_deg: float = 15.0,
-                      num_planes: int = 4, max_points: int = 4000, iterations: int = 200,
-                      min_inlier_frac: float = 0.1,
-                      seed: int = 0) -> float | None:
-    """Height of the ground under the sensor, from RANSAC plane fits (Open3D ``segment_plane``).
+def fit_ground_z_velo(points_velo: np.ndarray, **kwargs) -> float | None:
+    """Height of the ground under the sensor (:func:`fit_ground_plane_velo`'s ``z_m``), or None."""
+    plane = fit_ground_plane_velo(points_velo, **kwargs)
+    return None if plane is None else plane.z_m
+
+
+def fit_ground_plane_velo(points_velo: np.ndarray, *, max_range_m: float = 40.0,
+                          distance_threshold_m: float = 0.08, max_tilt_deg: float = 15.0,
+                          num_planes: int = 4, max_points: int = 4000, iterations: int = 200,
+                          min_inlier_frac: float = 0.1, seed: int = 0) -> GroundPlane | None:
+    """The ground under the sensor as a plane, from RANSAC plane fits (Open3D ``segment_plane``).
 
     Peels off up to ``num_planes`` planes from (a deterministic subsample of at most
     ``max_points``) points below the sensor in the lowest 40% of heights (+0.3 m), keeps those
     that are near-horizontal (normal within ``max_tilt_deg`` of +z) and below the sensor, and
     takes the one with the most inliers (a car roof or a kerb is a smaller horizontal plane than
     the road) if it holds at least
-    ``min_inlier_frac`` of the candidates. That plane is refined by least squares on all points
-    within the threshold of it and evaluated at ``(x, y) = (0, 0)``. Returns ``None`` when no
-    such plane exists.
+    ``min_inlier_frac`` of the candidates. That plane is refined by least squares (``z = a x +
+    b y + c``) on all points within the threshold of it. Returns ``None`` when no such plane
+    exists.
     """
     import open3d as o3d
 
@@ -159,8 +192,8 @@ def fit_ground_z_velo(points_velo: np.ndarray, *, max_range_m: float = 40.0,
     near = np.abs(p_all @ np.array([a, b, c]) + d) / np.linalg.norm([a, b, c]) <= distance_threshold_m
     q = p_all[near]
     A = np.c_[q[:, 0], q[:, 1], np.ones(len(q))]   # least squares z = ax + by + c
-    coef, *_ = np.linalg.lstsq(A, q[:, 2], rcond=None)
-    return float(coef[2])
+    (a, b, c), *_ = np.linalg.lstsq(A, q[:, 2], rcond=None)
+    return GroundPlane(z_m=float(c), slope_x=float(a), slope_y=float(b))
 
 
 def extract_laser_scan(points_velo: np.ndarray, config: LaserConfig = LaserConfig()) -> LaserScan:
@@ -233,7 +266,8 @@ def laser_config_for(sequence, **overrides) -> LaserConfig:
 
     Synthetic sequences state their LiDAR height, laser height, resolution and field of view in
     ``synth.json``; the extracted scan then uses the same plane and bins as the simulated planar
-    laser. Real KITTI uses the defaults (HDL-64 1.73 m above the road, laser 1.2 m up).
+    laser, and their flat ground has no slope. Real KITTI uses the defaults (HDL-64 1.73 m above
+    the road, the road's slope ahead, laser 1.2 m up).
     ``overrides`` replace single fields.
     """
     from dataclasses import replace
@@ -244,6 +278,7 @@ def laser_config_for(sequence, **overrides) -> LaserConfig:
         fields = {}
         if "lidar_height_m" in meta:
             fields["ground_z_velo_m"] = -float(meta["lidar_height_m"])
+            fields["ground_slope_velo"] = (0.0, 0.0)
         if "laser_height_m" in meta:
             fields["laser_height_m"] = float(meta["laser_height_m"])
         if "laser_resolution_deg" in meta:
@@ -252,6 +287,12 @@ def laser_config_for(sequence, **overrides) -> LaserConfig:
             fields["fov_deg"] = float(meta["laser_fov_deg"])
         cfg = replace(cfg, **fields)
     return replace(cfg, **overrides) if overrides else cfg
+
+
+def ground_plane_velo(config: LaserConfig, scan: LaserScan | None = None) -> GroundPlane:
+    """The platform's ground plane in the LiDAR frame: :func:`ground_z_velo` under the sensor,
+    ``config.ground_slope_velo`` for its slopes."""
+    return GroundPlane(ground_z_velo(config, scan), *map(float, config.ground_slope_velo))
 
 
 def ground_z_velo(config: LaserConfig, scan: LaserScan | None = None) -> float:

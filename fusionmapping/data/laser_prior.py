@@ -12,15 +12,17 @@ import functools
 import numpy as np
 
 from ..defaults import MAX_DEPTH_M
+from .laser import GroundPlane
 from .types import Calibration
 
 
-def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo_m: float, *,
+def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground: GroundPlane, *,
                      max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
     """A network-free depth image from the 3D-Mask and a ground plane ("laser-only" baseline).
 
-    The world is modelled as a flat ground at ``z_velo = ground_z_velo_m`` plus, in every image
-    column, a fronto-parallel wall at the laser's depth in that column (median 3D-Mask depth of the
+    The world is modelled as the platform's ground plane (``ground``, LiDAR frame; see
+    :func:`fusionmapping.data.laser.ground_plane_velo`) plus, in every image column, a
+    fronto-parallel wall at the laser's depth in that column (median 3D-Mask depth of the
     column; columns without a mask take the nearest masked column's). Masked pixels keep the
     mask depth; other pixels see whichever of ground and wall their ray meets first; rays that
     meet neither (sky, no laser at all) get ``max_depth_m``.
@@ -30,8 +32,12 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
     """
     H, W = calib.height, calib.width
     md = np.asarray(mask_depth_m, dtype=np.float32)
-    K, T_z = (np.asarray(a, np.float64).tobytes() for a in (calib.K, calib.T_velo_cam2[2]))
-    t_ground = _ground_depth(K, T_z, H, W, float(ground_z_velo_m))            # (H, W), cached per camera
+    # the plane z = c + a x + b y in velo coordinates of a camera point is one row of T_velo_cam2:
+    # (T[2] - a T[0] - b T[1]) @ [p_cam, 1] = c
+    T = np.asarray(calib.T_velo_cam2, np.float64)
+    row = T[2] - ground.slope_x * T[0] - ground.slope_y * T[1]
+    t_ground = _ground_depth(np.asarray(calib.K, np.float64).tobytes(), row.tobytes(), H, W,
+                             float(ground.z_m))                                  # (H, W), cached per camera
     # walls: per-column median mask depth, gaps filled from the nearest masked column
     masked = md > 0
     col = np.full(W, np.inf)
@@ -55,18 +61,20 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground_z_velo
 
 
 @functools.lru_cache(maxsize=16)
-def _ground_depth(K: bytes, T_row_z: bytes, H: int, W: int, ground_z_velo_m: float) -> np.ndarray:
-    """(H, W) float32 camera depth at which each pixel's ray meets the ground ``z_velo =
-    ground_z_velo_m``, inf where it never does; read-only, cached per camera (a sweep has one).
+def _ground_depth(K: bytes, row: bytes, H: int, W: int, height_m: float) -> np.ndarray:
+    """(H, W) float32 camera depth at which each pixel's ray meets the plane ``row @ [p_cam, 1] =
+    height_m``, inf where it never does (rays pointing away from it, the sky); read-only, cached
+    per camera and plane (a sweep has one).
 
     The ray of pixel (u, v) is d_cam = K^-1 [u, v, 1] (z = 1, so the ray parameter is the z-depth);
-    its velo z per unit depth is linear in (u, v): dz = T[2, :3] K^-1 [u, v, 1], T = T_velo_cam2."""
+    ``row`` picks the plane's height coordinate (for a flat ground the velo z row of T_velo_cam2),
+    whose change per unit depth is linear in (u, v): dz = row[:3] K^-1 [u, v, 1]."""
     k = np.frombuffer(K, dtype=np.float64).reshape(3, 3)
-    t = np.frombuffer(T_row_z, dtype=np.float64)                     # row z of T_velo_cam2
+    t = np.frombuffer(row, dtype=np.float64)
     a, b, c = t[:3] @ np.linalg.inv(k)
     dz = a * np.arange(W, dtype=np.float64)[None, :] + (b * np.arange(H, dtype=np.float64)[:, None] + c)
     with np.errstate(divide="ignore", invalid="ignore"):
-        depth = (ground_z_velo_m - t[3]) / dz
+        depth = (height_m - t[3]) / dz
     depth = np.where((dz < 0) & (depth > 0), depth, np.inf).astype(np.float32)
     depth.flags.writeable = False
     return depth

@@ -67,7 +67,7 @@ def _bench_hat(ctx) -> tuple[np.ndarray, np.ndarray, LaserScan]:
         pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
         frame = ctx.frame()
         laser = pipe.laser_scan(frame, ctx.sequence, [])
-        depth = laser_only_depth(build_mask(laser, frame.calib).depth_m, frame.calib, pipe.ground_z_velo(ctx.sequence, laser))
+        depth = laser_only_depth(build_mask(laser, frame.calib).depth_m, frame.calib, pipe.ground_plane(ctx.sequence, laser))
         return (*backproject_depth(depth, frame.calib, stride=1), laser)
     return ctx.memo("fm_hat_full", make)
 

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..data.laser import GroundPlane
 from ..data.laser_prior import laser_only_depth
 from ..data.types import Calibration, Frame, Sequence
 from ..errors import DataError
@@ -142,8 +143,9 @@ class DepthDataset(torch.utils.data.Dataset):
         source_offsets: neighbours used as sources (Monodepth2: -1, +1).
         with_mask: build the 3D-Mask (not needed by the ``none`` variant).
         with_lidar: also return the sparse LiDAR depth image.
-        prior_ground_z_velo_m: also return the laser-only depth of the 3D-Mask, with the ground at
-            this height in the LiDAR frame (metres); None: no prior. Needs ``with_mask``.
+        prior_ground: also return the laser-only depth of the 3D-Mask on this ground plane
+            (:class:`~fusionmapping.data.laser.GroundPlane`, LiDAR frame); None: no prior. Needs
+            ``with_mask``.
         limit: use only the first ``limit`` frames of the sequence (None: all).
         frames: the frames training may use (None: all); a target needs itself and its sources
             among them, so an evaluation-only frame is never even a source.
@@ -157,7 +159,7 @@ class DepthDataset(torch.utils.data.Dataset):
 
     def __init__(self, sequence: Sequence, poses_world_cam2: np.ndarray, *, height: int, width: int,
                  mask_fn: MaskFn | None = None, source_offsets: tuple[int, ...] = (-1, 1),
-                 with_mask: bool = True, with_lidar: bool = False, prior_ground_z_velo_m: float | None = None,
+                 with_mask: bool = True, with_lidar: bool = False, prior_ground: GroundPlane | None = None,
                  limit: int | None = None, frames: np.ndarray | None = None, min_motion_m: float = 0.0,
                  cache_frames: int = 512):
         poses = np.asarray(poses_world_cam2, dtype=np.float64)
@@ -184,9 +186,9 @@ class DepthDataset(torch.utils.data.Dataset):
         self.source_offsets = tuple(source_offsets)
         self.with_mask = with_mask
         self.with_lidar = with_lidar
-        if prior_ground_z_velo_m is not None and not with_mask:
-            raise ValueError("the laser prior is built from the 3D-Mask: prior_ground_z_velo_m needs with_mask")
-        self.prior_ground_z_velo_m = prior_ground_z_velo_m
+        if prior_ground is not None and not with_mask:
+            raise ValueError("the laser prior is built from the 3D-Mask: prior_ground needs with_mask")
+        self.prior_ground = prior_ground
         targets = np.arange(lo, n - hi)
         if frames is not None:
             allowed = np.zeros(len(sequence), dtype=bool)
@@ -224,9 +226,8 @@ class DepthDataset(torch.utils.data.Dataset):
             out.is_target = True
             if self.with_mask:
                 out.mask = torch.from_numpy(self.mask_fn(frame, calib)).reshape(1, self.height, self.width)
-            if self.prior_ground_z_velo_m is not None:
-                out.prior = torch.from_numpy(laser_only_depth(out.mask[0].numpy(), calib,
-                                                              self.prior_ground_z_velo_m))[None]
+            if self.prior_ground is not None:
+                out.prior = torch.from_numpy(laser_only_depth(out.mask[0].numpy(), calib, self.prior_ground))[None]
             if self.with_lidar:
                 out.lidar = torch.from_numpy(sparse_lidar_depth(frame.points_velo, calib))[None]
         if self.cache_frames > 0:

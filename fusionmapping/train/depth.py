@@ -43,7 +43,7 @@ import numpy as np
 import torch
 import tyro
 
-from ..data.laser import ground_z_velo, laser_config_for
+from ..data.laser import ground_plane_velo, laser_config_for
 from ..errors import ConfigError, FusionMappingError
 from ..io import atomic_write_json
 from ..models.depth import DEPTH_CHECKPOINT_KIND, DepthNetConfig, FusionDepthNet
@@ -312,10 +312,10 @@ def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_f
         fn = mask_fn
         if fn is None and fused:
             fn = LaserMask(source=config.data.laser, laser_config=laser_config_for(seq))
-        ground = ground_z_velo(laser_config_for(seq)) if config.model.prior == "laser" else None
+        ground = ground_plane_velo(laser_config_for(seq)) if config.model.prior == "laser" else None
         return DepthDataset(seq, seq_poses, height=config.model.height, width=config.model.width,
                             mask_fn=fn, with_mask=fused, with_lidar=config.loss.lidar_weight > 0,
-                            prior_ground_z_velo_m=ground,
+                            prior_ground=ground,
                             limit=config.data.max_frames if frames is None else None, frames=frames,
                             min_motion_m=config.data.min_motion_m)
 

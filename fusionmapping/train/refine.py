@@ -266,8 +266,10 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
         if config.loss == "ray":
             t, ok = ray_targets(uv[inside], m, frame.calib, config.ray_radius_px)
             if config.ray_min_height_m is not None:
-                g = pipe.ground_z_velo(sequence, laser) + config.ray_min_height_m
-                ok &= (t[:, 2] >= g) & (pl[inside][:, 2] >= g)
+                ground = pipe.ground_plane(sequence, laser)
+                p = pl[inside]
+                ok &= ((t[:, 2] >= ground.z_at(t) + config.ray_min_height_m)
+                       & (p[:, 2] >= ground.z_at(p) + config.ray_min_height_m))
             ray_t, ray_ok = torch.from_numpy(t), torch.from_numpy(ok)
         a_map = a_w = None
         if config.assign_weight > 0:
