@@ -32,8 +32,8 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground: Groun
     """
     H, W = calib.height, calib.width
     md = np.asarray(mask_depth_m, dtype=np.float32)
-    # the plane z = c + a x + b y in velo coordinates of a camera point is one row of T_velo_cam2:
-    # (T[2] - a T[0] - b T[1]) @ [p_cam, 1] = c
+    # a camera point p lies on the plane z = c + a x + b y (LiDAR frame) where
+    # (T[2] - a T[0] - b T[1]) @ [p, 1] = c, T = T_velo_cam2: one row, as for a flat ground
     T = np.asarray(calib.T_velo_cam2, np.float64)
     row = T[2] - ground.slope_x * T[0] - ground.slope_y * T[1]
     t_ground = _ground_depth(np.asarray(calib.K, np.float64).tobytes(), row.tobytes(), H, W,
