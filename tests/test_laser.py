@@ -224,17 +224,22 @@ def test_real_kitti_scans_are_plausible_on_every_frame():
     assert last.num_hits > 700
 
 
+def _kitti_like_calib():
+    from fusionmapping.data.types import Calibration
+
+    K = np.array([[720.0, 0, 620], [0, 720.0, 187], [0, 0, 1]])
+    T_cam_velo = np.array([[0, -1, 0, 0.02], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
+    return Calibration(K=K, T_cam2_velo=T_cam_velo, image_size=(1240, 375))
+
+
 def test_laser_only_depth_puts_the_ground_on_the_sloped_plane():
     """Without a laser return every pixel below the horizon sees the ground: lifted back into the
     LiDAR frame at the laser-only depth, it lies on the platform's plane, slopes included."""
     from fusionmapping.data.laser import GroundPlane
     from fusionmapping.data.laser_prior import laser_only_depth
-    from fusionmapping.data.types import Calibration
     from fusionmapping.pipeline import lift_pixels
 
-    K = np.array([[720.0, 0, 620], [0, 720.0, 187], [0, 0, 1]])
-    T_cam_velo = np.array([[0, -1, 0, 0.02], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
-    calib = Calibration(K=K, T_cam2_velo=T_cam_velo, image_size=(1240, 375))
+    calib = _kitti_like_calib()
     for ground in (GroundPlane(-1.73), GroundPlane(-1.73, 0.0091, 0.0056), GroundPlane(-1.6, -0.02, 0.01)):
         depth = laser_only_depth(np.zeros((375, 1240), np.float32), calib, ground, max_depth_m=80.0)
         v, u = np.nonzero(depth < 79.0)
@@ -245,3 +250,23 @@ def test_laser_only_depth_puts_the_ground_on_the_sloped_plane():
     flat = laser_only_depth(np.zeros((375, 1240), np.float32), calib, GroundPlane(-1.73))
     up = laser_only_depth(np.zeros((375, 1240), np.float32), calib, GroundPlane(-1.73, 0.01))
     assert (up[300, 620] < flat[300, 620]) and (up[200, 620] < 0.8 * flat[200, 620])
+
+
+def test_laser_only_depth_fills_a_gap_in_the_mask_from_its_farther_side():
+    """Columns the 3D-Mask misses (a range jump at an object's edge, glass, open space) take the
+    farther of the nearest masked columns on either side; beyond the outermost one, its wall."""
+    from fusionmapping.data.laser import GroundPlane
+    from fusionmapping.data.laser_prior import laser_only_depth
+
+    calib = _kitti_like_calib()
+    mask = np.zeros((375, 1240), np.float32)
+    mask[150:200, 100:400] = 6.0                     # a near car
+    mask[170:190, 500:900] = 25.0                    # a wall behind a gap
+    mask[150:200, 1000:1100] = 9.0                   # another car, then nothing to the right
+    depth = laser_only_depth(mask, calib, GroundPlane(-1.73), max_depth_m=80.0)
+    top = depth[10]                                  # above the horizon: only walls are met
+    np.testing.assert_array_equal(top[:400], 6.0)    # left of the first masked column: its wall
+    np.testing.assert_array_equal(top[400:500], 25.0)
+    np.testing.assert_array_equal(top[900:1000], 25.0)
+    np.testing.assert_array_equal(top[1100:], 9.0)
+    assert (depth[mask > 0] == mask[mask > 0]).all()

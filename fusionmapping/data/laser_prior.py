@@ -23,7 +23,9 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground: Groun
     The world is modelled as the platform's ground plane (``ground``, LiDAR frame; see
     :func:`fusionmapping.data.laser.ground_plane_velo`) plus, in every image column, a
     fronto-parallel wall at the laser's depth in that column (median 3D-Mask depth of the
-    column; columns without a mask take the nearest masked column's). Masked pixels keep the
+    column). A column the mask misses is a gap in the scan (a range jump at an object's edge,
+    glass, open space), so it takes the farther of the nearest masked columns on its left and
+    right (beyond the outermost masked column, that column's). Masked pixels keep the
     mask depth; other pixels see whichever of ground and wall their ray meets first; rays that
     meet neither (sky, no laser at all) get ``max_depth_m``.
 
@@ -38,7 +40,7 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground: Groun
     row = T[2] - ground.slope_x * T[0] - ground.slope_y * T[1]
     t_ground = _ground_depth(np.asarray(calib.K, np.float64).tobytes(), row.tobytes(), H, W,
                              float(ground.z_m))                                  # (H, W), cached per camera
-    # walls: per-column median mask depth, gaps filled from the nearest masked column
+    # walls: per-column median mask depth, gaps filled from their farther side
     masked = md > 0
     col = np.full(W, np.inf)
     has = masked.any(axis=0)
@@ -49,12 +51,12 @@ def laser_only_depth(mask_depth_m: np.ndarray, calib: Calibration, ground: Groun
         n = masked.sum(axis=0)[cols]
         j = np.arange(len(cols))
         med = 0.5 * (vals[j, (n - 1) // 2] + vals[j, n // 2])
-        nearest = cols[np.clip(np.searchsorted(cols, np.arange(W)), 0, len(cols) - 1)]
-        left = cols[np.clip(np.searchsorted(cols, np.arange(W)) - 1, 0, len(cols) - 1)]
-        pick = np.where(np.abs(left - np.arange(W)) < np.abs(nearest - np.arange(W)), left, nearest)
-        col = np.full(W, np.nan)
-        col[cols] = med
-        col = col[pick]
+        wall = np.full(W, np.nan)
+        wall[cols] = med
+        # a column without a mask: the farther of the nearest masked columns left and right
+        i = np.searchsorted(cols, np.arange(W))                                # first masked column >= each
+        right, left = cols[np.clip(i, 0, len(cols) - 1)], cols[np.clip(i - 1, 0, len(cols) - 1)]
+        col = np.where(has, wall, np.maximum(wall[left], wall[right]))
     depth = np.minimum(t_ground, col[None, :].astype(np.float32))
     depth = np.where(masked, md, depth)
     return np.where(np.isfinite(depth), np.minimum(depth, np.float32(max_depth_m)), np.float32(max_depth_m))
