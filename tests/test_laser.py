@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _sensor_scene import LIDAR_HEIGHT_M, street, velo_pose
+from _sensor_scene import LIDAR_HEIGHT_M, kitti_calib, street, velo_pose
 
 from fusionmapping.data.laser import (
     LaserConfig,
@@ -224,14 +224,6 @@ def test_real_kitti_scans_are_plausible_on_every_frame():
     assert last.num_hits > 700
 
 
-def _kitti_like_calib():
-    from fusionmapping.data.types import Calibration
-
-    K = np.array([[720.0, 0, 620], [0, 720.0, 187], [0, 0, 1]])
-    T_cam_velo = np.array([[0, -1, 0, 0.02], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
-    return Calibration(K=K, T_cam2_velo=T_cam_velo, image_size=(1240, 375))
-
-
 def test_laser_only_depth_puts_the_ground_on_the_sloped_plane():
     """Without a laser return every pixel below the horizon sees the ground: lifted back into the
     LiDAR frame at the laser-only depth, it lies on the platform's plane, slopes included."""
@@ -239,16 +231,16 @@ def test_laser_only_depth_puts_the_ground_on_the_sloped_plane():
     from fusionmapping.data.laser_prior import laser_only_depth
     from fusionmapping.pipeline import lift_pixels
 
-    calib = _kitti_like_calib()
+    calib = kitti_calib()
     for ground in (GroundPlane(-1.73), GroundPlane(-1.73, 0.0091, 0.0056), GroundPlane(-1.6, -0.02, 0.01)):
-        depth = laser_only_depth(np.zeros((375, 1240), np.float32), calib, ground, max_depth_m=80.0)
+        depth = laser_only_depth(np.zeros((calib.height, calib.width), np.float32), calib, ground, max_depth_m=80.0)
         v, u = np.nonzero(depth < 79.0)
         assert len(v) > 0.3 * depth.size                 # the lower part of the image
         p = lift_pixels(np.stack([u, v], axis=1), depth[v, u], calib)
         np.testing.assert_allclose(p[:, 2], ground.z_at(p), atol=1e-4 * np.abs(p[:, 0]).max())
     # a slope moves the far road: where the road rises ahead it is seen nearer
-    flat = laser_only_depth(np.zeros((375, 1240), np.float32), calib, GroundPlane(-1.73))
-    up = laser_only_depth(np.zeros((375, 1240), np.float32), calib, GroundPlane(-1.73, 0.01))
+    flat = laser_only_depth(np.zeros((calib.height, calib.width), np.float32), calib, GroundPlane(-1.73))
+    up = laser_only_depth(np.zeros((calib.height, calib.width), np.float32), calib, GroundPlane(-1.73, 0.01))
     assert (up[300, 620] < flat[300, 620]) and (up[200, 620] < 0.8 * flat[200, 620])
 
 
@@ -258,8 +250,8 @@ def test_laser_only_depth_fills_a_gap_in_the_mask_from_its_farther_side():
     from fusionmapping.data.laser import GroundPlane
     from fusionmapping.data.laser_prior import laser_only_depth
 
-    calib = _kitti_like_calib()
-    mask = np.zeros((375, 1240), np.float32)
+    calib = kitti_calib()
+    mask = np.zeros((calib.height, calib.width), np.float32)
     mask[150:200, 100:400] = 6.0                     # a near car
     mask[170:190, 500:900] = 25.0                    # a wall behind a gap
     mask[150:200, 1000:1100] = 9.0                   # another car, then nothing to the right

@@ -341,6 +341,13 @@ class FusionDepthNet(nn.Module):
         return self.config.fusion_stages > 0
 
     @property
+    def _channels_last(self) -> bool:
+        """Whether the weights are in NHWC memory format (``model.to(memory_format=torch.channels_last)``),
+        judged by the first convolution's weight."""
+        first = next(self.encoder.image.parameters())
+        return first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous()
+
+    @property
     def uses_prior(self) -> bool:
         """Whether ``forward`` needs ``prior_depth_m`` (the laser-only depth)."""
         return self.config.prior == "laser"
@@ -378,8 +385,7 @@ class FusionDepthNet(nn.Module):
             if c.prior_outside_mask:
                 free = (mask_depth_m <= 0).to(prior_disp.dtype)                # (B, 1, H, W): 1 outside the mask
         x = (image - self.image_mean) / self.image_std
-        first = next(self.encoder.image.parameters())  # the first convolution's weight
-        if first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous():
+        if self._channels_last:
             # model.to(memory_format=torch.channels_last): feed NHWC too (much faster oneDNN
             # convolutions and max-pooling on CPUs)
             x = x.contiguous(memory_format=torch.channels_last)
@@ -418,8 +424,7 @@ class FusionDepthNet(nn.Module):
         rounding, one pass over every encoder feature map less. Needs eval mode; returns ``self``."""
         if self.training:
             raise RuntimeError("fold_batchnorm needs a model in eval mode (its batch norms use running statistics)")
-        first = next(self.encoder.image.parameters())
-        channels_last = first.is_contiguous(memory_format=torch.channels_last) and not first.is_contiguous()
+        channels_last = self._channels_last
         fold_batchnorm(self.encoder)
         self.batchnorm_folded = True
         return self.to(memory_format=torch.channels_last) if channels_last else self
