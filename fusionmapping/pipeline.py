@@ -23,12 +23,17 @@ One object for the viewer, the recorder, the figures and the evaluation::
    depth capped at ``max_depth_m``);
 6. F_refine -> tilde PL_t (when a refine checkpoint is loaded; Eq. 7's neighbours from the
    pixel grid, :func:`fusionmapping.knn.grid_neighbours`);
-7. Map_t from LiDAR-odometry poses (computed once per sequence and kept; scans cached);
-8. per-point errors against the part of Map_t in the camera's view (for points within its crop
-   radius), the discontinuity band of the prediction and the long-tail / misaligned labels
+7. Map_t from LiDAR-odometry poses (computed once per sequence and kept; scans cached), and
+   the part of it in the camera's view with a kd-tree over it;
+8. per-point errors against that part of Map_t (for points within its crop radius), the
+   discontinuity band of the prediction and the long-tail / misaligned labels
    (:mod:`fusionmapping.evaluation.diagnostics`);
 9. frame metrics: Eigen metrics against the frame's projected LiDAR (metric depth, all GT
    pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.evaluation.metrics`).
+
+Step 7 needs nothing from steps 2-6, so it runs on a worker thread while F_est runs, and hat
+PL_t's errors while F_refine runs (:data:`STAGES`): on two cores F_est and F_refine leave much of
+the second one idle.
 
 Fallbacks never raise; they are written to ``FusionResult.notes``: empty laser scan or 3D-Mask
 (F_est runs with an all-zero mask, F_refine is the identity), no Map_t (no poses, or the map
@@ -42,6 +47,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +74,9 @@ from .result import FrameMetrics, FusionResult
 
 logger = logging.getLogger(__name__)
 
+_WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fm-pipeline")
+"""The thread :meth:`Pipeline.process` builds Map_t on while F_est runs (shared by every pipeline:
+its jobs are short and never wait on each other)."""
 
 
 def default_depth_checkpoint(variant: str) -> Path:
@@ -158,9 +167,18 @@ def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 
     return lift_pixels(uv, d[keep], calib).astype(np.float32), uv
 
 
+STAGES = ("load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view", "errors",
+          "labels", "metrics")
+"""The stages :meth:`Pipeline.process` times (``FusionResult.timings_ms``, in this order); local_map
+and map_view run on a worker thread beside f_est and backproject, hat PL_t's errors beside refine."""
+
+
 class _Timer:
+    """Wall-clock ms per stage, summed over the stage's blocks; usable from two threads at once."""
+
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}
+        self._lock = threading.Lock()
 
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
@@ -168,7 +186,8 @@ class _Timer:
         try:
             yield
         finally:
-            self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
+            with self._lock:
+                self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
 
 
 class Pipeline:
@@ -409,6 +428,10 @@ class Pipeline:
             notes += [f"3D-Mask: {d}" for d in mask.diagnostics]
             if not (mask.depth_m > 0).any():
                 notes.append("empty 3D-Mask: F_est sees no laser constraint")
+        # Map_t and its index do not depend on the prediction: built on a worker thread while F_est runs
+        # (numpy, torch and pykdtree release the GIL; F_est gains little from the second core)
+        map_notes: list[str] = []
+        map_job = _WORKER.submit(self._map_in_view, sequence, index, frame.calib, local_map, map_notes, timer)
         with timer("f_est"):
             if self.depth_net is None:
                 depth = depth_net = laser_only_depth(mask.depth_m, frame.calib, self.ground_plane(sequence, laser),
@@ -418,6 +441,10 @@ class Pipeline:
         with timer("backproject"):
             pl_hat, uv = backproject_depth(depth, frame.calib, stride=cfg.stride, min_depth_m=cfg.min_depth_m,
                                            max_depth_m=cfg.max_depth_m)
+        lm, near, map_index = map_job.result()
+        errors_job = None
+        if map_index is not None:   # hat PL_t's errors on the worker while F_refine runs
+            errors_job = _WORKER.submit(self._errors, pl_hat, near, map_index, lm.crop_radius_m, timer)
         pl_tilde = None
         if self.refine_net is not None and cfg.refine:
             from .models.refine import refine_points
@@ -428,27 +455,18 @@ class Pipeline:
                                     pixel_uv=uv, stride=cfg.stride)
                 pl_tilde = out.points_velo
                 notes += [f"F_refine: {n}" for n in out.notes]
-        with timer("local_map"):
-            lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
-        # diagnostics: band, Map_t in view, errors, labels
+        notes += map_notes
         with timer("band"):
             # on F_est's own output, resized to the image (see fusionmapping.evaluation.diagnostics); kept in
             # the result for the viewer's live slider and the evaluation
             score = band_score(depth_net, cfg.diagnostics, image_size=depth.shape)
-        near = map_index = None
-        with timer("map_view"):
-            if lm is not None:
-                near = crop_map_to_view(lm.points_velo, frame.calib, margin_px=cfg.diagnostics.map_margin_px,
-                                        max_depth_m=cfg.max_depth_m)
-                map_index = KnnIndex(near) if len(near) else None
         errors_hat = errors_tilde = None
         long_tail = np.zeros(len(pl_hat), bool)
         misaligned = np.zeros(len(pl_hat), bool)
-        if map_index is not None:
-            with timer("errors"):
-                reach = lm.crop_radius_m                     # beyond it Map_t has no points: no reference
-                errors_hat = point_errors(pl_hat, near, map_index, max_range_m=reach)
-                errors_tilde = point_errors(pl_tilde, near, map_index, max_range_m=reach) if pl_tilde is not None else None
+        if errors_job is not None:
+            if pl_tilde is not None:
+                errors_tilde = self._errors(pl_tilde, near, map_index, lm.crop_radius_m, timer)
+            errors_hat = errors_job.result()
             with timer("labels"):
                 long_tail, misaligned = label_points(errors_hat, pl_hat, uv, score > cfg.diagnostics.band_rel_residual,
                                                      cfg.diagnostics)
@@ -462,7 +480,29 @@ class Pipeline:
                             pl_tilde_velo=pl_tilde, local_map=lm, errors_hat=errors_hat,
                             errors_tilde=errors_tilde, long_tail=long_tail, misaligned=misaligned,
                             metrics=metrics, variant=self.variant, band_score=score, notes=notes,
-                            timings_ms=timer.ms)
+                            timings_ms={k: timer.ms[k] for k in STAGES if k in timer.ms})
+
+    def _map_in_view(self, sequence: Sequence, index: int, calib: Calibration,
+                     local_map: LocalMap | None | Literal["auto"], notes: list[str],
+                     timer: _Timer) -> tuple[LocalMap | None, np.ndarray | None, KnnIndex | None]:
+        """(Map_t, its points in the camera's view (M, 3), a :class:`KnnIndex` over them); the last
+        two None without a map, the index None when no map point is in view."""
+        with timer("local_map"):
+            lm = self.local_map(sequence, index, notes) if local_map == "auto" else local_map
+        near = map_index = None
+        with timer("map_view"):
+            if lm is not None:
+                near = crop_map_to_view(lm.points_velo, calib, margin_px=self.config.diagnostics.map_margin_px,
+                                        max_depth_m=self.config.max_depth_m)
+                map_index = KnnIndex(near) if len(near) else None
+        return lm, near, map_index
+
+    @staticmethod
+    def _errors(points_velo: np.ndarray, near: np.ndarray, map_index: KnnIndex, reach_m: float, timer: _Timer):
+        """:func:`point_errors` against Map_t in view, for points within Map_t's crop radius
+        ``reach_m`` (beyond it the map has no points: no reference)."""
+        with timer("errors"):
+            return point_errors(points_velo, near, map_index, max_range_m=reach_m)
 
     def _frame_metrics(self, m: FrameMetrics, frame: Frame, depth: np.ndarray, pl_hat: np.ndarray,
                        pl_tilde: np.ndarray | None, lm: LocalMap | None) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,7 +15,7 @@ from fusionmapping.errors import CheckpointError
 from fusionmapping.geometry import project, transform_points
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
-from fusionmapping.pipeline import Pipeline, PipelineConfig
+from fusionmapping.pipeline import STAGES, Pipeline, PipelineConfig
 
 
 @pytest.fixture(scope="module")
@@ -203,6 +205,27 @@ def test_fallbacks_empty_laser_and_no_map(seq, ckpts):
     r = Pipeline.laser_only(GT).process(seq, 1, local_map=None)
     assert r.errors_hat is None and r.metrics.emd_hat is None and r.metrics.efs_hat is None
     assert not r.long_tail.any() and not r.misaligned.any() and r.metrics.abs_rel is not None
+
+
+def test_frames_processed_from_two_threads_at_once_match_one_at_a_time(seq, ckpts):
+    """process() builds Map_t and hat PL_t's errors on a worker thread shared by every pipeline;
+    the viewer runs frames on threads of its own: results must not depend on how they interleave."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pipe = Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef2.pt",
+                                     config=dataclasses.replace(GT, compute_metrics=False))
+    frames = [3, 0, 2, 1] * 2
+    alone = [pipe.process(seq, i) for i in frames]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda i: pipe.process(seq, i), frames))
+    for a, b in zip(alone, together):
+        assert a.local_map.frame_indices == b.local_map.frame_indices and a.notes == b.notes
+        np.testing.assert_array_equal(a.pl_tilde_velo, b.pl_tilde_velo)
+        np.testing.assert_array_equal(a.local_map.points_velo, b.local_map.points_velo)
+        for e, f in ((a.errors_hat, b.errors_hat), (a.errors_tilde, b.errors_tilde)):
+            np.testing.assert_array_equal(e.error_m, f.error_m)
+        np.testing.assert_array_equal(a.long_tail, b.long_tail)
+    assert list(alone[0].timings_ms) == [k for k in STAGES if k != "metrics"]
 
 
 def test_odometry_runs_once_per_sequence(seq, monkeypatch):
