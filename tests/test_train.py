@@ -196,6 +196,39 @@ def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_p
         assert torch.allclose(v.float(), resumed.model_state[k].float(), atol=1e-5), k
 
 
+def test_average_every_keeps_the_mean_of_the_weights_and_resumes_it(synth_root, tmp_path):
+    """--average-every 2 over 4 steps: average.pt holds the mean of the weights after steps 2 and 4
+    (parameters and batch-norm statistics), also when the run is killed and resumed in between."""
+    common = [*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--no-cost-probe",
+              "--checkpoint-every", "2"]
+    assert main([*common, "--steps", "4", "--average-every", "2", "--run-dir", str(tmp_path / "avg")]) == 0
+    mean = load_checkpoint(tmp_path / "avg" / "checkpoints" / "average.pt")
+    assert mean.step == 4 and mean.extra["averaged_steps"] == [2, 4] and mean.optimizer_state is None
+    # the same run stopped after step 2 and resumed: its weights at steps 2 and 4, and the same mean
+    half = tmp_path / "half"
+    assert main([*common, "--steps", "2", "--run-dir", str(half)]) == 0
+    w2 = load_checkpoint(half / "checkpoints" / "last.pt").model_state
+    assert main([*common, "--steps", "4", "--run-dir", str(half), "--resume"]) == 0
+    w4 = load_checkpoint(half / "checkpoints" / "last.pt").model_state
+    moved = 0
+    for k, v in mean.model_state.items():
+        if v.is_floating_point():
+            np.testing.assert_allclose(v.numpy(), ((w2[k] + w4[k]) / 2).numpy(), atol=1e-6, err_msg=k)
+            moved += int(not torch.equal(w2[k], w4[k]))
+    assert moved > 10                                   # the two steps' weights differ: the mean is not either
+    resumed = tmp_path / "resumed"
+    assert main([*common, "--steps", "2", "--average-every", "2", "--run-dir", str(resumed)]) == 0
+    assert main([*common, "--steps", "4", "--average-every", "2", "--run-dir", str(resumed), "--resume"]) == 0
+    again = load_checkpoint(resumed / "checkpoints" / "average.pt")
+    assert again.extra["averaged_steps"] == [2, 4]
+    for k, v in mean.model_state.items():
+        assert torch.allclose(v.float(), again.model_state[k].float(), atol=1e-6), k
+    # the averaged checkpoint is an ordinary depth checkpoint
+    assert load_depth_checkpoint(resumed / "checkpoints" / "average.pt")[0].config.fusion == "ef1"
+    with pytest.raises(ConfigError, match="cannot resume"):          # the mean's recipe is part of the run
+        main([*common, "--steps", "6", "--average-every", "1", "--run-dir", str(resumed), "--resume"])
+
+
 @pytest.mark.slow
 def test_two_process_ddp_with_gloo(synth_root, tmp_path):
     run = tmp_path / "ddp"

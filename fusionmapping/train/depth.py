@@ -19,7 +19,8 @@ sparse LiDAR term and a 3D-Mask term (:mod:`fusionmapping.train.losses`); ``--co
 ``--flip`` augment (:mod:`fusionmapping.train.augment`). The run folder holds ``config.json`` (the resolved config), ``run.json``
 (world size, devices, measured cost, final loss) and ``checkpoints/last.pt`` (written
 atomically every ``--checkpoint-every`` steps and at the end; it carries the model config, the
-optimizer state and the step).
+optimizer state and the step); with ``--average-every N`` also ``checkpoints/average.pt``, the mean
+of the weights after every N-th step.
 
 Determinism: the model is initialised from ``--seed`` and the sample order is a pure function of
 (seed, step, rank), so a resumed run sees exactly the batches the uninterrupted one would have.
@@ -93,6 +94,12 @@ class TrainDepthConfig:
     """Adam weight decay."""
     checkpoint_every: int = 250
     """Write ``checkpoints/last.pt`` every N steps (and always at the end)."""
+    average_every: int = 0
+    """Also keep the mean of the weights after every N-th step (stochastic weight averaging,
+    Izmailov et al. 2018, through ``torch.optim.swa_utils.AveragedModel``; batch-norm statistics are
+    averaged too), written beside ``last.pt`` as ``checkpoints/average.pt``, a depth checkpoint like
+    any other. On a drive it was not trained on, the mean of a short run's weights predicts better
+    than its last step (weights README). 0: off."""
     seed: int = 0
     """Seed for initialisation and sample order."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -123,6 +130,8 @@ class TrainDepthConfig:
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
             raise ConfigError("steps, batch_size and checkpoint_every must be positive")
+        if self.average_every < 0:
+            raise ConfigError(f"average_every must be >= 0 (0: no weight averaging), got {self.average_every}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if self.loss.prior_weight > 0 and self.model.prior != "laser":
@@ -134,7 +143,7 @@ class TrainDepthConfig:
 
 # fields a resumed run must share with the run it continues (steps may grow)
 _RESUME_MUST_MATCH = ("model", "data", "loss", "augment", "batch_size", "seed", "lr", "lr_decay_at",
-                      "lr_decay_factor", "weight_decay")
+                      "lr_decay_factor", "weight_decay", "average_every")
 
 
 @dataclass
@@ -248,14 +257,18 @@ def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, repor
             f"batch {config.batch_size}, {config.model.height}x{config.model.width}, {dist.device}); "
             f"{config.steps - start} steps ~ {ms / 1000.0 * (config.steps - start) / 60:.1f} min")
 
+    average = _WeightAverage(model, ckpt) if config.average_every else None
+
     def save(step: int, loss: float | None) -> None:
         if dist.is_main:
-            model.save_checkpoint(ckpt_path, step=step, optimizer_state=optimizer.state_dict(),
-                                  extra={"train_config": jsonable(dataclasses.asdict(config)),
-                                         "loss": loss, "world_size": dist.world_size})
+            extra = {"train_config": jsonable(dataclasses.asdict(config)), "loss": loss, "world_size": dist.world_size}
+            if average is not None:   # in last.pt, so a resumed run continues the same mean
+                extra |= average.state()
+                average.save(ckpt_path.with_name(AVERAGE_CHECKPOINT), step)
+            model.save_checkpoint(ckpt_path, step=step, optimizer_state=optimizer.state_dict(), extra=extra)
 
     t0 = time.perf_counter()
-    losses = _run_steps(config, dist, model, optimizer, dataset, schedule, start, save)
+    losses = _run_steps(config, dist, model, optimizer, dataset, schedule, start, save, average)
     elapsed = time.perf_counter() - t0
     step = start + len(losses)
     if losses or ckpt is None:
@@ -385,9 +398,42 @@ def _load_encoder_weights(model: FusionDepthNet, config: TrainDepthConfig) -> No
         load_torchvision_state_dict(model.encoder.image, path)
 
 
+AVERAGE_CHECKPOINT = "average.pt"
+"""File name, beside ``last.pt``, of the averaged weights of a run with ``--average-every``."""
+
+
+class _WeightAverage:
+    """The running mean of F_est's weights (parameters and batch-norm buffers) over the steps
+    ``average_every`` divides: torch's ``AveragedModel``, its state carried in ``last.pt``."""
+
+    def __init__(self, model: FusionDepthNet, ckpt) -> None:
+        from torch.optim.swa_utils import AveragedModel
+
+        self.mean = AveragedModel(model, use_buffers=True)
+        self.steps: list[int] = []
+        if ckpt is not None and "average_state" in ckpt.extra:   # resuming: continue the mean it recorded
+            self.mean.module.load_state_dict(ckpt.extra["average_state"])
+            self.steps = list(ckpt.extra["average_steps"])
+            self.mean.n_averaged.fill_(len(self.steps))
+
+    def update(self, model: FusionDepthNet, step: int) -> None:
+        self.mean.update_parameters(model)
+        self.steps.append(step)
+
+    def state(self) -> dict:
+        return {"average_state": self.mean.module.state_dict(), "average_steps": list(self.steps)}
+
+    def save(self, path: Path, step: int) -> None:
+        """Write the mean as an inference checkpoint (no optimizer state) at ``path``."""
+        if self.steps:
+            self.mean.module.save_checkpoint(path, step=step, extra={"averaged_steps": list(self.steps)})
+
+
 def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, optimizer, dataset: DepthDataset,
-               schedule: dict[str, int], start: int, save: Callable[[int, float], None]) -> list[float]:
-    """The optimisation loop from ``start`` to ``config.steps``; returns each step's loss."""
+               schedule: dict[str, int], start: int, save: Callable[[int, float], None],
+               average: _WeightAverage | None = None) -> list[float]:
+    """The optimisation loop from ``start`` to ``config.steps``; returns each step's loss. With
+    ``average``, the weights after every ``config.average_every``-th step join the mean."""
     from tqdm import tqdm
 
     net: torch.nn.Module = model
@@ -420,6 +466,8 @@ def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, opti
             raise FusionMappingError(f"training diverged at step {step}: loss is {loss} (try a lower "
                                      f"--lr); the last good checkpoint is in {config.run_dir or 'the run folder'}")
         losses.append(loss)
+        if average is not None and step % config.average_every == 0:
+            average.update(model, step)
         bar.set_postfix(loss=f"{loss:.4f}", photo=f"{float(terms.photometric.detach()):.4f}", refresh=False)
         bar.update(1)
         if step % config.checkpoint_every == 0 and step < config.steps:
