@@ -32,8 +32,8 @@ One object for the viewer, the recorder, the figures and the evaluation::
    pixels) and EMD / EFS of hat and tilde PL_t against Map_t (:mod:`fusionmapping.evaluation.metrics`).
 
 Step 7 needs nothing from steps 2-6, so it runs on a worker thread while F_est runs, and hat
-PL_t's errors while F_refine runs (:data:`STAGES`): on two cores F_est and F_refine leave much of
-the second one idle.
+PL_t's errors while F_refine runs (:data:`TIMED_STAGES`): on two cores F_est and F_refine leave
+much of the second one idle.
 
 Fallbacks never raise; they are written to ``FusionResult.notes``: empty laser scan or 3D-Mask
 (F_est runs with an all-zero mask, F_refine is the identity), no Map_t (no poses, or the map
@@ -167,8 +167,8 @@ def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 
     return lift_pixels(uv, d[keep], calib).astype(np.float32), uv
 
 
-STAGES = ("load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view", "errors",
-          "labels", "metrics")
+TIMED_STAGES = ("load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view",
+                "errors", "labels", "metrics")
 """The stages :meth:`Pipeline.process` times (``FusionResult.timings_ms``, in this order); local_map
 and map_view run on a worker thread beside f_est and backproject, hat PL_t's errors beside refine."""
 
@@ -480,7 +480,7 @@ class Pipeline:
                             pl_tilde_velo=pl_tilde, local_map=lm, errors_hat=errors_hat,
                             errors_tilde=errors_tilde, long_tail=long_tail, misaligned=misaligned,
                             metrics=metrics, variant=self.variant, band_score=score, notes=notes,
-                            timings_ms={k: timer.ms[k] for k in STAGES if k in timer.ms})
+                            timings_ms={k: timer.ms[k] for k in TIMED_STAGES if k in timer.ms})
 
     def _map_in_view(self, sequence: Sequence, index: int, calib: Calibration,
                      local_map: LocalMap | None | Literal["auto"], notes: list[str],

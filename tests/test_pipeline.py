@@ -15,7 +15,7 @@ from fusionmapping.errors import CheckpointError
 from fusionmapping.geometry import project, transform_points
 from fusionmapping.models.depth import DepthNetConfig, FusionDepthNet
 from fusionmapping.models.refine import RefineConfig, RefineNet, save_refine_checkpoint
-from fusionmapping.pipeline import STAGES, Pipeline, PipelineConfig
+from fusionmapping.pipeline import TIMED_STAGES, Pipeline, PipelineConfig
 
 
 @pytest.fixture(scope="module")
@@ -225,7 +225,7 @@ def test_frames_processed_from_two_threads_at_once_match_one_at_a_time(seq, ckpt
         for e, f in ((a.errors_hat, b.errors_hat), (a.errors_tilde, b.errors_tilde)):
             np.testing.assert_array_equal(e.error_m, f.error_m)
         np.testing.assert_array_equal(a.long_tail, b.long_tail)
-    assert list(alone[0].timings_ms) == [k for k in STAGES if k != "metrics"]
+    assert list(alone[0].timings_ms) == [k for k in TIMED_STAGES if k != "metrics"]
 
 
 def test_odometry_runs_once_per_sequence(seq, monkeypatch):
