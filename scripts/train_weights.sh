@@ -44,7 +44,8 @@ COMMON=(--batch-size 4 --lr 2e-4 --encoder mobilenetv2 --decoder-channels 8 16 3
 train() {  # $1 = fusion variant; an interrupted run resumes from its last checkpoint
   local start=(); [ -f "$WORK/depth-$1/checkpoints/last.pt" ] && start=(--resume)
   # the fused variants keep their laser input: 3D-Mask term, and a penalised correction to the laser-only depth
-  local own=(--steps "$STEPS" --mask-weight 0.1 --prior laser --prior-weight 1.0)
+  # and ship the mean of their weights after every 100th step (--average-every: transfers better than the last step)
+  local own=(--steps "$STEPS" --mask-weight 0.1 --prior laser --prior-weight 1.0 --average-every 100)
   [ "$1" = none ] && own=(--steps "$NONE_STEPS")
   $FM train-depth "${COMMON[@]}" "${own[@]}" --fusion "$1" "${SOURCES[@]}" --run-dir "$WORK/depth-$1" \
       "${start[@]}" >> "$WORK/depth-$1.log" 2>&1
@@ -54,7 +55,7 @@ REFINE_RUN=${REFINE_RUN:-refine-ef2}
 refine() {
   [ "$REFINE_STEPS" -gt 0 ] || return 0   # REFINE_STEPS=0: the F_est variants only
   local resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
-  $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/last.pt" "${REFINE_SOURCES[@]}" --poses odometry \
+  $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/average.pt" "${REFINE_SOURCES[@]}" --poses odometry \
       --steps "$REFINE_STEPS" --threads 1 --no-progress --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" \
       >> "$WORK/$REFINE_RUN.log" 2>&1
 }
