@@ -47,7 +47,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,6 +131,10 @@ class PipelineConfig:
     """For a network with the laser prior: ``image`` applies its correction (upsampled bilinearly)
     to the laser-only depth computed at the image's resolution (:meth:`FusionDepthNet.correct_depth`);
     ``network`` upsamples the corrected network-resolution depth like any other network's."""
+    overlap: bool = True
+    """Build Map_t (and find hat PL_t's errors) on a worker thread while F_est (and F_refine) run:
+    faster on a multi-core machine. False runs every stage in line, so that each stage's time in
+    ``FusionResult.timings_ms`` is its own (overlapping stages share the cores)."""
     keep_laser_depth: bool = True
     """For a fused F_est (ef1/ef2/ef3): the pixels of the image-resolution 3D-Mask take the mask's
     depth (the laser's, extruded over the band) instead of F_est's: what a network trained on one
@@ -165,6 +169,13 @@ def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 
     keep = (d > min_depth_m) & (d <= max_depth_m) & np.isfinite(d)
     uv = np.stack([uu[keep], vv[keep]], axis=1).astype(np.int32)
     return lift_pixels(uv, d[keep], calib).astype(np.float32), uv
+
+
+def _in_line(fn, *args) -> Future:
+    """``fn(*args)`` run now, as a finished future (``PipelineConfig.overlap=False``)."""
+    done: Future = Future()
+    done.set_result(fn(*args))
+    return done
 
 
 TIMED_STAGES = ("load", "laser", "mask", "f_est", "backproject", "refine", "local_map", "band", "map_view",
@@ -431,7 +442,8 @@ class Pipeline:
         # Map_t and its index do not depend on the prediction: built on a worker thread while F_est runs
         # (numpy, torch and pykdtree release the GIL; F_est gains little from the second core)
         map_notes: list[str] = []
-        map_job = _WORKER.submit(self._map_in_view, sequence, index, frame.calib, local_map, map_notes, timer)
+        submit = _WORKER.submit if cfg.overlap else _in_line
+        map_job = submit(self._map_in_view, sequence, index, frame.calib, local_map, map_notes, timer)
         with timer("f_est"):
             if self.depth_net is None:
                 depth = depth_net = laser_only_depth(mask.depth_m, frame.calib, self.ground_plane(sequence, laser),
@@ -444,7 +456,7 @@ class Pipeline:
         lm, near, map_index = map_job.result()
         errors_job = None
         if map_index is not None:   # hat PL_t's errors on the worker while F_refine runs
-            errors_job = _WORKER.submit(self._errors, pl_hat, near, map_index, lm.crop_radius_m, timer)
+            errors_job = submit(self._errors, pl_hat, near, map_index, lm.crop_radius_m, timer)
         pl_tilde = None
         if self.refine_net is not None and cfg.refine:
             from .models.refine import refine_points

@@ -209,13 +209,17 @@ def test_fallbacks_empty_laser_and_no_map(seq, ckpts):
 
 def test_frames_processed_from_two_threads_at_once_match_one_at_a_time(seq, ckpts):
     """process() builds Map_t and hat PL_t's errors on a worker thread shared by every pipeline;
-    the viewer runs frames on threads of its own: results must not depend on how they interleave."""
+    the viewer runs frames on threads of its own: results must not depend on how they interleave,
+    and equal those of every stage run in line (PipelineConfig.overlap=False)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    pipe = Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef2.pt",
-                                     config=dataclasses.replace(GT, compute_metrics=False))
+    def make(overlap: bool) -> Pipeline:
+        return Pipeline.from_checkpoints(depth_ckpt=ckpts / "depth_ef2.pt", refine_ckpt=ckpts / "refine_ef2.pt",
+                                         config=dataclasses.replace(GT, compute_metrics=False, overlap=overlap))
+
     frames = [3, 0, 2, 1] * 2
-    alone = [pipe.process(seq, i) for i in frames]
+    in_line, pipe = make(False), make(True)
+    alone = [in_line.process(seq, i) for i in frames]
     with ThreadPoolExecutor(4) as pool:
         together = list(pool.map(lambda i: pipe.process(seq, i), frames))
     for a, b in zip(alone, together):
@@ -225,7 +229,7 @@ def test_frames_processed_from_two_threads_at_once_match_one_at_a_time(seq, ckpt
         for e, f in ((a.errors_hat, b.errors_hat), (a.errors_tilde, b.errors_tilde)):
             np.testing.assert_array_equal(e.error_m, f.error_m)
         np.testing.assert_array_equal(a.long_tail, b.long_tail)
-    assert list(alone[0].timings_ms) == [k for k in TIMED_STAGES if k != "metrics"]
+    assert list(alone[0].timings_ms) == list(together[0].timings_ms) == [k for k in TIMED_STAGES if k != "metrics"]
 
 
 def test_odometry_runs_once_per_sequence(seq, monkeypatch):

@@ -81,13 +81,14 @@ def _bench_refine(ctx):
                                  pixel_uv=uv, stride=1)
 
 
-def _bench_pipeline(size: tuple[int, int] | None, prior_resolution: str = "image"):
+def _bench_pipeline(size: tuple[int, int] | None, prior_resolution: str = "image", overlap: bool = True):
     """A sweep: every call processes the next frame of a 10-frame window around the bench frame
     (as the viewer and the recorder do), so per-sequence state (odometry, cached scans) is what a
     real run has, not a re-run of one frame. ``size`` None: the shipped weights as they are."""
     def setup(ctx):
         depth, refine, _ = _bench_nets(ctx, size)
-        pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False, prior_resolution=prior_resolution))
+        pipe = Pipeline(depth, refine, config=PipelineConfig(compute_metrics=False, prior_resolution=prior_resolution,
+                                                             overlap=overlap))
         n = len(ctx.sequence)
         start = max(0, min(ctx.frame_index - 5, n - 10))
         frames = itertools.cycle(range(start, min(n, start + 10)))
@@ -146,6 +147,9 @@ def bench_stages() -> list[dict]:
         dict(name="pipeline_shipped", setup=_bench_pipeline(None), unit="frame",
              description="the same with the shipped ef2 + F_refine weights at their own resolution (what "
                          "fm-viewer runs)"),
+        dict(name="pipeline_shipped_in_line", setup=_bench_pipeline(None, overlap=False), unit="frame",
+             description="the same with every stage in line (PipelineConfig.overlap=False; pipeline_shipped builds "
+                         "Map_t on a worker thread while F_est runs): each sub-stage's time is its own"),
         dict(name="pipeline_shipped_prior_network", setup=_bench_pipeline(None, "network"), unit="frame",
              description="the same, the laser prior's correction applied at network resolution "
                          "(PipelineConfig.prior_resolution='network'; pipeline_shipped applies it at the image's)"),
