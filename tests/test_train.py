@@ -198,7 +198,7 @@ def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_p
 
 def test_average_every_keeps_the_mean_of_the_weights_and_resumes_it(synth_root, tmp_path):
     """--average-every 2 over 4 steps: average.pt holds the mean of the weights after steps 2 and 4
-    (parameters and batch-norm statistics), also when the run is killed and resumed in between."""
+    (parameters and batch-norm statistics), also when the run stops after step 2 and is resumed."""
     common = [*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--no-cost-probe",
               "--checkpoint-every", "2"]
     assert main([*common, "--steps", "4", "--average-every", "2", "--run-dir", str(tmp_path / "avg")]) == 0

@@ -98,8 +98,8 @@ class TrainDepthConfig:
     """Also keep the mean of the weights after every N-th step (stochastic weight averaging,
     Izmailov et al. 2018, through ``torch.optim.swa_utils.AveragedModel``; batch-norm statistics are
     averaged too), written beside ``last.pt`` as ``checkpoints/average.pt``, a depth checkpoint like
-    any other. On a drive it was not trained on, the mean of a short run's weights predicts better
-    than its last step (weights README). 0: off."""
+    any other (the shipped fused weights are such means: weights README, "The mean of the
+    weights"). 0: off."""
     seed: int = 0
     """Seed for initialisation and sample order."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
