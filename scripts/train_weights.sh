@@ -4,10 +4,10 @@
 # trained on the real KITTI development frames plus the synthetic training sequence, with the
 # photometric loss, the LiDAR term and Monodepth2's augmentations; the fused variants predict a
 # penalised correction to the laser-only depth (--prior laser --prior-weight 1.0); then F_refine
-# behind the new ef2.
+# behind the new ef2 (with the transport term, --assign-weight 1).
 #
 #   bash scripts/train_weights.sh          # data, 4 depth variants, F_refine, export (runs that exist resume)
-#   REFINE_STEPS=0 bash scripts/train_weights.sh   # the F_est variants only: how the shipped ones were made
+#   REFINE_STEPS=0 bash scripts/train_weights.sh   # the F_est variants only (the shipped F_refine stays)
 #
 # Sources (fusionmapping/train/sources.py syntax; validation and evaluation frames are never listed):
 #   real raw drive frames 0-39 and odometry 04 frames 0-29, each sample weighted 3x, and the
@@ -50,13 +50,14 @@ train() {  # $1 = fusion variant; an interrupted run resumes from its last check
   $FM train-depth "${COMMON[@]}" "${own[@]}" --fusion "$1" "${SOURCES[@]}" --run-dir "$WORK/depth-$1" \
       "${start[@]}" >> "$WORK/depth-$1.log" 2>&1
 }
-# F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses)
+# F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses): the default loss plus
+# the transport term (Eq. 10 with W_ij from a one-to-one matching; weights README, "F_refine")
 REFINE_RUN=${REFINE_RUN:-refine-ef2}
 refine() {
   [ "$REFINE_STEPS" -gt 0 ] || return 0   # REFINE_STEPS=0: the F_est variants only
   local resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
   $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/average.pt" "${REFINE_SOURCES[@]}" --poses odometry \
-      --steps "$REFINE_STEPS" --threads 1 --no-progress --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" \
+      --assign-weight 1.0 --steps "$REFINE_STEPS" --threads 1 --no-progress --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" \
       >> "$WORK/$REFINE_RUN.log" 2>&1
 }
 # two or three at a time, one thread each (2 cores); F_refine needs only ef2
@@ -64,7 +65,7 @@ train ef2 & train ef1 & wait
 train ef3 & train none & refine & wait
 echo "depth variants and F_refine trained in $WORK"
 
-# ship: weights only (no optimizer state), stored as float16. F_refine: the retrained run validated
-# worse than the shipped one (trained on synthetic frames, commit 271027d; weights README), so the
-# shipped refine_ef2.pt stays unless SHIP_REFINE=1.
-.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$([ "${SHIP_REFINE:-0}" = 1 ] && echo "$REFINE_RUN" || echo -)"
+# ship: weights only (no optimizer state), stored as float16; F_refine too unless REFINE_STEPS=0 (or
+# SHIP_REFINE=0), which keep the refine_ef2.pt already there.
+ship_refine=$REFINE_RUN; { [ "$REFINE_STEPS" -gt 0 ] && [ "${SHIP_REFINE:-1}" = 1 ]; } || ship_refine=-
+.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$ship_refine"
