@@ -229,6 +229,36 @@ def test_average_every_keeps_the_mean_of_the_weights_and_resumes_it(synth_root, 
         main([*common, "--steps", "6", "--average-every", "1", "--run-dir", str(resumed), "--resume"])
 
 
+def test_frozen_image_stages_keep_their_weights_and_statistics(synth_root, tmp_path):
+    """--freeze-image-stages 2 from a start checkpoint: the image branch's first two stages end the
+    run bit-identical to the start (weights and batch-norm statistics), the rest of it, the 3D-Mask
+    branch and the decoder train; the frozen count is part of the run's recipe."""
+    torch.manual_seed(2)
+    start = FusionDepthNet(DepthNetConfig(fusion="ef1", height=64, width=192, width_mult=0.25))
+    for m in start.modules():                          # statistics unlike a fresh BN, as ImageNet ones are
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    start.save_checkpoint(tmp_path / "start.pt")
+    before = {k: v.clone() for k, v in start.state_dict().items()}
+    common = [*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--no-cost-probe",
+              "--init-from", str(tmp_path / "start.pt"), "--freeze-image-stages", "2"]
+    run = tmp_path / "frozen"
+    assert main([*common, "--steps", "2", "--run-dir", str(run)]) == 0
+    after = load_checkpoint(run / "checkpoints" / "last.pt").model_state
+    frozen = ("encoder.image.conv1.", "encoder.image.bn1.", "encoder.image.layer1.")
+    same = {k: torch.equal(after[k], v) for k, v in before.items() if v.is_floating_point()}
+    assert all(same[k] for k in same if k.startswith(frozen)) and sum(k.startswith(frozen) for k in same) > 20
+    for part in ("encoder.image.layer2.", "encoder.mask.", "decoder."):
+        assert not all(same[k] for k in same if k.startswith(part)), part
+    assert not torch.equal(after["encoder.image.layer2.0.bn1.running_mean"],   # unfrozen BN keeps learning
+                           before["encoder.image.layer2.0.bn1.running_mean"])
+    with pytest.raises(ConfigError, match="freeze_image_stages"):
+        main([*common[:-1], "1", "--steps", "4", "--run-dir", str(run), "--resume"])
+    with pytest.raises(ConfigError, match="0..5"):
+        TrainDepthConfig(freeze_image_stages=6)
+
+
 @pytest.mark.slow
 def test_two_process_ddp_with_gloo(synth_root, tmp_path):
     run = tmp_path / "ddp"

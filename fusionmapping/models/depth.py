@@ -432,7 +432,31 @@ class FusionDepthNet(nn.Module):
     def train(self, mode: bool = True) -> "FusionDepthNet":
         if mode and self.batchnorm_folded:
             raise RuntimeError("this F_est has its batch norms folded for inference (fold_batchnorm): it cannot be trained")
-        return super().train(mode)
+        super().train(mode)
+        for module in self._frozen_modules():
+            module.eval()
+        return self
+
+    # -- training ------------------------------------------------------------------------------
+
+    frozen_image_stages: int = 0
+    """How many stages of the image branch :meth:`freeze_image_stages` froze."""
+
+    def freeze_image_stages(self, n: int) -> "FusionDepthNet":
+        """Keep the first ``n`` stages of the image branch as they are in training (e.g. their
+        ImageNet weights): their parameters stop requiring gradients and their batch norms stay in
+        eval mode, normalising with the statistics they came with, through every ``train()``.
+        Fewer weights fit to the few training drives; the 3D-Mask branch, the later stages and the
+        decoder still learn. Returns ``self``."""
+        if not 0 <= n <= 5:
+            raise ConfigError(f"can freeze 0 to 5 image stages, not {n}")
+        self.frozen_image_stages = n
+        for module in self._frozen_modules():
+            module.requires_grad_(False)
+        return self.train(self.training)
+
+    def _frozen_modules(self) -> list[nn.Module]:
+        return [m for i in range(1, self.frozen_image_stages + 1) for m in self.encoder.image.stage_modules(i)]
 
     # -- checkpoints -------------------------------------------------------------------------
 

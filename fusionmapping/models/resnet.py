@@ -116,6 +116,9 @@ class ResNet(StagedTrunk):
             return self.layer1(self.maxpool(x))  # (B, c2, H/4, W/4)
         return getattr(self, f"layer{index - 1}")(x)  # (B, c_i, H/2**i, W/2**i)
 
+    def stage_modules(self, index: int) -> list[nn.Module]:
+        return [self.conv1, self.bn1] if index == 1 else [getattr(self, f"layer{index - 1}")]
+
 
 def load_torchvision_state_dict(model: ResNet, state: Mapping[str, Tensor] | str | Path, *,
                                 source: str | None = None) -> list[str]:

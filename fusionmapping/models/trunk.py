@@ -15,6 +15,10 @@ class StagedTrunk(nn.Module):
         """Run stage ``index`` (1-based) on the previous stage's output: (B, c_i, H/2**i, W/2**i)."""
         raise NotImplementedError
 
+    def stage_modules(self, index: int) -> list[nn.Module]:
+        """The modules holding stage ``index``'s (1-based) weights and batch-norm statistics."""
+        raise NotImplementedError
+
     def forward(self, x: Tensor) -> list[Tensor]:
         """All stage outputs, shallowest first."""
         feats = []

@@ -122,6 +122,10 @@ class TrainDepthConfig:
     """A depth checkpoint of the same architecture to start from (weights only: a new run, step 0,
     fresh optimiser), e.g. to fine-tune the synthetic weights on real frames; its input
     resolution may differ (F_est is fully convolutional)."""
+    freeze_image_stages: int = 0
+    """Train with the first N stages (0-5; stage table in :mod:`fusionmapping.models.depth`) of the
+    image branch frozen at their initial weights and batch-norm statistics, e.g. the ImageNet ones
+    of ``--pretrained`` (:meth:`FusionDepthNet.freeze_image_stages`). 0: everything trains."""
     cost_probe: bool = True
     """Measure and print ms/step and GFLOPs/step before training."""
     progress: bool = True
@@ -132,6 +136,9 @@ class TrainDepthConfig:
             raise ConfigError("steps, batch_size and checkpoint_every must be positive")
         if self.average_every < 0:
             raise ConfigError(f"average_every must be >= 0 (0: no weight averaging), got {self.average_every}")
+        if not 0 <= self.freeze_image_stages <= 5:
+            raise ConfigError(f"--freeze-image-stages must be in 0..5 (the encoder has 5 stages), got "
+                              f"{self.freeze_image_stages}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if self.loss.prior_weight > 0 and self.model.prior != "laser":
@@ -143,7 +150,7 @@ class TrainDepthConfig:
 
 # fields a resumed run must share with the run it continues (steps may grow)
 _RESUME_MUST_MATCH = ("model", "data", "loss", "augment", "batch_size", "seed", "lr", "lr_decay_at",
-                      "lr_decay_factor", "weight_decay", "average_every")
+                      "lr_decay_factor", "weight_decay", "average_every", "freeze_image_stages")
 
 
 @dataclass
@@ -365,10 +372,12 @@ def _build_model(config: TrainDepthConfig, dist: Dist, ckpt):
                               f"asks for ({start.config.fusion} {start.config.encoder} x{start.config.width_mult}, "
                               f"not {config.model.fusion} {config.model.encoder} x{config.model.width_mult})")
         model.load_state_dict(start.state_dict())
+    model.freeze_image_stages(config.freeze_image_stages)
     model.to(dist.device)
     if config.channels_last:
         model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=config.lr,
+                                 weight_decay=config.weight_decay)
     if ckpt is None:
         return model, optimizer, 0
     model.load_state_dict(ckpt.model_state)
