@@ -109,7 +109,7 @@ class LogOptions:
     diagnostics_max_points: int = 10_000
     """Cap on each of the long-tail / misaligned highlight entities (pl_hat's class ids hold all)."""
     depth_encoding: Literal["png", "raw"] = "png"
-    """Predicted depth as a 16-bit PNG (EncodedDepthImage, ~4x smaller) or a raw uint16 DepthImage."""
+    """Predicted depth as a 16-bit PNG (EncodedDepthImage, smaller) or a raw uint16 DepthImage."""
     point_radius_m: float = 0.04
     """Radius of pseudo-LiDAR / map points in the 3D view."""
 

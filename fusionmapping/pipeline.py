@@ -66,7 +66,7 @@ from .data.types import Calibration, Frame, LaserScan, LocalMap, Sequence
 from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .errors import CheckpointError, ConfigError, DataError
 from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
-from .evaluation.metrics import CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
+from .evaluation.metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
 from .geometry import backproject_pixels, transform_points
 from .knn import KnnIndex
 from .odometry.kiss import OdometryConfig, load_or_run_odometry
@@ -521,7 +521,7 @@ class Pipeline:
         gt = project_lidar_depth(frame.points_velo, frame.calib)
         dm = depth_metrics(depth, gt)
         if dm is not None:
-            for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3"):
+            for k in METRIC_NAMES:
                 setattr(m, k, getattr(dm, k))
         if lm is None:
             return

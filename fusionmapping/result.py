@@ -66,7 +66,7 @@ class FusionResult:
     pl_tilde_velo: np.ndarray | None
     """(N, 3) float32 refined pseudo-LiDAR tilde PL_t, or None when refinement is off."""
     local_map: LocalMap | None
-    """Map_t, or None where it cannot be built (first frame, no odometry)."""
+    """Map_t, or None where there is none (no poses, unreadable or empty map)."""
     errors_hat: PointErrors | None
     """Errors of hat PL_t against Map_t; NaN for points beyond Map_t's crop radius (no reference)."""
     errors_tilde: PointErrors | None

@@ -26,11 +26,10 @@ KITTI_GROUND_Z_VELO_M = -1.73
 """Ground height in KITTI's Velodyne frame (metres): the HDL-64E sits 1.73 m above the road."""
 
 KITTI_GROUND_SLOPE_VELO = (0.0095, 0.0036)
-"""(dz/dx, dz/dy) of the road in the camera's view, in KITTI's Velodyne frame: it rises by about
-1 cm per metre ahead (the sensor is not mounted quite level), so a flat plane puts the far road
-too far. ``python scripts/fit_ground_plane.py`` on the training frames of both development drives
-(raw 0-39, odometry 04 0-29): slope_x 0.0105 and 0.0086, which agree; slope_y 0.0088 and -0.0016,
-which do not (road camber); the constant is their mean."""
+"""(dz/dx, dz/dy) of the road in the camera's view, in KITTI's Velodyne frame: the sensor is not
+mounted quite level, so the road rises ahead and a flat plane puts the far road too far. The mean
+of the per-drive fits of ``python scripts/fit_ground_plane.py`` on the training frames of both
+development drives (the fits: fusionmapping/weights/README.md, "The laser-only prior")."""
 
 
 @dataclass(frozen=True)
@@ -67,9 +66,9 @@ class LaserConfig:
     """Half-thickness of the slice: points with ``|z - plane_z| <= band_m`` are laser returns."""
     core_m: float | None = 0.05
     """A bin with returns within ``core_m`` of the plane keeps the nearest of those; only bins
-    without one fall back to the whole band. A thin beam sees what is at its own height: on the
-    synthetic street this halves the 95th-percentile range error (window openings and sills near
-    the plane). ``None``: nearest return in the whole band."""
+    without one fall back to the whole band. A thin beam sees what is at its own height, so window
+    sills and openings just off the plane do not replace the surface at it. ``None``: nearest
+    return in the whole band."""
     resolution_deg: float = 0.25
     """Angular bin width of the simulated scanner."""
     fov_deg: float = 360.0

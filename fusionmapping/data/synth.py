@@ -169,16 +169,16 @@ class SynthConfig:
     """Standard deviation of the additive sensor noise (8-bit levels)."""
     camera_sampling: Literal["adaptive", "exact"] = "adaptive"
     """``exact``: one camera ray per pixel. ``adaptive``: rays at even pixels and at surface
-    boundaries, plane intersection in between (about half the rays; depth stays exact on
-    planes, only features narrower than 2 px can be missed)."""
+    boundaries, plane intersection in between (fewer rays; depth stays exact on planes, only
+    features narrower than 2 px can be missed)."""
     png_compression: int = 1
-    """zlib level of surface_2, 0-9 (1: fast, files about 30% larger than 9)."""
+    """zlib level of surface_2, 0-9 (1: fast; higher levels trade write time for size)."""
     image_png_compression: int = 0
-    """zlib level of image_2, 0-9. 0 (stored): the sensor noise leaves little to compress; level 1
-    (Huffman only) about halves the files but is several times slower to write and to read."""
+    """zlib level of image_2, 0-9. 0 (stored): the sensor noise leaves little to compress, and
+    compressed files are slower to write and to read."""
     depth_png_compression: int = 0
-    """zlib level of depth_2, 0-9. 0 (stored): fastest to write and read; level 1 makes the files
-    about 6x smaller at a few ms more per frame."""
+    """zlib level of depth_2, 0-9. 0 (stored): fastest to write and read; higher levels give
+    smaller files and slower frames."""
     frame_rate_hz: float = 10.0
     """Camera and LiDAR rate."""
 

@@ -53,7 +53,7 @@ class FrameJob:
 def encode_png(img: np.ndarray, level: int, kind: str) -> np.ndarray:
     """PNG bytes of ``img``. Filter and zlib strategy per kind, the fastest at level 1 for what each
     holds: noisy colour images: SUB + Huffman only; depth: UP; piecewise-constant surface ids: UP + RLE.
-    Level 0 (stored) uses no filter (libpng's default tries all five on every row, 6x slower)."""
+    Level 0 (stored) uses no filter (libpng's default tries all five on every row, which is slower)."""
     import cv2
 
     flt, strat = {

@@ -61,8 +61,8 @@ class Renderer:
         self.T = T
         atlas = ss.build_atlas(rng)
         # Atlases in BGR (what cv2.imencode wants), 8 bit: remapping uint8 is cheaper. A fourth,
-        # unused channel (BGRx): OpenCV's bilinear remap of 4-channel uint8 images is about 1.5x
-        # faster than of 3-channel ones, with the same values in the first three.
+        # unused channel (BGRx): OpenCV's bilinear remap of 4-channel uint8 images is faster
+        # than of 3-channel ones, with the same values in the first three.
         def bgrx(rgb: np.ndarray) -> np.ndarray:
             import cv2
 
@@ -103,7 +103,7 @@ class Renderer:
         # Plane ids: triangles of one surface and material on one oriented plane share an id
         # (adaptive camera sampling interpolates only within one plane).
         key = np.c_[self.tri_surf, mat, np.round(n * 1e4), np.round(self.tri_c * 1e3)].astype(np.int64)
-        order = np.lexsort(key.T[::-1])  # = np.unique(key, axis=0, return_inverse=True)[1], 8x faster
+        order = np.lexsort(key.T[::-1])  # = np.unique(key, axis=0, return_inverse=True)[1], without its sort of rows
         first = np.r_[True, np.any(key[order[1:]] != key[order[:-1]], axis=1)]
         self.tri_plane = np.empty(len(key), np.int32)
         self.tri_plane[order] = np.cumsum(first) - 1
@@ -224,8 +224,8 @@ class Renderer:
         samples that all hit the same plane of the same surface (or all miss) takes that plane,
         the rest (surface boundaries) get their own ray. Depth is then the exact intersection
         with the plane, so only features narrower than 2 px can be missed. A boundary pixel's
-        ray starts at 0.9 x the nearest depth its samples hit (rays are 20% cheaper when they do
-        not cross the space in front): a surface nearer than that at the pixel but at none of
+        ray starts at 0.9 x the nearest depth its samples hit (rays are cheaper when they do not
+        cross the space in front): a surface nearer than that at the pixel but at none of
         its samples is such a sub-2-px feature.
         """
         import cv2
@@ -388,7 +388,7 @@ class Renderer:
             # contact darkening of walls near the floor (and ceiling)
             e = np.maximum(pz, f32(0.0))
             e *= f32(-2.0)
-            cv2.exp(e, dst=e)  # OpenCV's float32 exp: 4x numpy's here
+            cv2.exp(e, dst=e)  # OpenCV's float32 exp: faster than numpy's
             e *= take(self.tri_ao, p)
             ao = f32(1.0) - e
             if indoor:

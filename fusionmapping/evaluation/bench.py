@@ -313,7 +313,7 @@ class BenchCommand(SequenceArgs):
     depth_size: tuple[int, int] = (192, 640)
     """Height and width of the F_est variant benchmark (Monodepth2's 192 x 640)."""
     depth_width_mult: tuple[float, ...] = (1.0, 0.5)
-    """Channel multipliers to benchmark (1.0: the paper's ResNet-18; 0.5: the shipped weights)."""
+    """Channel multipliers of the ResNet-18 F_est rows (1.0: the paper's width)."""
 
 
 def _finite(d: dict) -> dict:

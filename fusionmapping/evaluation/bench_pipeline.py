@@ -141,7 +141,7 @@ def bench_stages() -> list[dict]:
         dict(name="f_refine_full_res", setup=_bench_refine, unit="frame",
              description="F_refine (features + MLPs) on a full-resolution hat PL_t (every pixel)"),
         dict(name="pipeline_192x640", setup=_bench_pipeline((192, 640)), unit="frame",
-             description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 weights run there): "
+             description="Pipeline.process sweeping 10 frames, F_est at 192x640 (the shipped ef2 weights, run at that size): "
                          "load, laser, mask, F_est, back-projection (stride 4), F_refine, Map_t, diagnostics "
                          "(no metrics)"),
         dict(name="pipeline_shipped", setup=_bench_pipeline(None), unit="frame",

@@ -130,8 +130,8 @@ def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
     X, Y, Z = m[:, 0], m[:, 1], m[:, 2]
 
     def cam(r: int) -> torch.Tensor:
-        # camera coordinate r, as three multiply-adds per point: on (M, 3) points this is 2x
-        # faster than the (M, 3) @ (3, 3) matmul, whose inner dimension is too small for BLAS
+        # camera coordinate r, as three multiply-adds per point: on (M, 3) points this is
+        # cheaper than the (M, 3) @ (3, 3) matmul, whose inner dimension is too small for BLAS
         return X * float(T[r, 0]) + Y * float(T[r, 1]) + Z * float(T[r, 2]) + float(T[r, 3])
 
     K = calib.K

@@ -8,8 +8,8 @@ pipeline's odometry poses). Columns:
 
 * 2D (:func:`fusionmapping.evaluation.metrics.depth_metrics`): Eigen metrics of the predicted depth at
   image resolution against the frame's projected LiDAR (KITTI protocol, 80 m cap), metric
-  (primary) and median-scaled; over all ground-truth pixels and over the pixels outside the
-  3D-Mask; on synthetic sequences also against the dense ground-truth depth. The refinement
+  (primary) and median-scaled; over all ground-truth pixels, the pixels outside the 3D-Mask
+  and those inside it; on synthetic sequences also against the dense ground-truth depth. The refinement
   row moves 3D points, not the depth image: its 2D cells are NA, as in the paper.
 * 3D (:mod:`fusionmapping.evaluation.metrics` protocol): EMD and EFS of hat PL_t (tilde PL_t for the
   refinement row) against Map_t; and the share of points labelled long tail / misaligned

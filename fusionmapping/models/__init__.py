@@ -1,4 +1,5 @@
-"""Networks: the ResNet encoder branches, early fusion and depth decoder (F_est)."""
+"""Networks: F_est (ResNet or MobileNetV2 branches, early fusion, depth decoder; :mod:`.depth`) and
+F_refine (:mod:`.refine`)."""
 
 from .depth import (
     DEPTH_CHECKPOINT_KIND,

@@ -1,12 +1,13 @@
 """F_est: the depth estimation network of paper Sec. III-B (Monodepth2 + 3D-Mask early fusion).
 
-The image goes through a ResNet; the 3D-Mask goes through a second ResNet of the same
-structure with one input channel; after each of the first ``k`` stages the mask branch's
-output is summed into the image branch ("early fusion k", paper Sec. IV-A.1). A U-Net style
-decoder with skip connections turns the fused features into a sigmoid disparity at 4 scales,
-converted to depth over [0.1, 100] m.
+The image goes through a trunk (``DepthNetConfig.encoder``: ResNet-18/34 or MobileNetV2); the
+3D-Mask goes through a second trunk of the same kind with one input channel; after each of the
+first ``k`` stages the mask branch's output is summed into the image branch ("early fusion k",
+paper Sec. IV-A.1). A U-Net style decoder with skip connections turns the fused features into a
+sigmoid disparity at ``num_scales`` scales (4 by default), converted to depth over [0.1, 100] m.
 
-Stage boundaries (1-based, the ResNet split of :mod:`.resnet`)::
+Stage boundaries (1-based; the ResNet split of :mod:`.resnet` shown, MobileNetV2's in
+:mod:`.mobilenet`)::
 
     stage  layers             output size   channels (width_mult = 1)
     1      conv1+bn1+relu     H/2  x W/2     64
@@ -57,6 +58,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..checkpoint_paths import FUSION_VARIANTS
 from ..errors import CheckpointError, ConfigError
 from .mobilenet import IMAGENET_MEAN, IMAGENET_STD, MobileNetV2, mobilenet_stage_channels
 from .resnet import BLOCKS_PER_LAYER, ResNet, stage_channels
@@ -65,7 +67,6 @@ from .trunk import fold_batchnorm
 EncoderName = Literal["resnet18", "resnet34", "mobilenetv2"]
 ENCODERS: tuple[str, ...] = (*BLOCKS_PER_LAYER, "mobilenetv2")
 FusionVariant = Literal["none", "ef1", "ef2", "ef3"]
-FUSION_VARIANTS: tuple[str, ...] = ("none", "ef1", "ef2", "ef3")
 FUSION_STAGES: dict[str, int] = {"none": 0, "ef1": 1, "ef2": 2, "ef3": 3}
 """How many encoder stages each variant fuses (stage boundaries in the module docstring)."""
 DepthPrior = Literal["none", "laser"]
@@ -85,8 +86,8 @@ class DepthNetConfig:
     fusion: FusionVariant = "ef2"
     """Early-fusion variant: ``none`` (Monodepth2 baseline), ``ef1``, ``ef2`` (the paper's pick), ``ef3``."""
     encoder: EncoderName = "resnet18"
-    """Trunk of both branches: ResNet-18/34 (the paper's, Monodepth2's) or MobileNetV2 (about 5x
-    cheaper; ImageNet weights available offline, see :mod:`.pretrained`)."""
+    """Trunk of both branches: ResNet-18/34 (the paper's, Monodepth2's) or MobileNetV2 (far fewer
+    FLOPs; ImageNet weights available offline, see :mod:`.pretrained`)."""
     width_mult: float = 1.0
     """Channel multiplier for encoder and decoder (1.0 = torchvision/Monodepth2 widths; 0.25 for tiny models)."""
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
@@ -307,7 +308,7 @@ class DepthDecoder(nn.Module):
 
 
 class FusionDepthNet(nn.Module):
-    """F_est(M_t, 3D-Mask_t) -> depth at 4 scales. Fully convolutional: any batch size, any
+    """F_est(M_t, 3D-Mask_t) -> depth at ``config.num_scales`` scales. Fully convolutional: any batch size, any
     resolution of at least 64x64, multiple of 32 or not (the one in ``config`` is what it was
     trained at)."""
 

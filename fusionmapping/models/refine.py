@@ -25,9 +25,9 @@ Neighbour searches go through libraries, never Python loops: the laser kNN throu
 :class:`fusionmapping.knn.KnnIndex` (pykdtree), the hat PL_t neighbours of Eq. 7 either through
 the organised-cloud search :func:`fusionmapping.knn.grid_neighbours` (``neighbours="grid"``, the
 default: hat PL_t is back-projected from a depth image, so the k nearest points in 3D are picked
-from each point's 5 x 5 pixel-grid window, about 10x cheaper than a kd-tree over the cloud) or
-an exact kd-tree over the whole cloud (``neighbours="kdtree"``, what checkpoints without the
-field were trained with). Fallbacks, reported in :attr:`RefineOutput.notes`:
+from each point's 5 x 5 pixel-grid window, with no tree to build) or an exact kd-tree over the
+whole cloud (``neighbours="kdtree"``; a checkpoint config without the field means this one).
+Fallbacks, reported in :attr:`RefineOutput.notes`:
 
 * empty laser scan -> no constraint exists: identity refinement (tilde PL_t = hat PL_t);
 * fewer than ``k`` laser points / hat points -> neighbour lists are padded by repeating the
@@ -111,7 +111,7 @@ class RefineConfig:
         d = dict(d)
         d["hidden_xy"] = tuple(d.get("hidden_xy", cls.hidden_xy))
         d["hidden_z"] = tuple(d.get("hidden_z", cls.hidden_z))
-        d.setdefault("neighbours", "kdtree")  # checkpoints from before the field used the kd-tree
+        d.setdefault("neighbours", "kdtree")  # a config without the field means the kd-tree
         known = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in d.items() if k in known})
 
@@ -251,7 +251,7 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
         notes.append("no pixel grid given: hat PL_t neighbours from the exact kd-tree")
     # --- assemble [F_xy | own], [F_z dz | F_z bev | own]; offsets and heights are clipped to
     # +-feature_clip_m and divided by feature_scale_m, confidences are used as they are. In torch,
-    # one coordinate at a time: multi-threaded gathers, ~3x faster than numpy's (N, k, 2) indexing.
+    # one coordinate at a time: multi-threaded gathers, cheaper than numpy's (N, k, 2) indexing.
     x, y, z = torch.from_numpy(np.ascontiguousarray(p32.T))                    # (N,) each
     lx, ly = torch.from_numpy(np.ascontiguousarray(laser_xy.T, dtype=np.float32))
     il, ip = torch.from_numpy(idx_l), torch.from_numpy(idx_p)

@@ -234,11 +234,10 @@ def odometry_config_for(sequence: Sequence, **overrides) -> OdometryConfig:
     - Synthetic sequences: the ground (and an indoor ceiling) is dropped before registration,
       ``HORIZONTAL_PLANE_MARGIN_M`` inside the planes that ``synth.json`` states. A level sensor
       over an exactly flat, featureless plane sees the same ring pattern on it in every scan, and
-      point-to-point ICP locks onto that sensor-fixed pattern: on the synthetic street, where the
-      ground is about 63% of kiss-icp's voxelised points (38% on the real KITTI drive), kiss-icp
-      with the ground kept drifted 13-20% (0.3% without it, 40-frame runs). Indoor sequences also
-      get a room-scale range (30 m) and 0.2 m voxels (1 m voxels leave about 100 points of a
-      corridor scan).
+      point-to-point ICP locks onto that sensor-fixed pattern: where the ground dominates the
+      voxelised scan, as on the synthetic street, kiss-icp follows the rings instead of the scene
+      and drifts. Indoor sequences also get a room-scale range (30 m) and 0.2 m voxels (1 m voxels
+      leave too few points of a corridor scan).
     - Indoors the vertical crop is also symmetric about the sensor, ``z_max_m = -z_min_m`` (the
       nearer of the two cuts decides; the VLP-16 at 0.85 m keeps 0.25-1.45 m above the floor).
       Point-to-point ICP on the rings a multi-beam LiDAR draws on smooth walls is biased in

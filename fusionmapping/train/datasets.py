@@ -1,8 +1,9 @@
 """Training samples for F_est: a target frame, its neighbours, the 3D-Mask and relative poses.
 
 A :class:`DepthDataset` wraps any :class:`~fusionmapping.data.types.Sequence` plus camera-2
-poses (from LiDAR odometry or ground truth). Sample ``i`` is target frame ``t = i + 1`` with
-sources ``t - 1`` and ``t + 1``:
+poses (from LiDAR odometry or ground truth). Sample ``i`` is target frame ``t = targets[i]`` (the
+frames whose neighbours are all in ``frames``; without the LiDAR term, static ones are dropped)
+with sources ``t - 1`` and ``t + 1``:
 
 * images resized to the network resolution (area interpolation), RGB float in [0, 1];
 * ``K`` of the resized image (:meth:`Calibration.scaled`);

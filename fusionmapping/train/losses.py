@@ -160,7 +160,7 @@ _SSIM_C1, _SSIM_C2 = 0.01 ** 2, 0.03 ** 2
 
 def _box3(x: Tensor) -> Tensor:
     """3x3 mean with reflection padding, (B, C, H, W) -> (B, C, H, W). A depthwise convolution:
-    forward + backward is about 5x faster than ``avg_pool2d`` on the CPU."""
+    its forward + backward is cheaper than ``avg_pool2d``'s on the CPU."""
     C = x.shape[1]
     kernel = x.new_full((C, 1, 3, 3), 1.0 / 9.0)
     return F.conv2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), kernel, groups=C)
