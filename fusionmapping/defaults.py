@@ -7,7 +7,7 @@ no torch can use them too.
 
 PSEUDO_LIDAR_STRIDE = 4
 """Back-project every 4th pixel in u and v: ~29k points on a KITTI-sized image (about what an
-HDL-64E returns inside the camera's view), and the stride F_refine is trained at (its Eq. 7
+HDL-64E returns inside the camera's view), and the stride F_refine is trained at (its Eq. 9
 neighbours come from the pixel grid, so it should run at the spacing it learnt)."""
 
 MAX_DEPTH_M = 80.0

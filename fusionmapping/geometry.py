@@ -60,7 +60,7 @@ def project(K: Array, points_cam: Array, *, min_depth_m: float = 1e-3) -> tuple[
 
     Returns:
         uv: (..., N, 2) pixel coordinates (float, column then row); undefined where invalid.
-        depth_m: (..., N) camera z (the ``s`` of paper Eq. 5).
+        depth_m: (..., N) camera z (the ``s`` of paper Eq. 6).
         valid: (..., N) bool, ``depth_m > min_depth_m``.
     """
     K = np.asarray(K, dtype=np.float64)

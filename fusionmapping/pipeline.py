@@ -21,7 +21,7 @@ One object for the viewer, the recorder, the figures and the evaluation::
    ground plane at the platform height (see :func:`laser_only_depth`);
 5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, default 4,
    depth capped at ``max_depth_m``);
-6. F_refine -> tilde PL_t (when a refine checkpoint is loaded; Eq. 7's neighbours from the
+6. F_refine -> tilde PL_t (when a refine checkpoint is loaded; Eq. 9's neighbours from the
    pixel grid, :func:`fusionmapping.knn.grid_neighbours`);
 7. Map_t from LiDAR-odometry poses (computed once per sequence and kept; scans cached), and
    the part of it in the camera's view with a kd-tree over it;

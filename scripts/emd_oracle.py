@@ -10,7 +10,7 @@ PL_t; both are scored against Map_t (kiss-icp poses) with the 3D protocol of ``f
   pixels is the protocol's floor: a perfect depth network);
 * ``oracle, clip c``: every hat point moved toward its true position (same pixel, GT depth) by at
   most c metres per axis: the best a refinement bounded like F_refine (2 m) could do;
-* ``Eq. 10 optimum``: every hat point moved to its nearest Map_t point (clipped at 2 or 5 m per
+* ``Eq. 12 optimum``: every hat point moved to its nearest Map_t point (clipped at 2 or 5 m per
   axis, or not at all: EFS 0), what the paper's loss rewards.
 
 ``--emd-voxel-m none`` scores EMD on raw points (a random subsample of each cropped cloud, the
@@ -85,7 +85,7 @@ def main() -> int:
         score("oracle, clip 2 m, z only", r.pl_hat_velo + np.clip(delta * [0, 0, 1], -2, 2), m, calib)
         _, j = cKDTree(m).query(r.pl_hat_velo)
         for c in (2.0, 5.0, np.inf):
-            score(f"Eq. 10 optimum (nearest Map_t point), clip {c:g} m",
+            score(f"Eq. 12 optimum (nearest Map_t point), clip {c:g} m",
                   r.pl_hat_velo + np.clip(m[j] - r.pl_hat_velo, -c, c), m, calib)
         print(f"frame {i} done", flush=True)
 

@@ -51,7 +51,7 @@ train() {  # $1 = fusion variant; an interrupted run resumes from its last check
       "${start[@]}" >> "$WORK/depth-$1.log" 2>&1
 }
 # F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses): the default loss plus
-# the transport term (Eq. 10 with W_ij from a one-to-one matching; weights README, "F_refine")
+# the transport term (Eq. 12 with W_ij from a one-to-one matching; weights README, "F_refine")
 REFINE_RUN=${REFINE_RUN:-refine-ef2}
 refine() {
   [ "$REFINE_STEPS" -gt 0 ] || return 0   # REFINE_STEPS=0: the F_est variants only

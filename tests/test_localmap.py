@@ -1,4 +1,4 @@
-"""The local dense map Map_t (paper Eq. 1): the right scans, moved by the right poses, cropped,
+"""The local dense map Map_t (paper Eq. 3): the right scans, moved by the right poses, cropped,
 downsampled; consistent to the noise level with ground-truth poses and with kiss-icp's."""
 
 from __future__ import annotations

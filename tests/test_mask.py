@@ -1,4 +1,4 @@
-"""The 3D-Mask (paper Eq. 3-6) against exact ground truth: analytic walls, a ray-cast street,
+"""The 3D-Mask (paper Eq. 4-7) against exact ground truth: analytic walls, a ray-cast street,
 and the synthetic sequences' dense depth and surface ids."""
 
 from __future__ import annotations

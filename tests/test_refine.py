@@ -1,4 +1,4 @@
-"""F_refine (paper Eq. 6-10): features against brute force, identity start, loss, learnability."""
+"""F_refine (paper Eq. 8-12): features against brute force, identity start, loss, learnability."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def test_features_match_brute_force(cloud):
     cfg = RefineConfig(k_xy=9, k_z=5, sigma_m=0.7, feature_scale_m=1.0, feature_clip_m=1e6, self_features=False)
     f = compute_features(pl, laser, cfg)
     assert f.f_xy.shape == (300, 18) and f.f_z.shape == (300, 10)
-    # F_xy: offsets to the 9 nearest laser points in BEV (Eq. 6).
+    # F_xy: offsets to the 9 nearest laser points in BEV (Eq. 8).
     nn_l = _brute_knn(pl[:, :2].astype(np.float64), laser[:, :2].astype(np.float64), 9)
     want_xy = (laser[nn_l, :2] - pl[:, None, :2]).reshape(300, 18)
     np.testing.assert_allclose(f.f_xy, want_xy, atol=1e-5)
@@ -45,7 +45,7 @@ def test_features_match_brute_force(cloud):
     d_l = np.linalg.norm(pl[:, None, :2] - laser[None, :, :2], axis=-1)
     conf = np.exp(-(d_l**2) / (2 * 0.7**2)).max(axis=1)
     np.testing.assert_allclose(f.confidence, conf, atol=1e-5)
-    # F_z: height differences to the 5 nearest other hat points and their confidences (Eq. 7).
+    # F_z: height differences to the 5 nearest other hat points and their confidences (Eq. 9).
     nn_p = _brute_knn(pl.astype(np.float64), pl.astype(np.float64), 6)[:, 1:]
     want_dz = pl[nn_p, 2] - pl[:, None, 2]
     np.testing.assert_allclose(f.f_z[:, :5], want_dz, atol=1e-5)
@@ -113,7 +113,7 @@ def test_loss_is_mean_squared_nn_distance_with_gradient():
 
 def test_refinement_learns_to_remove_a_misalignment(one_thread):
     """A wall at x = 10 seen by the laser; hat PL_t puts it at x = 10.8 (misaligned). Trained
-    with Eq. 10 against the wall (Map_t), F_refine must pull the points back onto it."""
+    with Eq. 12 against the wall (Map_t), F_refine must pull the points back onto it."""
     rng = np.random.default_rng(1)
     ys = np.linspace(-6, 6, 121)
     laser = np.c_[np.full_like(ys, 10.0), ys, np.full_like(ys, -0.5)].astype(np.float32)

@@ -1,5 +1,5 @@
 """train-refine's ``ray`` loss: the target of a hat point is its own pixel lifted at the depth of
-Map_t seen through that pixel (paper Eq. 10 with the correspondence taken along the camera ray)."""
+Map_t seen through that pixel (paper Eq. 12 with the correspondence taken along the camera ray)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The local dense map Map_t of paper Eq. 1: recent scans merged into the current LiDAR frame.
+"""The local dense map Map_t of paper Eq. 3: recent scans merged into the current LiDAR frame.
 
 ``Map_t = {p | dist(p, c) <= thresh, p in [D_t, D_{t-1}, ..., D_{t-4}]}``: the five most recent
 scans (configurable) are moved into the current LiDAR frame with the odometry poses
@@ -29,7 +29,7 @@ class LocalMapConfig:
     num_scans: int = 5
     """Scans merged: the current one and the ``num_scans - 1`` before it (paper: 5)."""
     crop_radius_m: float = 40.0
-    """Points farther than this from the sensor centre (3D distance) are dropped (Eq. 1's
+    """Points farther than this from the sensor centre (3D distance) are dropped (Eq. 3's
     ``thresh``)."""
     voxel_m: float | None = None
     """Voxel-downsample the merged map to this size (Open3D); ``None`` keeps every point."""

@@ -1,9 +1,9 @@
-"""The 3D-Mask of paper Eq. 3-5: the 2D laser scan painted into the image as a depth band.
+"""The 3D-Mask of paper Eq. 4-7: the 2D laser scan painted into the image as a depth band.
 
-Each laser point p is copied down by ``below_m`` (lower boundary L_l, Eq. 3: on the ground for a
-laser 1.2 m up) and up by ``above_m`` (upper boundary L_u, Eq. 4: 2.0 m above the ground, the
-height of most road objects); both are projected with the calibration (Eq. 5), and every pixel
-between the two projected boundaries gets the camera depth ``s`` of p (Eq. 6), zero elsewhere.
+Each laser point p is copied down by ``below_m`` (lower boundary L_l, Eq. 4: on the ground for a
+laser 1.2 m up) and up by ``above_m`` (upper boundary L_u, Eq. 5: 2.0 m above the ground, the
+height of most road objects); both are projected with the calibration (Eq. 6), and every pixel
+between the two projected boundaries gets the camera depth ``s`` of p (Eq. 7), zero elsewhere.
 
 A planar scan is a set of samples, not a surface: to leave no gaps between image columns,
 neighbouring scan points that lie on the same surface (no range jump, no angular gap) are joined
@@ -36,9 +36,9 @@ class MaskConfig:
     """Geometry of the 3D-Mask band and how scan points are joined into surfaces."""
 
     below_m: float = 1.2
-    """Lower boundary: laser points shifted down by this much (paper Eq. 3)."""
+    """Lower boundary: laser points shifted down by this much (paper Eq. 4)."""
     above_m: float = 0.8
-    """Upper boundary: laser points shifted up by this much (paper Eq. 4)."""
+    """Upper boundary: laser points shifted up by this much (paper Eq. 5)."""
     min_depth_m: float = 0.5
     """Laser points closer to the camera than this (camera z), or behind it, are not drawn."""
     max_gap_deg: float = 1.0
@@ -276,7 +276,7 @@ def _build(scan: LaserScan, calib: Calibration, config: MaskConfig, *, want_sour
 
 
 def build_mask(scan: LaserScan, calib: Calibration, config: MaskConfig = MaskConfig()) -> Mask3D:
-    """The 3D-Mask of ``scan`` on camera 2 of ``calib`` (paper Eq. 3-6).
+    """The 3D-Mask of ``scan`` on camera 2 of ``calib`` (paper Eq. 4-7).
 
     Args:
         scan: the 2D laser scan (extracted or native), Velodyne frame.

@@ -173,7 +173,7 @@ class Sequence(abc.ABC):
 
 @dataclass
 class Mask3D:
-    """The 3D-Mask of paper Eq. 3-5 and the boundaries it was drawn between.
+    """The 3D-Mask of paper Eq. 4-7 and the boundaries it was drawn between.
 
     Boundary points are stored per laser point (row i of ``lower_*`` and ``upper_*`` belong to
     the same laser point); ``segment_id`` says which laser points were joined into one surface
@@ -203,7 +203,7 @@ class Mask3D:
 
 @dataclass
 class LocalMap:
-    """Map_t of paper Eq. 1: recent scans merged into the current LiDAR frame and cropped."""
+    """Map_t of paper Eq. 3: recent scans merged into the current LiDAR frame and cropped."""
 
     points_velo: np.ndarray
     """(N, 3) float32 points in the *current* Velodyne frame."""

@@ -1,12 +1,12 @@
-"""Depth refinement network F_refine (paper Section III-C, Eq. 6-9).
+"""Depth refinement network F_refine (paper Section III-C, Eq. 8-11).
 
 The preliminary pseudo-LiDAR hat PL_t (back-projected F_est depth, Velodyne frame) is refined
 with two geometric constraints taken from the 2D laser scan L_t:
 
-* **Misalignment** (Eq. 6, 8): for each point p, ``F_xy = [n_i.x - p.x, n_i.y - p.y | i=1..k]``
+* **Misalignment** (Eq. 8, 10): for each point p, ``F_xy = [n_i.x - p.x, n_i.y - p.y | i=1..k]``
   are the BEV offsets to its ``k`` nearest laser points (2D KNN over ``LaserScan.points_velo``);
   an MLP turns them into an (x, y) correction.
-* **Long tails** (Eq. 7, 9): ``F_z = [n_i.z - p.z, bev_i | i=1..k]`` are the height
+* **Long tails** (Eq. 9, 11): ``F_z = [n_i.z - p.z, bev_i | i=1..k]`` are the height
   differences to its ``k`` nearest neighbours in hat PL_t (3D KNN, the point itself excluded)
   and each neighbour's BEV confidence ``bev_i``; a second MLP turns them into a z correction.
   The confidence map is a Gaussian kernel over the laser scan in BEV:
@@ -17,12 +17,12 @@ with two geometric constraints taken from the 2D laser scan L_t:
 output goes through ``max_offset * tanh(.)`` (a refinement never moves a point further than
 that) and its last layer starts at zero, so an untrained F_refine is the identity.
 
-Loss (Eq. 10): mean over points of ``|tilde p_i - Map_t(j*)|^2`` with ``j*`` the nearest
+Loss (Eq. 12): mean over points of ``|tilde p_i - Map_t(j*)|^2`` with ``j*`` the nearest
 Map_t point *of the refined point* (recomputed every step on ``tilde p.detach()``; the gradient
 flows through the refined coordinates, not through the argmin).
 
 Neighbour searches go through libraries, never Python loops: the laser kNN through
-:class:`fusionmapping.knn.KnnIndex` (pykdtree), the hat PL_t neighbours of Eq. 7 either through
+:class:`fusionmapping.knn.KnnIndex` (pykdtree), the hat PL_t neighbours of Eq. 9 either through
 the organised-cloud search :func:`fusionmapping.knn.grid_neighbours` (``neighbours="grid"``, the
 default: hat PL_t is back-projected from a depth image, so the k nearest points in 3D are picked
 from each point's 5 x 5 pixel-grid window, with no tree to build) or an exact kd-tree over the
@@ -72,14 +72,14 @@ class RefineConfig:
     max_offset_z_m: float = 2.0
     """Largest z correction (tanh bound, metres)."""
     neighbours: Literal["grid", "kdtree"] = "grid"
-    """How the k_z hat PL_t neighbours of Eq. 7 are found: ``grid`` = the k nearest in 3D among
+    """How the k_z hat PL_t neighbours of Eq. 9 are found: ``grid`` = the k nearest in 3D among
     each point's pixel-grid window (needs the points' pixels, as the pipeline has them);
     ``kdtree`` = exact kNN over the whole cloud."""
     grid_radius: int = 2
     """Half-size of the ``grid`` window in grid cells (2: 5 x 5 cells, 24 candidates)."""
     self_features: bool = True
     """Append the point's own BEV confidence and its height above the laser plane to both
-    feature vectors (an addition to Eq. 6-7: it lets the MLPs tell points on the laser's
+    feature vectors (an addition to Eq. 8-9: it lets the MLPs tell points on the laser's
     surfaces from points far above or below them). ``False`` is the paper's exact features."""
 
     def __post_init__(self) -> None:
@@ -191,7 +191,7 @@ def _kernel(dist: np.ndarray, config: RefineConfig) -> np.ndarray:
 
 def hat_neighbours(pl_hat_velo: np.ndarray, config: RefineConfig, *, pixel_uv: np.ndarray | None = None,
                    stride: int | None = None) -> tuple[np.ndarray, str]:
-    """(N, k_z) int64 nearest hat PL_t neighbours of each point, itself excluded (Eq. 7), and
+    """(N, k_z) int64 nearest hat PL_t neighbours of each point, itself excluded (Eq. 9), and
     the search used (``grid`` or ``kdtree``).
 
     ``neighbours="grid"`` searches the pixel grid when ``pixel_uv`` (N, 2) and the
@@ -214,7 +214,7 @@ def hat_neighbours(pl_hat_velo: np.ndarray, config: RefineConfig, *, pixel_uv: n
 def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
                      config: RefineConfig, *, laser_plane_z_m: float = 0.0, pixel_uv: np.ndarray | None = None,
                      stride: int | None = None) -> RefineFeatures:
-    """Eq. 6-7 features for every point of hat PL_t.
+    """Eq. 8-9 features for every point of hat PL_t.
 
     Args:
         pl_hat_velo: (N, 3) preliminary pseudo-LiDAR, Velodyne frame (metres).
@@ -236,13 +236,13 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
         return RefineFeatures(np.zeros((n, config.in_xy), np.float32), np.zeros((n, config.in_z), np.float32),
                               np.zeros(n, np.float32), identity=True,
                               notes=["empty laser scan: F_refine has no constraint, tilde PL_t = hat PL_t"])
-    # --- F_xy (Eq. 6): BEV offsets to the k nearest laser points.
+    # --- F_xy (Eq. 8): BEV offsets to the k nearest laser points.
     k_xy = config.k_xy
     if len(laser_xy) < k_xy:
         notes.append(f"only {len(laser_xy)} laser points (< k_xy={k_xy}): neighbours padded")
     dist_l, idx_l = KnnIndex(laser_xy).query(p32[:, :2], k_xy)                 # (N, k)
     conf = _kernel(dist_l, config)                                             # (N,)
-    # --- F_z (Eq. 7): height differences to the k nearest hat points and their confidences.
+    # --- F_z (Eq. 9): height differences to the k nearest hat points and their confidences.
     k_z = config.k_z
     if n - 1 < k_z:
         notes.append(f"only {n} pseudo-LiDAR points (<= k_z={k_z}): neighbours padded")
@@ -257,9 +257,9 @@ def compute_features(pl_hat_velo: np.ndarray, laser_points_velo: np.ndarray,
     il, ip = torch.from_numpy(idx_l), torch.from_numpy(idx_p)
     conf_t = torch.from_numpy(conf)
     inv_s = 1.0 / s
-    off = torch.stack([lx[il] - x[:, None], ly[il] - y[:, None]], dim=2)       # (N, k, 2) Eq. 6
+    off = torch.stack([lx[il] - x[:, None], ly[il] - y[:, None]], dim=2)       # (N, k, 2) Eq. 8
     parts_xy = [off.view(n, 2 * k_xy).clamp_(-c, c).mul_(inv_s)]
-    parts_z = [(z[ip] - z[:, None]).clamp_(-c, c).mul_(inv_s), conf_t[ip]]     # (N, k) x 2, Eq. 7
+    parts_z = [(z[ip] - z[:, None]).clamp_(-c, c).mul_(inv_s), conf_t[ip]]     # (N, k) x 2, Eq. 9
     if config.self_features:
         own = torch.stack([conf_t, (z - float(laser_plane_z_m)).clamp_(-c, c).mul_(inv_s)], dim=1)
         parts_xy.append(own)
@@ -281,7 +281,7 @@ def _mlp(d_in: int, hidden: tuple[int, ...], d_out: int) -> nn.Sequential:
 
 
 class RefineNet(nn.Module):
-    """The two per-point MLPs of Eq. 8-9. Batch-agnostic: inputs (..., in_xy) and (..., in_z)."""
+    """The two per-point MLPs of Eq. 10-11. Batch-agnostic: inputs (..., in_xy) and (..., in_z)."""
 
     def __init__(self, config: RefineConfig = RefineConfig()):
         super().__init__()
@@ -324,7 +324,7 @@ def refine_points(model: RefineNet, pl_hat_velo: np.ndarray, laser_points_velo: 
 def refine_loss(refined: torch.Tensor, map_tree: cKDTree, map_points: torch.Tensor,
                 max_dist_m: float | None = None, *, map_normals: torch.Tensor | None = None,
                 tangential_weight: float = 0.0) -> torch.Tensor:
-    """Eq. 10, averaged over points: mean ``|tilde p_i - Map_t(nn(tilde p_i))|^2``.
+    """Eq. 12, averaged over points: mean ``|tilde p_i - Map_t(nn(tilde p_i))|^2``.
 
     Args:
         refined: (N, 3) refined points (requires grad).

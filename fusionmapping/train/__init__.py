@@ -6,7 +6,7 @@
     augment    colour jitter and horizontal flip of whole batches (Monodepth2's)
     losses     the photometric reprojection loss, smoothness, the LiDAR and 3D-Mask terms
     depth      ``fusionmapping train-depth`` (F_est)
-    refine     ``fusionmapping train-refine`` (F_refine behind a frozen F_est, Eq. 6-10)
+    refine     ``fusionmapping train-refine`` (F_refine behind a frozen F_est, Eq. 8-12)
 
 Nothing outside ``train`` imports it: inference (:mod:`fusionmapping.pipeline`) needs only the
 models and their checkpoints.

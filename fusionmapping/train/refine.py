@@ -1,4 +1,4 @@
-"""``fusionmapping train-refine``: train F_refine behind a frozen F_est (paper Eq. 6-10).
+"""``fusionmapping train-refine``: train F_refine behind a frozen F_est (paper Eq. 8-12).
 
 ::
 
@@ -14,7 +14,7 @@ Map_t is merged from the last ``num_scans`` LiDAR scans with odometry (or ground
 poses. The F_refine features of hat PL_t are computed once and kept. Each step takes
 ``frames-per-step`` frames (a stateless seeded walk, so ``--resume`` sees the batches an
 uninterrupted run would) and ``points-per-frame`` random points of each, and minimises the mean
-squared distance of the refined points to their nearest Map_t point (Eq. 10).
+squared distance of the refined points to their nearest Map_t point (Eq. 12).
 
 Supervised points: Map_t can only supervise what the LiDAR sees. Points farther than the map's
 crop radius, and points above the LiDAR's vertical field of view (elevation from the sensor
@@ -23,7 +23,7 @@ have no map counterpart; pulling them onto the nearest map point would flatten c
 geometry. Their target is their own position instead (weight ``unsupervised_weight``, 0 leaves
 them out): where the map says nothing, F_refine learns to leave points alone.
 
-Loss form (``--loss``): ``point`` is Eq. 10 as written. The default ``plane`` keeps only the
+Loss form (``--loss``): ``point`` is Eq. 12 as written. The default ``plane`` keeps only the
 component of ``tilde p - Map_t(j*)`` along the normal of the map at ``j*`` (point-to-plane, as in
 ICP), plus ``offset_weight * |tilde p - hat p|^2``. Why: Map_t is a few LiDAR scans, i.e. rings
 on the ground about a metre apart at 20 m; with the point-to-point form, pseudo-LiDAR lying
@@ -112,7 +112,7 @@ class TrainRefineConfig:
     max_depth_m: float = MAX_DEPTH_M
     """Pseudo-LiDAR depth cap."""
     loss: Literal["point", "plane", "ray"] = "plane"
-    """``point``: Eq. 10 as written (squared distance to the nearest Map_t point); ``plane``: its
+    """``point``: Eq. 12 as written (squared distance to the nearest Map_t point); ``plane``: its
     component along that point's normal (see the module docstring); ``ray``: squared distance to
     the Map_t point *along the point's camera ray* (Map_t projected into image 2, nearest return per
     pixel, the nearest projected pixel within ``ray_radius_px``), the correspondence a depth error
@@ -139,10 +139,10 @@ class TrainRefineConfig:
     """Points more than this above the LiDAR's vertical field of view are not supervised."""
     coverage_weight: float = 0.0
     """Weight of the reverse (coverage) term: as many in-view Map_t points as sampled hat points,
-    each to its nearest refined point. Eq. 10 alone lets refined points collapse onto the nearest
+    each to its nearest refined point. Eq. 12 alone lets refined points collapse onto the nearest
     map surface; with this term the pair is a Chamfer distance (0: the paper's one-sided loss)."""
     assign_weight: float = 0.0
-    """Weight of the transport term: Eq. 10 with ``W_ij`` from an exact one-to-one matching (scipy)
+    """Weight of the transport term: Eq. 12 with ``W_ij`` from an exact one-to-one matching (scipy)
     of ``assign_points`` refined points in the 3D-metric crop to as many 0.2 m Map_t voxels, points
     drawn as the EMD sample draws them. A matching, unlike the nearest point, cannot collapse. 0: off."""
     assign_points: int = 256
@@ -210,7 +210,7 @@ class TrainRefineResult:
     final_step: int
     losses: list[float]
     identity_loss: float | None = None
-    """Eq. 10 on the fixed evaluation sample with no refinement (m^2)."""
+    """Eq. 12 on the fixed evaluation sample with no refinement (m^2)."""
     trained_loss: float | None = None
     """The same after training (m^2)."""
 
@@ -363,7 +363,7 @@ def coverage_loss(refined: torch.Tensor, frame: RefineFrame, rng: np.random.Gene
 def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, frame: RefineFrame,
                config: TrainRefineConfig, rng: np.random.Generator | None = None, *,
                idx: torch.Tensor | None = None) -> torch.Tensor:
-    """Eq. 10 (point or point-to-plane form) over the supervised points, the identity target of the
+    """Eq. 12 (point or point-to-plane form) over the supervised points, the identity target of the
     others, the offset penalty and (``coverage_weight``) the reverse Chamfer term, per point.
     The ``ray`` loss needs ``idx``, the rows of ``frame`` that ``refined`` / ``hat`` are."""
     n = len(refined)
@@ -398,7 +398,7 @@ def frame_loss(refined: torch.Tensor, hat: torch.Tensor, sup: torch.Tensor, fram
 
 
 def _eval_loss(model: RefineNet | None, frames: list[RefineFrame], n_total: int, seed: int) -> float:
-    """Eq. 10 over supervised points of a fixed sample spread over all frames (identity when
+    """Eq. 12 over supervised points of a fixed sample spread over all frames (identity when
     ``model`` is None)."""
     rng = np.random.default_rng([seed, 10**6])
     per = max(1, n_total // len(frames))
@@ -562,7 +562,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
             "steps_per_s": (step - start) / elapsed if elapsed > 0 and step > start else None,
             "torch": torch.__version__, "python": platform.python_version(),
         }))
-    say(f"done: step {step}; Eq. 10 on {config.eval_points} fixed points: identity {identity_loss:.4f} m^2 -> "
+    say(f"done: step {step}; Eq. 12 on {config.eval_points} fixed points: identity {identity_loss:.4f} m^2 -> "
         f"trained {trained_loss:.4f} m^2; checkpoint {ckpt_path}")
     barrier(dist)
     return TrainRefineResult(run_dir, ckpt_path, start, step, losses, identity_loss, trained_loss)
