@@ -20,7 +20,7 @@ from fusionmapping.data import open_sequence
 from fusionmapping.data.synth import SynthConfig, generate
 from fusionmapping.errors import ConfigError
 from fusionmapping.models.depth import FUSION_VARIANTS, DepthNetConfig, FusionDepthNet, load_depth_checkpoint
-from fusionmapping.train.common import DataConfig, batch_indices, check_resumable, jsonable
+from fusionmapping.train.common import DataConfig, batch_indices, check_resumable, jsonable, step_decay_lr
 from fusionmapping.train.datasets import DepthDataset, collate_depth
 from fusionmapping.train.depth import TrainDepthConfig, main, train
 from fusionmapping.train.losses import DepthLossConfig, self_supervised_loss
@@ -227,6 +227,12 @@ def test_average_every_keeps_the_mean_of_the_weights_and_resumes_it(synth_root, 
     assert load_depth_checkpoint(resumed / "checkpoints" / "average.pt")[0].config.fusion == "ef1"
     with pytest.raises(ConfigError, match="cannot resume"):          # the mean's recipe is part of the run
         main([*common, "--steps", "6", "--average-every", "1", "--run-dir", str(resumed), "--resume"])
+
+
+def test_step_decay_lr_cuts_the_rate_once_at_its_fraction_of_the_steps():
+    assert [step_decay_lr(2e-4, s, 100) for s in (0, 74, 75, 99)] == [2e-4, 2e-4, 2e-4 * 0.1, 2e-4 * 0.1]
+    assert step_decay_lr(1.0, 49, 100, decay_at=0.5, factor=0.5) == 1.0
+    assert step_decay_lr(1.0, 50, 100, decay_at=0.5, factor=0.5) == 0.5
 
 
 def test_frozen_image_stages_keep_their_weights_and_statistics(synth_root, tmp_path):

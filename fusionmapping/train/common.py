@@ -162,6 +162,12 @@ def batch_indices(step: int, rank: int, *, num_samples: int, batch_size: int, wo
     return out
 
 
+def step_decay_lr(lr: float, step: int, steps: int, *, decay_at: float = 0.75, factor: float = 0.1) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) of ``steps``: ``lr``, multiplied by
+    ``factor`` from step ``decay_at * steps`` on (one step decay, as Monodepth2's schedule)."""
+    return lr * (factor if step >= decay_at * steps else 1.0)
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)

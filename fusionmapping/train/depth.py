@@ -61,6 +61,7 @@ from .common import (
     open_training_sources,
     replicas_in_sync,
     seed_everything,
+    step_decay_lr,
 )
 from .datasets import DepthBatch, DepthDataset, LaserMask, MaskFn, MixedDepthDataset, collate_depth
 from .losses import DepthLossConfig, LossTerms, self_supervised_loss
@@ -180,10 +181,6 @@ class _StepBatches(torch.utils.data.Sampler):
 
 
 # -- training --------------------------------------------------------------------------------
-
-
-def _lr_at(step: int, config: TrainDepthConfig) -> float:
-    return config.lr * (config.lr_decay_factor if step >= config.lr_decay_at * config.steps else 1.0)
 
 
 def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig) -> LossTerms:
@@ -464,7 +461,8 @@ def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, opti
             batch = augment_batch(batch, config.augment, gen)
         batch = batch.to(dist.device)
         for group in optimizer.param_groups:
-            group["lr"] = _lr_at(step, config)
+            group["lr"] = step_decay_lr(config.lr, step, config.steps, decay_at=config.lr_decay_at,
+                                        factor=config.lr_decay_factor)
         terms = _loss(net, batch, config.loss)
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()

@@ -79,6 +79,7 @@ from .common import (
     open_training_sources,
     replicas_in_sync,
     seed_everything,
+    step_decay_lr,
 )
 from .sources import sample_probabilities
 
@@ -515,7 +516,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     net.train()
     t_start = time.perf_counter()
     while step < config.steps:
-        lr = config.lr * (0.1 if step >= 0.75 * config.steps else 1.0)
+        lr = step_decay_lr(config.lr, step, config.steps)
         for g in optimizer.param_groups:
             g["lr"] = lr
         rng = np.random.default_rng([config.seed, step, dist.rank])
