@@ -308,9 +308,9 @@ class DepthDecoder(nn.Module):
 
 
 class FusionDepthNet(nn.Module):
-    """F_est(M_t, 3D-Mask_t) -> depth at ``config.num_scales`` scales. Fully convolutional: any batch size, any
-    resolution of at least 64x64, multiple of 32 or not (the one in ``config`` is what it was
-    trained at)."""
+    """F_est(M_t, 3D-Mask_t) -> depth at ``config.num_scales`` scales. Fully convolutional: any
+    batch size, any resolution of at least 64x64, multiple of 32 or not (the one in ``config`` is
+    what it was trained at)."""
 
     # ImageNet-ish statistics Monodepth2 normalises ResNet inputs with (kept so torchvision
     # weights fit); MobileNetV2 gets the per-channel ImageNet statistics its weights expect.
