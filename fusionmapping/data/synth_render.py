@@ -103,7 +103,8 @@ class Renderer:
         # Plane ids: triangles of one surface and material on one oriented plane share an id
         # (adaptive camera sampling interpolates only within one plane).
         key = np.c_[self.tri_surf, mat, np.round(n * 1e4), np.round(self.tri_c * 1e3)].astype(np.int64)
-        order = np.lexsort(key.T[::-1])  # = np.unique(key, axis=0, return_inverse=True)[1], without its sort of rows
+        # tri_plane = np.unique(key, axis=0, return_inverse=True)[1], through lexsort (cheaper than unique's row sort)
+        order = np.lexsort(key.T[::-1])
         first = np.r_[True, np.any(key[order[1:]] != key[order[:-1]], axis=1)]
         self.tri_plane = np.empty(len(key), np.int32)
         self.tri_plane[order] = np.cumsum(first) - 1
