@@ -63,7 +63,7 @@ from .data.laser_prior import laser_only_depth
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
 from .data.types import Calibration, Frame, LaserScan, LocalMap, Sequence
-from .defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
+from .defaults import MAX_DEPTH_M, MIN_PSEUDO_LIDAR_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from .errors import CheckpointError, ConfigError, DataError
 from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_view, label_points, point_errors
 from .evaluation.metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
@@ -105,7 +105,7 @@ class PipelineConfig:
     :data:`fusionmapping.defaults.PSEUDO_LIDAR_STRIDE` (why 4: see there)."""
     max_depth_m: float = MAX_DEPTH_M
     """Pseudo-LiDAR points deeper than this are dropped (KITTI's evaluation cap)."""
-    min_depth_m: float = 0.5
+    min_depth_m: float = MIN_PSEUDO_LIDAR_DEPTH_M
     """... and shallower than this."""
     refine: bool = True
     """Run F_refine when a refine checkpoint is loaded."""
@@ -156,7 +156,8 @@ def lift_pixels(uv: np.ndarray, depth_m: np.ndarray, calib: Calibration) -> np.n
     return transform_points(calib.T_velo_cam2, cam)
 
 
-def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 1, min_depth_m: float = 0.5,
+def backproject_depth(depth_m: np.ndarray, calib: Calibration, *, stride: int = 1,
+                      min_depth_m: float = MIN_PSEUDO_LIDAR_DEPTH_M,
                       max_depth_m: float = MAX_DEPTH_M) -> tuple[np.ndarray, np.ndarray]:
     """hat PL_t from a depth image: ``(points_velo (N, 3) float32, uv (N, 2) int32)``.
 

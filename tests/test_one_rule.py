@@ -91,6 +91,18 @@ def test_depth_cap_has_one_value():
     assert defaults == [fm.MAX_DEPTH_M] * len(defaults)
 
 
+def test_map_margin_and_pseudo_lidar_near_limit_have_one_value():
+    from fusionmapping.defaults import MAP_MARGIN_PX, MIN_PSEUDO_LIDAR_DEPTH_M
+    from fusionmapping.evaluation.diagnostics import crop_map_to_view
+    from fusionmapping.pipeline import backproject_depth
+    from fusionmapping.train.refine import TrainRefineConfig
+
+    assert inspect.signature(crop_map_to_view).parameters["margin_px"].default == MAP_MARGIN_PX
+    assert fm.DiagnosticsConfig().map_margin_px == TrainRefineConfig().map_margin_px == MAP_MARGIN_PX
+    assert inspect.signature(backproject_depth).parameters["min_depth_m"].default == MIN_PSEUDO_LIDAR_DEPTH_M
+    assert fm.PipelineConfig().min_depth_m == MIN_PSEUDO_LIDAR_DEPTH_M
+
+
 def test_checkpoint_names_come_from_one_function(tmp_path):
     from fm_viewer.config import available_variants
     from fm_viewer.record import RecordConfig, default_variant

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..defaults import MAX_DEPTH_M
+from ..defaults import MAP_MARGIN_PX, MAX_DEPTH_M
 from ..knn import KnnIndex
 from ..result import PointErrors
 
@@ -72,12 +72,13 @@ class DiagnosticsConfig:
     """Grow the band by this many pixels (at ``reference_width_px``)."""
     reference_width_px: int = 640
     """Image width the two sizes above are given for; they scale with the depth image width."""
-    map_margin_px: float = 80.0
+    map_margin_px: float = MAP_MARGIN_PX
     """The pipeline measures errors against the part of Map_t *in view*: inside camera 2's
-    frustum widened by this many pixels on every side (80 px is ~6 degrees at KITTI's focal
-    length). Map_t covers 360 degrees, pseudo-LiDAR only what the camera sees; a map point the
-    camera cannot see explains no pseudo-LiDAR point (the 3D metrics crop Map_t to the frustum
-    for the same reason), and the cut makes the search cheaper."""
+    frustum widened by this many pixels on every side
+    (:data:`fusionmapping.defaults.MAP_MARGIN_PX`). Map_t covers 360 degrees, pseudo-LiDAR only
+    what the camera sees; a map point the camera cannot see explains no pseudo-LiDAR point (the
+    3D metrics crop Map_t to the frustum for the same reason), and the cut makes the search
+    cheaper."""
 
     def __post_init__(self) -> None:
         if not self.windows_px or min(self.windows_px) < 3:
@@ -119,7 +120,7 @@ def point_errors(points_velo: np.ndarray, map_velo: np.ndarray | None,
     return PointErrors(error_m=err, bev_m=bev, height_m=height)
 
 
-def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = 80.0,
+def crop_map_to_view(map_velo: np.ndarray, calib, *, margin_px: float = MAP_MARGIN_PX,
                      max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
     """(M', 3) float32 rows of Map_t ``map_velo`` (M, >=3) inside camera 2's frustum widened by
     ``margin_px`` pixels, with camera depth in (0, ``max_depth_m`` + the same margin in metres]."""

@@ -56,7 +56,7 @@ from scipy.spatial import cKDTree
 
 from ..checkpoint_paths import checkpoint_path
 from ..data.localmap import LocalMapConfig, build_local_map
-from ..defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
+from ..defaults import MAP_MARGIN_PX, MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from ..errors import ConfigError, DataError, FusionMappingError
 from ..evaluation.diagnostics import crop_map_to_view
 from ..io import atomic_write_json
@@ -133,7 +133,7 @@ class TrainRefineConfig:
     """Neighbourhood radius of the Map_t normals (``plane`` loss)."""
     loss_max_dist_m: float | None = None
     """Leave out points whose nearest Map_t point is farther than this (None: keep all)."""
-    map_margin_px: float = 80.0
+    map_margin_px: float = MAP_MARGIN_PX
     """Map_t is cut to the camera frustum widened by this many pixels (as the pipeline's
     diagnostics do, see ``DiagnosticsConfig.map_margin_px``)."""
     fov_margin_deg: float = 0.5
@@ -304,14 +304,16 @@ def ray_targets(pl_uv: np.ndarray, map_velo: np.ndarray, calib, radius_px: float
     return lift_pixels(pl_uv, np.where(ok, d, 1.0), calib).astype(np.float32), ok
 
 
-def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib, voxel_m: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+def assign_data(pl: np.ndarray, map_velo: np.ndarray, calib) -> tuple[np.ndarray, np.ndarray]:
     """Transport-term data of one frame: Map_t cut to the 3D-metric crop and voxelised (V, 3), and
     each hat point's sampling weight (N,): 1 / (hat points in its voxel) inside the crop (the
-    lidar-FOV cut included), else 0, so weighted draws follow the voxelised cloud the EMD samples."""
+    lidar-FOV cut included), else 0, so weighted draws follow the voxelised cloud the EMD samples
+    (crop and voxel size: :class:`~fusionmapping.evaluation.metrics.CloudEvalConfig`'s)."""
     from ..data.localmap import voxel_downsample
     from ..evaluation.metrics import CloudEvalConfig, crop_cloud, crop_mask, elevation_deg, fov_top_deg
 
     cfg = CloudEvalConfig()
+    voxel_m = cfg.emd_voxel_m
     tgt = crop_cloud(map_velo, cfg, calib)
     w = np.zeros(len(pl))
     if len(tgt) < cfg.min_points:
