@@ -28,23 +28,36 @@ class PointErrors:
 
 @dataclass
 class FrameMetrics:
-    """Per-frame metrics; None where the frame has no reference to compute it against."""
+    """Per-frame metrics; None where the frame has no reference to compute it against. The 2D ones
+    compare F_est's metric depth with the projected LiDAR (all pixels;
+    :func:`fusionmapping.evaluation.metrics.depth_metrics`)."""
 
     abs_rel: float | None = None
+    """Mean |d - d*| / d* (unitless)."""
     sq_rel: float | None = None
+    """Mean (d - d*)^2 / d* (metres)."""
     rmse: float | None = None
+    """Root mean squared depth error (metres)."""
     rmse_log: float | None = None
+    """Root mean squared error of log depth (unitless)."""
     delta1: float | None = None
+    """Fraction of pixels with max(d / d*, d* / d) < 1.25."""
     delta2: float | None = None
+    """The same below 1.25^2."""
     delta3: float | None = None
+    """The same below 1.25^3."""
     emd_hat: float | None = None
     """EMD between hat PL_t and Map_t (metres; protocol in fusionmapping.evaluation.metrics)."""
     emd_tilde: float | None = None
+    """EMD between tilde PL_t and Map_t (metres); None without F_refine."""
     efs_hat: float | None = None
     """Euclidean fitness score of hat PL_t against Map_t (m^2)."""
     efs_tilde: float | None = None
+    """The same for tilde PL_t (m^2); None without F_refine."""
     num_long_tail: int = 0
+    """hat PL_t points labelled long-tail (:func:`fusionmapping.evaluation.diagnostics.label_points`)."""
     num_misaligned: int = 0
+    """hat PL_t points labelled misaligned (the same labels)."""
 
     def as_dict(self) -> dict[str, float | int | None]:
         return dict(self.__dict__)
