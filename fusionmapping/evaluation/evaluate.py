@@ -136,21 +136,39 @@ def row_specs(cfg: EvalConfig) -> list[RowSpec]:
 
 @dataclass
 class RowResult:
+    """One row of the evaluation table: a variant's metrics, each the mean over the frames that have it."""
+
     name: str
+    """Row name (:data:`ROWS`)."""
     checkpoint: str | None
+    """F_est checkpoint (None for laser-only)."""
     refine_checkpoint: str | None
+    """F_refine checkpoint (the ef2+refine row only)."""
     variant: str | None = None
+    """Fusion variant of the checkpoint."""
     skipped: str | None = None
+    """Why the row was not evaluated (None: it was)."""
     metrics_2d: dict[str, dict | None] = field(default_factory=dict)
+    """``"<gt>/<region>/<scaling>"`` (:data:`PROTOCOLS_2D`) -> the mean
+    :class:`~fusionmapping.evaluation.metrics.DepthMetrics` as a dict."""
     emd_m: float | None = None
+    """EMD (m) of the row's output cloud against Map_t: tilde PL_t on ef2+refine, hat PL_t elsewhere."""
     efs_m2: float | None = None
+    """EFS (m^2) of the same cloud."""
     emd_hat_m: float | None = None
+    """ef2+refine only: EMD (m) of hat PL_t, before F_refine."""
     efs_hat_m2: float | None = None
+    """ef2+refine only: EFS (m^2) of hat PL_t."""
     frames_3d: int = 0
+    """Frames with a Map_t to score the 3D metrics against."""
     long_tail_frac: float | None = None
+    """Fraction of the output cloud's points labelled long-tail."""
     misaligned_frac: float | None = None
+    """Fraction labelled misaligned."""
     ms_per_frame: float | None = None
+    """Pipeline time per frame (ms)."""
     notes: list[str] = field(default_factory=list)
+    """The pipeline's notes, each once."""
 
 
 def _mean(values: list[float | None]) -> float | None:
