@@ -449,8 +449,9 @@ class FusionDepthNet(nn.Module):
         eval mode, normalising with the statistics they came with, through every ``train()``.
         Fewer weights fit to the few training drives; the 3D-Mask branch, the later stages and the
         decoder still learn. Returns ``self``."""
-        if not 0 <= n <= 5:
-            raise ConfigError(f"can freeze 0 to 5 image stages, not {n}")
+        stages = self.encoder.image.num_stages
+        if not 0 <= n <= stages:
+            raise ConfigError(f"can freeze 0 to {stages} image stages, not {n}")
         self.frozen_image_stages = n
         for module in self._frozen_modules():
             module.requires_grad_(False)
