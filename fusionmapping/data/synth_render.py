@@ -13,7 +13,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..geometry import invert_T
-from . import synth_scene as ss
+from .synth_scene import Scene
+from .synth_textures import MACRO_TILE_M, MATERIALS, TEXTURE_SIZE, build_atlas
 
 if TYPE_CHECKING:
     from .synth import SynthCalib, SynthConfig
@@ -45,7 +46,7 @@ class Renderer:
     between frames.
     """
 
-    def __init__(self, scene: ss.Scene, calib: SynthCalib, config: SynthConfig, rng: np.random.Generator):
+    def __init__(self, scene: Scene, calib: SynthCalib, config: SynthConfig, rng: np.random.Generator):
         self.config = config
         self.calib = calib
         mesh = scene.mesh
@@ -57,9 +58,9 @@ class Renderer:
         self._build_raycasting_scene()
         self.lighting = scene.lighting
         self.ceiling_m = float(scene.info.get("ceiling_m", 1e9))
-        T = ss.TEXTURE_SIZE
+        T = TEXTURE_SIZE
         self.T = T
-        atlas = ss.build_atlas(rng)
+        atlas = build_atlas(rng)
         # Atlases in BGR (what cv2.imencode wants), 8 bit: remapping uint8 is cheaper. A fourth,
         # unused channel (BGRx): OpenCV's bilinear remap of 4-channel uint8 images is faster
         # than of 3-channel ones, with the same values in the first three.
@@ -75,10 +76,10 @@ class Renderer:
         self.tex_macro = atlas.macro.astype(np.float32)
 
         # Per-triangle tables (1-D, gathered per pixel). The planar mapping is u = p.a_u + b_u with
-        # a_u horizontal, and v = (y or z) + b_v (see synth_scene._planar_uv).
+        # a_u horizontal, and v = (y or z) + b_v (see synth_mesh._planar_uv).
         uv = mesh.tri_uv
         if np.any(np.abs(uv[:, 2]) > 1e-6) or np.any(np.abs(uv[:, 4]) > 1e-6):
-            raise AssertionError("synth_scene mapping changed: a_u must be horizontal, a_v = y or z")
+            raise AssertionError("synth_mesh mapping changed: a_u must be horizontal, a_v = y or z")
         self.tri_ax = np.ascontiguousarray(uv[:, 0])
         self.tri_ay = np.ascontiguousarray(uv[:, 1])
         self.tri_bu = np.ascontiguousarray(uv[:, 3])
@@ -109,7 +110,7 @@ class Renderer:
         self.tri_plane = np.empty(len(key), np.int32)
         self.tri_plane[order] = np.cumsum(first) - 1
         surf_refl = rng.uniform(0.85, 1.15, len(mesh.surfaces)).astype(np.float32)
-        mat_refl = np.asarray([m.reflectivity for m in ss.MATERIALS], np.float32)
+        mat_refl = np.asarray([m.reflectivity for m in MATERIALS], np.float32)
         self.tri_refl = (mat_refl[mat] * surf_refl[self.tri_surf]).astype(np.float32)
 
         # Camera 2 rays: K^-1 [u, v, 1] through pixel centres at integer (u, v), as in
@@ -319,7 +320,7 @@ class Renderer:
         tint_shade = [self.tri_tint[c] * shade for c in range(3)]
         ox, oy, oz = (f32(c) for c in o)
         indoor = self.lighting == "indoor"
-        inv_macro = f32(1.0 / ss.MACRO_TILE_M)
+        inv_macro = f32(1.0 / MACRO_TILE_M)
         depth_all = np.empty(N, f32)
         surf_all = np.empty(N, np.int32)
         img = np.empty((H, W, 3), np.uint8)
