@@ -5,30 +5,22 @@
 For every frame, :func:`fusionmapping.data.laser.fit_ground_plane_velo` on the LiDAR points the
 camera sees (camera 2's frustum, within 40 m); prints each source's mean plane and the mean over
 sources (each drive counts once), which is what ``KITTI_GROUND_SLOPE_VELO`` holds. Evaluation-only
-frames are refused, as training refuses them.
+frames are refused or left out, as training does (:func:`fusionmapping.train.sources.development_frames`).
 """
 
 import sys
 
 import numpy as np
 
-from fusionmapping.data import open_sequence
 from fusionmapping.data.laser import fit_ground_plane_velo
-from fusionmapping.data.selection import parse_frames
-from fusionmapping.data.splits import evaluation_only
 from fusionmapping.errors import ConfigError
 from fusionmapping.evaluation.diagnostics import crop_map_to_view
-from fusionmapping.train.sources import parse_source
+from fusionmapping.train.sources import development_frames, parse_source
 
 
 def fit_source(text: str) -> np.ndarray:
     """(n_frames, 3) rows (slope_x, slope_y, z_m), one per frame of a ``ROOT:SEQ:A:B`` source."""
-    spec = parse_source(text, where="source")
-    seq = open_sequence(spec.root, spec.sequence)
-    frames = np.asarray(parse_frames(spec.frames, len(seq), option="source"), dtype=np.int64)
-    eval_only, why = evaluation_only(seq)
-    if eval_only[frames].any():
-        raise ConfigError(f"source {text!r}: includes evaluation-only frames ({why})")
+    seq, frames, _ = development_frames(parse_source(text, where="source"))
     rows = []
     for i in frames:
         seen = crop_map_to_view(seq.load_points(int(i)), seq.calib, margin_px=0.0, max_depth_m=40.0)

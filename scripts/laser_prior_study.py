@@ -16,7 +16,8 @@ Prints the laser-only depth's AbsRel (metric depth against the projected LiDAR, 
   ratio of the mask depth to it on the masked pixels (metric scale from the laser), and the
   scaled depth outside the 3D-Mask with the laser's inside.
 
-Evaluation-only frames are refused, as training refuses them.
+Evaluation-only frames are refused or left out, as training does
+(:func:`fusionmapping.train.sources.development_frames`).
 """
 
 from __future__ import annotations
@@ -27,17 +28,14 @@ import sys
 
 import numpy as np
 
-from fusionmapping.data import open_sequence
 from fusionmapping.data.laser_prior import laser_only_depth
 from fusionmapping.data.mask import build_mask, build_mask_with_source
-from fusionmapping.data.selection import parse_frames
-from fusionmapping.data.splits import evaluation_only
 from fusionmapping.data.types import LaserScan
 from fusionmapping.errors import ConfigError
 from fusionmapping.evaluation.metrics import project_lidar_depth
 from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.pipeline import Pipeline, PipelineConfig
-from fusionmapping.train.sources import parse_source
+from fusionmapping.train.sources import development_frames, parse_source
 
 FILL_WIDTHS_M = (0.3, 0.6, 1.5)
 CAPS = ((3.0, 1.8), (5.0, 1.6), (8.0, 1.4))      # (segment length l, band top h), metres
@@ -115,12 +113,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("source", help="ROOT:SEQ:A:B (development frames)")
     ap.add_argument("--none-ckpt", default=None, help="a `none` F_est checkpoint to scale to the laser")
     args = ap.parse_args(argv)
-    spec = parse_source(args.source, where="source")
-    seq = open_sequence(spec.root, spec.sequence)
-    frames = parse_frames(spec.frames, len(seq), option="source")
-    eval_only, why = evaluation_only(seq)
-    if eval_only[np.asarray(frames, dtype=np.int64)].any():
-        raise ConfigError(f"source {args.source!r}: includes evaluation-only frames ({why})")
+    seq, frames, _ = development_frames(parse_source(args.source, where="source"))
     laser_pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
     none_pipe = (Pipeline.from_checkpoints(depth_ckpt=args.none_ckpt, config=PipelineConfig(compute_metrics=False))
                  if args.none_ckpt else None)

@@ -22,11 +22,14 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from ..errors import ConfigError, DataError
+
+if TYPE_CHECKING:
+    from ..data.types import Sequence
 
 SOURCE_SYNTAX = "ROOT:SEQ[:A:B][@W]"
 
@@ -91,8 +94,7 @@ class TrainingSource:
     """An opened source: its sequence, camera poses and the frames training may use."""
 
     spec: SourceSpec
-    sequence: object
-    """The :class:`~fusionmapping.data.types.Sequence`."""
+    sequence: Sequence
     poses_world_cam2: np.ndarray
     """(N, 4, 4) camera-2-to-world poses of every frame of the sequence."""
     frames: np.ndarray
@@ -101,13 +103,15 @@ class TrainingSource:
     """Why frames of the range were left out, and how many."""
 
 
-def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingSource:
-    """Open a source's sequence, get its poses, and choose the frames training may use."""
+def development_frames(spec: SourceSpec) -> tuple[Sequence, np.ndarray, dict[str, int]]:
+    """Open a source's sequence and choose the frames training (or a study of development frames)
+    may use: ``(sequence, (n,) int64 frame indices, why frames of the range were left out -> how
+    many)``. Evaluation-only frames refuse an explicit range and are left out of an open one;
+    unreadable frames are left out with one warning line each."""
     from ..data import open_sequence
     from ..data.readable import FrameSkips, readable_frames
     from ..data.selection import parse_frames
     from ..data.splits import evaluation_only
-    from .common import camera_poses
 
     sequence = open_sequence(spec.root, spec.sequence)
     n = len(sequence)
@@ -131,6 +135,15 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
         frames = np.asarray(ok, dtype=np.int64)
     if len(frames) == 0:
         raise DataError(getattr(sequence, "root", None), f"source {spec}: no frame left to train on")
+    return sequence, frames, left_out
+
+
+def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingSource:
+    """Open a source's sequence, get its poses, and choose the frames training may use
+    (:func:`development_frames`)."""
+    from .common import camera_poses
+
+    sequence, frames, left_out = development_frames(spec)
     return TrainingSource(spec=spec, sequence=sequence, poses_world_cam2=camera_poses(sequence, poses),
                           frames=frames, left_out=left_out)
 
