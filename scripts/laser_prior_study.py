@@ -5,10 +5,10 @@
 Prints the laser-only depth's AbsRel (metric depth against the projected LiDAR, all pixels, as
 ``fusionmapping eval`` scores it) on the frames of one source, and beside it:
 
-- **see-through fill**: a run of laser returns farther than the returns on both its sides, which
-  agree with each other, and narrower than ``w`` metres at their range (the laser passing
-  through a gap or a window of a near object) takes their range, interpolated in 1/r, before the
-  3D-Mask is drawn;
+- **see-through fill** (``MaskConfig.see_through_m``, :mod:`fusionmapping.data.mask`): a run of
+  laser returns farther than the returns on both its sides, which agree with each other, and
+  narrower than ``w`` metres at their range (the laser through a gap or a window of a near
+  object) is drawn at their range; the paper's mask (``w = 0``) is the baseline of every row;
 - **short-segment cap**: the band of a laser segment shorter than ``l`` metres (a car, a post,
   not a wall) ends ``h`` metres above the road, and its pixels above take the farther of the
   walls beside the segment (what stands behind an object);
@@ -23,13 +23,12 @@ Evaluation-only frames are refused or left out, as training does
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 
 import numpy as np
 
 from fusionmapping.data.laser_prior import laser_only_depth
-from fusionmapping.data.mask import build_mask, build_mask_with_source
+from fusionmapping.data.mask import MaskConfig, build_mask, build_mask_with_source
 from fusionmapping.data.types import LaserScan
 from fusionmapping.errors import ConfigError
 from fusionmapping.evaluation.metrics import project_lidar_depth
@@ -38,46 +37,13 @@ from fusionmapping.pipeline import Pipeline, PipelineConfig
 from fusionmapping.train.sources import development_frames, parse_source
 
 FILL_WIDTHS_M = (0.3, 0.6, 1.5)
+PAPER = MaskConfig(see_through_m=0.0)               # every return drawn where it is
 CAPS = ((3.0, 1.8), (5.0, 1.6), (8.0, 1.4))      # (segment length l, band top h), metres
-
-
-def fill_see_through(scan: LaserScan, width_m: float, *, ratio: float = 1.2, agree_rel: float = 0.2,
-                     agree_abs_m: float = 0.5, max_gap_deg: float = 1.0, jump_rel: float = 0.1,
-                     jump_abs_m: float = 0.15) -> LaserScan:
-    """``scan`` with see-through runs (module docstring) at the range of their sides."""
-    r = np.asarray(scan.ranges_m, np.float64).copy()
-    ang = np.asarray(scan.angles_rad, np.float64)
-    idx = np.flatnonzero(np.isfinite(r))
-    idx = idx[np.argsort(ang[idx])]
-    gap = np.radians(max_gap_deg)
-    for _ in range(10):                               # a filled run joins its sides; repeat
-        rr, aa = r[idx], ang[idx]
-        cut = (np.abs(np.diff(rr)) > jump_rel * np.minimum(rr[:-1], rr[1:]) + jump_abs_m) | (np.diff(aa) > gap)
-        starts = np.r_[0, np.flatnonzero(cut) + 1]
-        ends = np.r_[starts[1:] - 1, len(idx) - 1]
-        changed = False
-        for s, e in zip(starts[1:-1], ends[1:-1]):
-            left, right = rr[s - 1], rr[e + 1]
-            if aa[s] - aa[s - 1] > gap or aa[e + 1] - aa[e] > gap:
-                continue
-            if abs(left - right) > agree_rel * min(left, right) + agree_abs_m:
-                continue
-            if rr[s:e + 1].min() < ratio * max(left, right) or (aa[e + 1] - aa[s - 1]) * max(left, right) > width_m:
-                continue
-            t = (aa[s:e + 1] - aa[s - 1]) / (aa[e + 1] - aa[s - 1])
-            r[idx[s:e + 1]] = 1.0 / ((1.0 - t) / left + t / right)
-            changed = True
-        if not changed:
-            break
-    valid = np.isfinite(r)
-    pts = np.stack([r[valid] * np.cos(ang[valid]), r[valid] * np.sin(ang[valid]),
-                    np.full(int(valid.sum()), scan.plane_z_velo_m)], axis=1).astype(np.float32)
-    return dataclasses.replace(scan, ranges_m=r.astype(np.float32), points_velo=pts)
 
 
 def cap_short_segments(scan: LaserScan, calib, ground, length_m: float, top_m: float) -> np.ndarray:
     """The laser-only depth with short segments' bands capped (module docstring), (H, W) metres."""
-    mask, source = build_mask_with_source(scan, calib)
+    mask, source = build_mask_with_source(scan, calib, PAPER)
     md = mask.depth_m.copy()
     masked = md > 0
     vv, uu = np.nonzero(masked)
@@ -131,10 +97,10 @@ def main(argv: list[str]) -> int:
             err = np.abs(np.clip(depth[valid], 1e-3, 80.0) - gt[valid]) / gt[valid]
             sums[row] = sums.get(row, 0.0) + float(err.sum())
 
-        md = build_mask(scan, frame.calib).depth_m
-        score("laser-only", laser_only_depth(md, frame.calib, ground))
+        md = build_mask(scan, frame.calib, PAPER).depth_m
+        score("laser-only, the paper's 3D-Mask", laser_only_depth(md, frame.calib, ground))
         for w in FILL_WIDTHS_M:
-            filled = build_mask(fill_see_through(scan, w), frame.calib).depth_m
+            filled = build_mask(scan, frame.calib, MaskConfig(see_through_m=w)).depth_m
             score(f"see-through fill, w {w} m", laser_only_depth(filled, frame.calib, ground))
         for length, top in CAPS:
             score(f"short-segment cap, l {length} m, h {top} m",

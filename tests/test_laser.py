@@ -263,25 +263,3 @@ def test_laser_only_depth_fills_a_gap_in_the_mask_from_its_farther_side():
     np.testing.assert_array_equal(top[1100:], 9.0)
     assert (depth[mask > 0] == mask[mask > 0]).all()
 
-
-def test_laser_prior_study_fills_only_narrow_see_through_runs():
-    """scripts/laser_prior_study.py's see-through fill: a run of far returns between two near
-    returns that agree takes their range when it is narrower than the width, and stays otherwise."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "laser_prior_study", Path(__file__).resolve().parents[1] / "scripts" / "laser_prior_study.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
-    step = math.radians(0.25)
-    angles = np.arange(-20, 20) * step
-    ranges = np.full(40, 30.0)                       # a far wall ...
-    ranges[10:22] = 10.0                             # ... a near object 12 bins wide ...
-    ranges[14:16] = 30.0                             # ... seen through for 2 bins (~0.13 m at 10 m)
-    scan = laser_scan_from_polar(angles, ranges, PLANE_Z)
-    filled = study.fill_see_through(scan, 0.3)
-    np.testing.assert_allclose(filled.ranges_m[14:16], 10.0, rtol=1e-6)
-    np.testing.assert_array_equal(np.delete(filled.ranges_m, [14, 15]), np.delete(scan.ranges_m, [14, 15]))
-    assert np.allclose(np.hypot(*filled.points_velo[:, :2].T), filled.ranges_m, rtol=1e-5)
-    kept = study.fill_see_through(scan, 0.1)       # the opening is wider than 0.1 m: kept
-    np.testing.assert_array_equal(kept.ranges_m, scan.ranges_m)

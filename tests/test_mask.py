@@ -90,6 +90,43 @@ def test_range_jump_splits_surfaces():
     assert len(width) == pytest.approx(bin_px, abs=2)
 
 
+def test_see_through_returns_are_drawn_at_the_near_object():
+    """A car 10 m ahead seen through its windows: 2 far returns (0.13 m at 10 m) between returns
+    on the car. The mask draws them at the car's depth, not the far wall's; the paper's mask
+    (see_through_m = 0) and an opening wider than see_through_m keep them where they are."""
+    calib = kitti_calib()
+    r = np.full(ANGLES.shape, np.inf)
+    wall = np.abs(ANGLES) < math.radians(20)
+    r[wall] = 30.0 / np.cos(ANGLES[wall])                      # a far wall x = 30 m ...
+    c = int(np.argmin(np.abs(ANGLES)))
+    car = np.arange(c - 6, c + 6)
+    r[car] = 10.0 / np.cos(ANGLES[car])                        # ... a car's rear x = 10 m ...
+    window = np.array([c - 1, c])
+    r[window] = 30.0 / np.cos(ANGLES[window])                  # ... seen through for two bins
+    scan = laser_scan_from_polar(ANGLES, r, PLANE_Z, source="extracted")
+    rows = np.flatnonzero(scan.valid)
+    moved = np.isin(rows, window)
+    # the window's columns: where the paper's mask draws the far wall inside the car's extent
+    paper = build_mask(scan, calib, MaskConfig(see_through_m=0.0))
+    filled = build_mask(scan, calib)
+    uv, _, _ = project(calib.K, transform_points(calib.T_cam2_velo, scan.points_velo[np.isin(rows, car)].astype(np.float64)))
+    row = int(np.round(uv[0, 1]))
+    inside = np.arange(int(np.ceil(uv[:, 0].min())), int(np.floor(uv[:, 0].max())) + 1)
+    cols = inside[paper.depth_m[row, inside] > 25.0]
+    assert len(cols) >= 3
+    np.testing.assert_allclose(filled.depth_m[row, inside], wall_depth(calib, 10.0)[row, inside], rtol=1e-3)
+    # the car's band is one segment now, its boundaries at the car
+    assert len(np.unique(filled.segment_id[np.isin(rows, car)])) == 1
+    np.testing.assert_allclose(np.hypot(*filled.lower_velo[moved, :2].T), 10.0 / np.cos(ANGLES[window]), rtol=1e-4)
+    # outside the car's columns it is the paper's mask to the last bit
+    other = np.ones(calib.width, dtype=bool)
+    other[inside.min() - 10:inside.max() + 11] = False
+    np.testing.assert_array_equal(filled.depth_m[:, other], paper.depth_m[:, other])
+    # an opening of 0.13 m is kept where see_through_m is 0.1 m
+    kept = build_mask(scan, calib, MaskConfig(see_through_m=0.1))
+    np.testing.assert_array_equal(kept.depth_m, paper.depth_m)
+
+
 def test_nearest_surface_wins_where_bands_overlap():
     calib = kitti_calib(320, 96)
     K = calib.K
@@ -134,6 +171,8 @@ def test_config_is_validated():
         MaskConfig(below_m=-1.0)
     with pytest.raises(ConfigError):
         MaskConfig(max_gap_deg=0.0)
+    with pytest.raises(ConfigError):
+        MaskConfig(see_through_m=-0.1)
 
 
 def test_boundaries_follow_the_config():

@@ -13,6 +13,12 @@ surface between the two points). Each segment is extended by half a bin at both 
 an isolated point covers its bin's width. Where bands overlap, the nearest surface wins
 (z-buffer minimum).
 
+One departure from the paper (``MaskConfig.see_through_m``; 0 gives the paper's mask): a planar
+laser at 1.2 m passes through the windows of the car ahead and through narrow gaps in a near
+object, and the band would paint the far return over the near object's body. A run of returns
+farther than the returns on both its sides, where those agree with each other and the run spans
+at most ``see_through_m`` at their range, is drawn at their range (interpolated in 1/r) instead.
+
 Everything is vectorised: segments -> (column, pair) items -> pixel runs -> ``np.minimum.at``.
 """
 
@@ -50,13 +56,22 @@ class MaskConfig:
     """Absolute part of the range-jump threshold (metres)."""
     end_caps: bool = True
     """Extend each segment by half a bin at both ends (an isolated point then covers its bin)."""
+    see_through_m: float = 0.3
+    """Widest run of far returns between two agreeing nearer ones that is drawn at their range
+    (metres at that range; module docstring); 0 draws every return where it is (the paper)."""
 
     def __post_init__(self) -> None:
         if self.below_m < 0 or self.above_m < 0 or self.below_m + self.above_m <= 0:
             raise ConfigError(f"mask needs below_m, above_m >= 0 with a positive sum, got "
                               f"{self.below_m}, {self.above_m}")
-        if self.max_gap_deg <= 0 or self.jump_rel < 0 or self.jump_abs_m < 0:
-            raise ConfigError("mask max_gap_deg must be positive and jump thresholds non-negative")
+        if self.max_gap_deg <= 0 or self.jump_rel < 0 or self.jump_abs_m < 0 or self.see_through_m < 0:
+            raise ConfigError("mask max_gap_deg must be positive, jump thresholds and see_through_m non-negative")
+
+
+SEE_THROUGH_RATIO = 1.2
+"""A see-through run is at least this many times as far as the farther of its two sides."""
+SEE_THROUGH_AGREE_REL, SEE_THROUGH_AGREE_ABS_M = 0.2, 0.5
+"""Its two sides agree when their ranges differ by at most ``rel * min(range) + abs``."""
 
 
 def _scan_order(scan: LaserScan) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
@@ -77,6 +92,54 @@ def _scan_order(scan: LaserScan) -> tuple[np.ndarray, np.ndarray, float, np.ndar
     return pts[order], az[order], bin_w, order
 
 
+def _joined(r: np.ndarray, az: np.ndarray, bin_w: float, config: MaskConfig) -> np.ndarray:
+    """(M-1,) bool: scan neighbours j, j+1 (ascending azimuth ``az``, ranges ``r``) lie on one
+    surface: no angular gap beyond ``max_gap_deg`` and a range step within
+    ``jump_rel * min(range) * (gap / bin width) + jump_abs_m``."""
+    gap = np.diff(az)
+    allowed = config.jump_rel * np.minimum(r[:-1], r[1:]) * np.maximum(gap / max(bin_w, 1e-9), 1.0) + config.jump_abs_m
+    return (gap <= math.radians(config.max_gap_deg)) & (np.abs(np.diff(r)) <= allowed)
+
+
+def fill_see_through(pts: np.ndarray, az: np.ndarray, bin_w: float, config: MaskConfig) -> tuple[np.ndarray, int]:
+    """Scan points with see-through runs (module docstring) moved to the range of their sides.
+
+    Args:
+        pts: (M, 3) hit points in ascending azimuth ``az`` (M,), Velodyne frame; ``bin_w`` the bin
+            width (rad).
+    Returns:
+        ``(points, n)``: (M, 3) float64 copy with the runs' points moved along their rays (azimuth
+        and height kept), and how many points moved.
+    """
+    pts = np.array(pts, dtype=np.float64)
+    r0 = np.hypot(pts[:, 0], pts[:, 1])
+    r = r0.copy()
+    if config.see_through_m <= 0 or len(r) < 3:
+        return pts, 0
+    max_gap = math.radians(config.max_gap_deg)
+    for _ in range(len(r)):                          # a filled run joins its sides: look again
+        starts = np.flatnonzero(np.r_[True, ~_joined(r, az, bin_w, config)])
+        ends = np.r_[starts[1:] - 1, len(r) - 1]
+        s, e = starts[1:-1], ends[1:-1]               # runs with a neighbour on both sides
+        left, right = r[s - 1], r[e + 1]
+        near = np.maximum(left, right)
+        fill = ((az[s] - az[s - 1] <= max_gap) & (az[e + 1] - az[e] <= max_gap)
+                & (np.abs(left - right) <= SEE_THROUGH_AGREE_REL * np.minimum(left, right) + SEE_THROUGH_AGREE_ABS_M)
+                & (np.minimum.reduceat(r, starts)[1:-1] >= SEE_THROUGH_RATIO * near)
+                & ((az[e + 1] - az[s - 1]) * near <= config.see_through_m))
+        if not fill.any():
+            break
+        s, e, left, right = s[fill], e[fill], left[fill], right[fill]
+        n = e - s + 1
+        k = np.repeat(s, n) + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))   # the runs' points
+        a0, a1 = np.repeat(az[s - 1], n), np.repeat(az[e + 1], n)
+        t = (az[k] - a0) / (a1 - a0)
+        r[k] = 1.0 / ((1.0 - t) / np.repeat(left, n) + t / np.repeat(right, n))
+    moved = r != r0
+    pts[moved, :2] *= (r[moved] / r0[moved])[:, None]
+    return pts, int(moved.sum())
+
+
 def _segments(pts: np.ndarray, az: np.ndarray, front: np.ndarray, bin_w: float,
               config: MaskConfig) -> np.ndarray:
     """(M,) int32 segment id per point (ascending along the scan), -1 where not ``front``."""
@@ -84,12 +147,7 @@ def _segments(pts: np.ndarray, az: np.ndarray, front: np.ndarray, bin_w: float,
     seg = np.full(m, -1, dtype=np.int32)
     if m == 0 or not front.any():
         return seg
-    r = np.hypot(pts[:, 0], pts[:, 1])
-    gap = np.diff(az)
-    rmin = np.minimum(r[:-1], r[1:])
-    allowed = config.jump_rel * rmin * np.maximum(gap / max(bin_w, 1e-9), 1.0) + config.jump_abs_m
-    join = (front[:-1] & front[1:] & (gap <= math.radians(config.max_gap_deg))
-            & (np.abs(np.diff(r)) <= allowed))
+    join = front[:-1] & front[1:] & _joined(np.hypot(pts[:, 0], pts[:, 1]), az, bin_w, config)
     starts = np.ones(m, dtype=bool)
     starts[1:] = ~join
     ids = np.cumsum(starts & front) - 1
@@ -208,6 +266,8 @@ def _build(scan: LaserScan, calib: Calibration, config: MaskConfig, *, want_sour
         return empty("laser scan is empty (no returns): all-zero mask")
 
     pts, az, bin_w, order = _scan_order(scan)
+    pts, _ = fill_see_through(pts, az, bin_w, config)
+    lower[order, :2] = upper[order, :2] = pts[:, :2]    # the boundaries of moved points move with them
     T = calib.T_cam2_velo
     cam = transform_points(T, pts)
     low_v = pts.copy()
@@ -286,8 +346,9 @@ def build_mask(scan: LaserScan, calib: Calibration, config: MaskConfig = MaskCon
 
     Returns:
         :class:`Mask3D` whose ``depth_m`` is (H, W) float32 camera z of the laser point drawn at
-        each pixel (0 elsewhere), with per-laser-point boundaries in 3D and in pixels and the
-        segment each point was joined into. An empty scan or one with nothing in front of the
-        camera gives an all-zero mask and a line in ``diagnostics``.
+        each pixel (a see-through point at its sides' range; 0 elsewhere), with per-laser-point
+        boundaries in 3D and in pixels and the segment each point was joined into. An empty scan
+        or one with nothing in front of the camera gives an all-zero mask and a line in
+        ``diagnostics``.
     """
     return _build(scan, calib, config, want_source=False)[0]
