@@ -115,6 +115,8 @@ def test_see_through_returns_are_drawn_at_the_near_object():
     cols = inside[paper.depth_m[row, inside] > 25.0]
     assert len(cols) >= 3
     np.testing.assert_allclose(filled.depth_m[row, inside], wall_depth(calib, 10.0)[row, inside], rtol=1e-3)
+    np.testing.assert_array_equal(filled.see_through, moved)
+    assert not paper.see_through.any()
     # the car's band is one segment now, its boundaries at the car
     assert len(np.unique(filled.segment_id[np.isin(rows, car)])) == 1
     np.testing.assert_allclose(np.hypot(*filled.lower_velo[moved, :2].T), 10.0 / np.cos(ANGLES[window]), rtol=1e-4)

@@ -101,21 +101,22 @@ def _joined(r: np.ndarray, az: np.ndarray, bin_w: float, config: MaskConfig) -> 
     return (gap <= math.radians(config.max_gap_deg)) & (np.abs(np.diff(r)) <= allowed)
 
 
-def fill_see_through(pts: np.ndarray, az: np.ndarray, bin_w: float, config: MaskConfig) -> tuple[np.ndarray, int]:
+def fill_see_through(pts: np.ndarray, az: np.ndarray, bin_w: float, config: MaskConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Scan points with see-through runs (module docstring) moved to the range of their sides.
 
     Args:
         pts: (M, 3) hit points in ascending azimuth ``az`` (M,), Velodyne frame; ``bin_w`` the bin
             width (rad).
     Returns:
-        ``(points, n)``: (M, 3) float64 copy with the runs' points moved along their rays (azimuth
-        and height kept), and how many points moved.
+        ``(points, moved)``: (M, 3) float64 copy with the runs' points moved along their rays
+        (azimuth and height kept), and the (M,) bool of the points that moved.
     """
     pts = np.array(pts, dtype=np.float64)
     r0 = np.hypot(pts[:, 0], pts[:, 1])
     r = r0.copy()
     if config.see_through_m <= 0 or len(r) < 3:
-        return pts, 0
+        return pts, np.zeros(len(r), dtype=bool)
     max_gap = math.radians(config.max_gap_deg)
     for _ in range(len(r)):                          # a filled run joins its sides: look again
         starts = np.flatnonzero(np.r_[True, ~_joined(r, az, bin_w, config)])
@@ -137,7 +138,7 @@ def fill_see_through(pts: np.ndarray, az: np.ndarray, bin_w: float, config: Mask
         r[k] = 1.0 / ((1.0 - t) / np.repeat(left, n) + t / np.repeat(right, n))
     moved = r != r0
     pts[moved, :2] *= (r[moved] / r0[moved])[:, None]
-    return pts, int(moved.sum())
+    return pts, moved
 
 
 def _segments(pts: np.ndarray, az: np.ndarray, front: np.ndarray, bin_w: float,
@@ -259,15 +260,18 @@ def _build(scan: LaserScan, calib: Calibration, config: MaskConfig, *, want_sour
         nan_uv = np.full((m, 2), np.nan, dtype=np.float32)
         mask = Mask3D(depth_m=np.zeros((H, W), dtype=np.float32), lower_velo=lower.astype(np.float32),
                       upper_velo=upper.astype(np.float32), lower_uv=nan_uv, upper_uv=nan_uv.copy(),
-                      segment_id=np.full(m, -1, dtype=np.int32), diagnostics=diagnostics)
+                      segment_id=np.full(m, -1, dtype=np.int32), see_through=np.zeros(m, dtype=bool),
+                      diagnostics=diagnostics)
         return mask, (np.full((H, W), -1, dtype=np.int32) if want_source else None)
 
     if m == 0:
         return empty("laser scan is empty (no returns): all-zero mask")
 
     pts, az, bin_w, order = _scan_order(scan)
-    pts, _ = fill_see_through(pts, az, bin_w, config)
+    pts, moved = fill_see_through(pts, az, bin_w, config)
     lower[order, :2] = upper[order, :2] = pts[:, :2]    # the boundaries of moved points move with them
+    see_through = np.zeros(m, dtype=bool)
+    see_through[order] = moved
     T = calib.T_cam2_velo
     cam = transform_points(T, pts)
     low_v = pts.copy()
@@ -324,7 +328,7 @@ def _build(scan: LaserScan, calib: Calibration, config: MaskConfig, *, want_sour
     inv[order] = np.arange(m)
     mask = Mask3D(depth_m=depth, lower_velo=lower.astype(np.float32), upper_velo=upper.astype(np.float32),
                   lower_uv=uv_l[inv].astype(np.float32), upper_uv=uv_u[inv].astype(np.float32),
-                  segment_id=seg[inv], diagnostics=diagnostics)
+                  segment_id=seg[inv], see_through=see_through, diagnostics=diagnostics)
     source = None
     if src_sorted is not None:
         source = np.where(src_sorted >= 0, order[np.maximum(src_sorted, 0)], -1).astype(np.int32)

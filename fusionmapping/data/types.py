@@ -192,6 +192,9 @@ class Mask3D:
     """(M, 2) float32 projected upper boundary (pixels); NaN where behind the camera."""
     segment_id: np.ndarray
     """(M,) int32 surface segment of each boundary point (-1: not in front of the camera)."""
+    see_through: np.ndarray | None = None
+    """(M,) bool: laser points seen through a near object, drawn (and bounded) at the range of
+    the returns beside them (``MaskConfig.see_through_m``); None in a mask made elsewhere."""
     diagnostics: list[str] = field(default_factory=list)
     """Human-readable notes, e.g. ``"no laser points in front of the camera"``."""
 
