@@ -92,8 +92,9 @@ def test_range_jump_splits_surfaces():
 
 def test_see_through_returns_are_drawn_at_the_near_object():
     """A car 10 m ahead seen through its windows: 2 far returns (0.13 m at 10 m) between returns
-    on the car. The mask draws them at the car's depth, not the far wall's; the paper's mask
-    (see_through_m = 0) and an opening wider than see_through_m keep them where they are."""
+    on the car. With see_through_m = 0.3 m the mask draws them at the car's depth, not the far
+    wall's; the paper's mask (the default, 0) and an opening wider than see_through_m keep them
+    where they are."""
     calib = kitti_calib()
     r = np.full(ANGLES.shape, np.inf)
     wall = np.abs(ANGLES) < math.radians(20)
@@ -107,8 +108,8 @@ def test_see_through_returns_are_drawn_at_the_near_object():
     rows = np.flatnonzero(scan.valid)
     moved = np.isin(rows, window)
     # the window's columns: where the paper's mask draws the far wall inside the car's extent
-    paper = build_mask(scan, calib, MaskConfig(see_through_m=0.0))
-    filled = build_mask(scan, calib)
+    paper = build_mask(scan, calib)
+    filled = build_mask(scan, calib, MaskConfig(see_through_m=0.3))
     uv, _, _ = project(calib.K, transform_points(calib.T_cam2_velo, scan.points_velo[np.isin(rows, car)].astype(np.float64)))
     row = int(np.round(uv[0, 1]))
     inside = np.arange(int(np.ceil(uv[:, 0].min())), int(np.floor(uv[:, 0].max())) + 1)

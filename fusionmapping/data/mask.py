@@ -13,11 +13,11 @@ surface between the two points). Each segment is extended by half a bin at both 
 an isolated point covers its bin's width. Where bands overlap, the nearest surface wins
 (z-buffer minimum).
 
-One departure from the paper (``MaskConfig.see_through_m``; 0 gives the paper's mask): a planar
-laser at 1.2 m passes through the windows of the car ahead and through narrow gaps in a near
-object, and the band would paint the far return over the near object's body. A run of returns
-farther than the returns on both its sides, where those agree with each other and the run spans
-at most ``see_through_m`` at their range, is drawn at their range (interpolated in 1/r) instead.
+An option beyond the paper, off by default (``MaskConfig.see_through_m``): a planar laser at
+1.2 m passes through the windows of the car ahead and through narrow gaps in a near object, and
+the band paints the far return over the near object's body. With ``see_through_m > 0``, a run of
+returns farther than the returns on both its sides, where those agree with each other and the run
+spans at most ``see_through_m`` at their range, is drawn at their range (interpolated in 1/r).
 
 Everything is vectorised: segments -> (column, pair) items -> pixel runs -> ``np.minimum.at``.
 """
@@ -56,7 +56,7 @@ class MaskConfig:
     """Absolute part of the range-jump threshold (metres)."""
     end_caps: bool = True
     """Extend each segment by half a bin at both ends (an isolated point then covers its bin)."""
-    see_through_m: float = 0.3
+    see_through_m: float = 0.0
     """Widest run of far returns between two agreeing nearer ones that is drawn at their range
     (metres at that range; module docstring); 0 draws every return where it is (the paper)."""
 
