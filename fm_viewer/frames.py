@@ -109,8 +109,6 @@ class SceneFrame:
     """(L,) float32 their camera depth: the sparse projected-LiDAR depth, for the error panel and picking."""
     laser_velo: np.ndarray
     """(M, 3) float32 laser hits."""
-    laser_see_through: np.ndarray
-    """(M,) bool: hits the 3D-Mask drew at a near object's range (``Mask3D.see_through``)."""
     laser_source: str
     mask_lower: np.ndarray
     """(S, 2, 3) float32 line segments of the lower boundary L_l."""
@@ -360,8 +358,6 @@ class FrameSource:
             lidar=lidar, lidar_uv=np.stack([lu, lv], axis=1).astype(np.int32),
             lidar_z=lidar_depth[lv, lu].astype(np.float32),
             laser_velo=np.asarray(laser.points_velo, dtype=np.float32).reshape(-1, 3), laser_source=laser.source,
-            laser_see_through=(np.zeros(laser.num_hits, dtype=bool) if mask.see_through is None
-                               else np.asarray(mask.see_through, dtype=bool)),
             mask_lower=boundary_segments(mask.lower_velo, mask.segment_id),
             mask_upper=boundary_segments(mask.upper_velo, mask.segment_id),
             map_cloud=map_cloud, map_source=map_source, overlay=overlay, overlay_jpeg=P.encode_jpeg(overlay),

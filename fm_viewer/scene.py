@@ -33,7 +33,6 @@ logger = logging.getLogger(__name__)
 FIXED_RGB: dict[str, tuple[int, int, int]] = {
     "lidar": (175, 175, 175),
     "laser": (0, 230, 255),
-    "laser_see_through": (255, 215, 0),   # laser hits the 3D-Mask drew at a near object's range
     "mask_lower": P.LOWER_RGB,
     "mask_upper": P.UPPER_RGB,
     "pl_hat": (70, 130, 255),       # the paper's figures: prediction in blue ...
@@ -269,9 +268,8 @@ class SceneLayers:
         else:
             self._hide("lidar")
         if vis["laser"]:
-            cols = np.where(sf.laser_see_through[:, None], np.asarray(FIXED_RGB["laser_see_through"], np.uint8),
-                            np.asarray(FIXED_RGB["laser"], np.uint8)).astype(np.uint8)
-            self._set_cloud("laser", sf.laser_velo, cols, ps * SIZE_FACTOR["laser"], None)
+            self._set_cloud("laser", sf.laser_velo, np.asarray(FIXED_RGB["laser"], np.uint8),
+                            ps * SIZE_FACTOR["laser"], None)
         else:
             self._hide("laser")
         for name, segs in (("mask_lower", sf.mask_lower), ("mask_upper", sf.mask_upper)):

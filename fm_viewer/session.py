@@ -143,7 +143,6 @@ def frame_record(result: "FusionResult") -> dict[str, Any]:
                 for k, v in result.metrics.as_dict().items()})
     row["num_points_hat"] = int(len(result.pl_hat_velo))
     row["mask_coverage"] = float(result.mask.coverage)
-    row["mask_see_through"] = 0 if result.mask.see_through is None else int(result.mask.see_through.sum())
     row["laser_hits"] = int(result.laser.num_hits)
     row["has_local_map"] = result.local_map is not None
     row["notes"] = [str(n) for n in result.notes]

@@ -16,7 +16,6 @@ from _session_data import NUM_FRAMES, SEQ_ID
 from viewer_helpers import REFINE_DZ_M, all_computed, free_port, synthetic_root, tiny_checkpoints
 
 from fm_viewer.app import AppConfig, ViewerApp
-from fm_viewer.scene import FIXED_RGB
 from fm_viewer.state import NO_MODEL, FrameKey, Thresholds, assign
 
 
@@ -80,10 +79,6 @@ def test_scene_holds_the_layers_of_the_current_frame(model_app):
     m = bundle.model
     np.testing.assert_array_equal(sc.clouds["pl_hat"].points, m.hat.points_velo)
     np.testing.assert_array_equal(sc.clouds["laser"].points, bundle.scene.laser_velo)
-    see_through = bundle.scene.laser_see_through                  # hits the mask drew nearer: their own colour
-    assert see_through.shape == (len(bundle.scene.laser_velo),)
-    np.testing.assert_array_equal(sc.clouds["laser"].colors, np.where(
-        see_through[:, None], FIXED_RGB["laser_see_through"], FIXED_RGB["laser"]).astype(np.uint8))
     np.testing.assert_array_equal(sc.clouds["map"].points, bundle.scene.map_cloud.points_velo)
     # tilde PL_t is what F_refine made of hat PL_t: this checkpoint lifts every point by REFINE_DZ_M
     # (the tilde layer leaves out the points the highlight layers draw; rows say which are shown)
