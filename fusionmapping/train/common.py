@@ -174,6 +174,30 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def open_run(run_dir: Path | None, default_name: str, *, resume: bool, kind: str, config: Any,
+             must_match: tuple[str, ...]) -> tuple[Path, Path, Any]:
+    """``(run folder, its checkpoints/last.pt, the checkpoint to resume or None)``.
+
+    ``run_dir`` None is ``sessions/<default_name>``. A run folder that already holds a checkpoint
+    is continued only with ``resume`` (never overwritten), and only with a ``config`` that agrees
+    with the saved one in ``must_match`` (:func:`check_resumable`); ``kind`` is the checkpoint
+    kind the run writes."""
+    from ..checkpoint import load_checkpoint
+
+    run_dir = Path(run_dir) if run_dir is not None else Path("sessions") / default_name
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    if not resume:
+        if ckpt_path.exists():
+            raise ConfigError(f"{ckpt_path}: the run folder already has a checkpoint; pass --resume to "
+                              "continue it or choose another --run-dir")
+        return run_dir, ckpt_path, None
+    if not ckpt_path.is_file():
+        raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
+    ckpt = load_checkpoint(ckpt_path, kind=kind)
+    check_resumable(ckpt.extra.get("train_config"), config, must_match, ckpt_path)
+    return run_dir, ckpt_path, ckpt
+
+
 def check_resumable(saved: dict[str, Any] | None, config: Any, keys: tuple[str, ...], path: Path) -> None:
     """Refuse to resume the run whose saved config is ``saved`` with a ``config`` that differs in
     one of ``keys``. A sub-config option the saved run lacks (one added to the code after the run

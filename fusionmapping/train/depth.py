@@ -55,9 +55,9 @@ from .common import (
     barrier,
     batch_indices,
     camera_poses,
-    check_resumable,
     init_distributed,
     jsonable,
+    open_run,
     open_training_sources,
     replicas_in_sync,
     seed_everything,
@@ -233,7 +233,8 @@ def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarr
 def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, report) -> TrainResult:
     say = report if dist.is_main else (lambda _msg: None)
     seed_everything(config.seed)
-    run_dir, ckpt_path, ckpt = _open_run(config)
+    run_dir, ckpt_path, ckpt = open_run(config.run_dir, f"train-depth-{config.model.fusion}", resume=config.resume,
+                                        kind=DEPTH_CHECKPOINT_KIND, config=config, must_match=_RESUME_MUST_MATCH)
     model, optimizer, start = _build_model(config, dist, ckpt)  # first: a wrong checkpoint fails fast
     dataset = _build_dataset(config, dist, sequence, poses, mask_fn, say)
     if ckpt is not None:
@@ -297,24 +298,6 @@ def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, repor
     barrier(dist)
     return TrainResult(run_dir=run_dir, checkpoint=ckpt_path, start_step=start, final_step=step,
                        losses=losses, ms_per_step=ms, gflops_per_step=gflops)
-
-
-def _open_run(config: TrainDepthConfig):
-    """``(run_dir, checkpoint path, checkpoint to resume or None)``, refusing to clobber a run."""
-    from ..checkpoint import load_checkpoint
-
-    run_dir = Path(config.run_dir) if config.run_dir is not None else Path("sessions") / f"train-depth-{config.model.fusion}"
-    ckpt_path = run_dir / "checkpoints" / "last.pt"
-    if not config.resume:
-        if ckpt_path.exists():
-            raise ConfigError(f"{ckpt_path}: the run folder already has a checkpoint; pass --resume to "
-                              "continue it or choose another --run-dir")
-        return run_dir, ckpt_path, None
-    if not ckpt_path.is_file():
-        raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
-    ckpt = load_checkpoint(ckpt_path, kind=DEPTH_CHECKPOINT_KIND)
-    check_resumable(ckpt.extra.get("train_config"), config, _RESUME_MUST_MATCH, ckpt_path)
-    return run_dir, ckpt_path, ckpt
 
 
 def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn,

@@ -73,9 +73,9 @@ from .common import (
     DataConfig,
     barrier,
     batch_indices,
-    check_resumable,
     init_distributed,
     jsonable,
+    open_run,
     open_training_sources,
     replicas_in_sync,
     seed_everything,
@@ -435,7 +435,6 @@ def train_refine(config: TrainRefineConfig, *, sequence=None, poses_world_velo: 
 def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> TrainRefineResult:
     from tqdm import tqdm
 
-    from ..checkpoint import load_checkpoint
     from ..models.depth import load_depth_checkpoint
 
     if config.threads is not None:
@@ -445,17 +444,8 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     depth_net = load_depth_checkpoint(config.depth_ckpt)[0].fold_batchnorm()   # F_est only predicts here
     variant = depth_net.config.fusion
     resolution = [depth_net.config.height, depth_net.config.width]
-    run_dir = Path(config.run_dir) if config.run_dir is not None else Path("sessions") / f"train-refine-{variant}"
-    ckpt_path = run_dir / "checkpoints" / "last.pt"
-    ckpt = None
-    if config.resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(f"{ckpt_path}: nothing to resume (no checkpoint); drop --resume to start a run")
-        ckpt = load_checkpoint(ckpt_path, kind=REFINE_CHECKPOINT_KIND)
-        check_resumable(ckpt.extra.get("train_config"), config, _RESUME_MUST_MATCH, ckpt_path)
-    elif ckpt_path.exists():
-        raise ConfigError(f"{ckpt_path}: the run folder already has a checkpoint; pass --resume to "
-                          "continue it or choose another --run-dir")
+    run_dir, ckpt_path, ckpt = open_run(config.run_dir, f"train-refine-{variant}", resume=config.resume,
+                                        kind=REFINE_CHECKPOINT_KIND, config=config, must_match=_RESUME_MUST_MATCH)
 
     if sequence is None:
         if not dist.is_main:
