@@ -14,11 +14,14 @@ Everything here is deterministic given the ``numpy.random.Generator`` passed in.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from .synth_mesh import MeshBuilder, SceneMesh
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 # --------------------------------------------------------------------------------------------
 # Trajectories
@@ -110,6 +113,8 @@ LANE_OFFSET_M = -1.75
 """The ego vehicle drives the centre of the right lane."""
 KERB_M = 0.12
 """Kerb (and sidewalk) height above the road."""
+FACADE_MATERIALS = ("plaster", "brick", "concrete_panel", "plaster", "brick")
+"""Facade materials a building draws from (plaster and brick twice as likely)."""
 
 
 def _urban_centreline(rng: np.random.Generator, back_m: float, ahead_m: float, ds: float = 0.1) -> tuple[Path2D, int]:
@@ -155,20 +160,70 @@ def _min_dist_to_path(tree, pts: np.ndarray) -> np.ndarray:
     return d
 
 
+@dataclass
+class _Street:
+    """What the parts of an urban scene are laid out along: the path (arc length ``s_lo`` to
+    ``s_hi``), a kd-tree of its points, each side's sidewalk width (side -1 right, +1 left), the
+    mesh being built and the object counts for synth.json."""
+
+    path: Path2D
+    tree: cKDTree
+    b: MeshBuilder
+    sidewalk_w: dict[int, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=lambda: {"buildings": 0, "cars": 0, "trees": 0, "poles": 0,
+                                                             "signs": 0, "fences": 0})
+
+    @property
+    def s_lo(self) -> float:
+        return float(self.path.s[0])
+
+    @property
+    def s_hi(self) -> float:
+        return float(self.path.s[-1])
+
+    def clear_of_road(self, pts: np.ndarray, margin: float) -> bool:
+        """Every point of ``pts`` (N, 2) lies at least ``margin`` from the path."""
+        return bool(_min_dist_to_path(self.tree, pts).min() >= margin)
+
+
 def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_mps: float = 10.0) -> Scene:
     """A street along a smooth path with turns: road, lane markings, kerbs, sidewalks, facades
-    (varied, with gaps), parked cars, street lamps, traffic signs, trees, fences."""
+    (varied, with gaps), parked cars, street lamps, traffic signs, trees, fences. The parts are
+    laid out in this order from one generator, so a scene is its seed."""
     from scipy.spatial import cKDTree
 
     # Drive distance (a little generous: the speed profile is <= 1.1 * speed_mps).
     drive_m = num_frames * dt * speed_mps * 1.15 + 5.0
     back_m, ahead_m = 70.0, drive_m + 140.0
     path, turns = _urban_centreline(rng, back_m, ahead_m)
-    tree = cKDTree(path.xy[::5])
-    s_lo, s_hi = path.s[0], path.s[-1]
-    b = MeshBuilder()
+    street = _Street(path, cKDTree(path.xy[::5]), MeshBuilder())
+    _road(street, rng)
+    _buildings(street, rng)
+    _back_row(street, rng)
+    _parked_cars(street, rng)
+    _street_furniture(street, rng)
+    mesh = street.b.build()
 
-    # -- road surface, markings, kerbs, sidewalks, verges (ribbons along the path) --------------
+    # -- trajectory --------------------------------------------------------------------------------
+    phase = rng.uniform(0, 2 * np.pi)
+    wavelength = rng.uniform(90.0, 160.0)
+
+    def speed(s: float, t: float) -> float:
+        k = abs(float(path.curvature_at(s + 4.0)))  # look ahead: slow into the bends
+        return speed_mps * (1.0 + 0.06 * np.sin(2 * np.pi * s / wavelength + phase)) / (1.0 + 6.0 * k)
+
+    s_frames = integrate_speed(speed, 0.0, num_frames, dt)
+    xy = path.offset(s_frames, LANE_OFFSET_M)
+    yaw = path.at(s_frames)[1]
+    poses = np.stack([_pose(p, y) for p, y in zip(xy, yaw)])
+    info = {"path_length_m": float(s_frames[-1] - s_frames[0]), "turns_in_scene": turns, **street.counts,
+            "num_triangles": mesh.num_triangles, "num_surfaces": len(mesh.surfaces)}
+    return Scene(mesh=mesh, poses_world_base=poses, lighting="sun", info=info)
+
+
+def _road(street: _Street, rng: np.random.Generator) -> None:
+    """Road surface, lane markings, kerbs, sidewalks and verges (ribbons along the path), the ground."""
+    b, path, s_lo, s_hi, sidewalk_w = street.b, street.path, street.s_lo, street.s_hi, street.sidewalk_w
     st = np.arange(s_lo, s_hi, 1.0)
 
     def line(d: float, z: float) -> np.ndarray:
@@ -176,7 +231,7 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
 
     road = b.surface("road")
     b.strip(line(-ROAD_HALF_M, 0.0), line(ROAD_HALF_M, 0.0), "asphalt", road)
-    sidewalk_w = {side: rng.uniform(2.5, 4.0) for side in (-1, 1)}
+    sidewalk_w.update({side: rng.uniform(2.5, 4.0) for side in (-1, 1)})
     for side in (-1, 1):
         kerb = b.surface("kerb")
         b.strip(line(side * ROAD_HALF_M, 0.0), line(side * ROAD_HALF_M, KERB_M), "kerb", kerb)
@@ -200,13 +255,11 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
         right = np.c_[path.offset(ss, 0.07), np.full(4, 0.004)]
         b.strip(left, right, "lane_marking", marking)
 
-    counts = {"buildings": 0, "cars": 0, "trees": 0, "poles": 0, "signs": 0, "fences": 0}
 
-    def clear_of_road(pts: np.ndarray, margin: float) -> bool:
-        return bool(_min_dist_to_path(tree, pts).min() >= margin)
-
-    # -- buildings ----------------------------------------------------------------------------
-    facade_mats = ["plaster", "brick", "concrete_panel", "plaster", "brick"]
+def _buildings(street: _Street, rng: np.random.Generator) -> None:
+    """The street's facades: blocks of varied size, material and relief, with gaps (alleys, fences)."""
+    b, path, s_lo, s_hi, sidewalk_w, counts, clear_of_road = (
+        street.b, street.path, street.s_lo, street.s_hi, street.sidewalk_w, street.counts, street.clear_of_road)
     for side in (-1, 1):
         s = s_lo + rng.uniform(0, 5)
         while s < s_hi - 5:
@@ -250,7 +303,7 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
             else:
                 s += length * along
                 continue
-            mat = facade_mats[rng.integers(len(facade_mats))]
+            mat = FACADE_MATERIALS[rng.integers(len(FACADE_MATERIALS))]
             tint = rng.uniform(0.75, 1.1, 3) if mat != "brick" else rng.uniform(0.85, 1.05, 3)
             bid = b.surface("building", tint=tint)
             uv = (rng.uniform(0, 3.0), 0.0)
@@ -293,7 +346,11 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
             counts["buildings"] += 1
             s += (length + (rng.uniform(0.0, 0.8) if rng.random() < 0.5 else 0.0)) * along
 
-    # -- a second row of blocks behind the street (skyline, far structure) -----------------------
+
+def _back_row(street: _Street, rng: np.random.Generator) -> None:
+    """A second row of blocks behind the street (skyline, far structure)."""
+    b, path, s_lo, s_hi, sidewalk_w, counts, clear_of_road = (
+        street.b, street.path, street.s_lo, street.s_hi, street.sidewalk_w, street.counts, street.clear_of_road)
     for side in (-1, 1):
         s = s_lo + rng.uniform(0, 10)
         while s < s_hi:
@@ -306,13 +363,16 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
             tng = np.array([np.cos(h), np.sin(h)])
             corners = np.stack([centre + tng * length / 2 * i + nrm * depth / 2 * j for i in (-1, 0, 1) for j in (-1, 1)])
             if clear_of_road(corners, ROAD_HALF_M + sidewalk_w[side] + 15.0):
-                mat = facade_mats[rng.integers(len(facade_mats))]
+                mat = FACADE_MATERIALS[rng.integers(len(FACADE_MATERIALS))]
                 b.box(centre, h, (length, depth, height), 0.0, mat, b.surface("building", tint=rng.uniform(0.7, 1.1, 3)),
                       (rng.uniform(0, 3.0), 0.0))
                 counts["buildings"] += 1
             s += length + rng.uniform(0.0, 6.0)
 
-    # -- parked cars ---------------------------------------------------------------------------
+
+def _parked_cars(street: _Street, rng: np.random.Generator) -> None:
+    """Cars parked along both kerbs."""
+    b, path, s_lo, s_hi, counts = street.b, street.path, street.s_lo, street.s_hi, street.counts
     car_colours = np.array([[0.9, 0.9, 0.92], [0.12, 0.12, 0.14], [0.55, 0.57, 0.6], [0.7, 0.1, 0.1],
                             [0.1, 0.2, 0.55], [0.2, 0.35, 0.25], [0.85, 0.75, 0.5]])
     for side in (-1, 1):
@@ -328,7 +388,10 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
             _car(b, rng, c, h, length, width, height, car_colours[rng.integers(len(car_colours))])
             counts["cars"] += 1
 
-    # -- street lamps, signs, trees --------------------------------------------------------------
+
+def _street_furniture(street: _Street, rng: np.random.Generator) -> None:
+    """Street lamps, traffic signs, trees and sidewalk furniture, kept apart from each other."""
+    b, path, s_lo, s_hi, sidewalk_w, counts = street.b, street.path, street.s_lo, street.s_hi, street.sidewalk_w, street.counts
     occupied: list[np.ndarray] = []
 
     def free(p: np.ndarray, r: float) -> bool:
@@ -399,24 +462,6 @@ def build_urban(rng: np.random.Generator, num_frames: int, dt: float, *, speed_m
                     occupied.append(c)
                     counts["furniture"] = counts.get("furniture", 0) + 1
             s0 += rng.uniform(6.0, 18.0)
-
-    mesh = b.build()
-
-    # -- trajectory --------------------------------------------------------------------------------
-    phase = rng.uniform(0, 2 * np.pi)
-    wavelength = rng.uniform(90.0, 160.0)
-
-    def speed(s: float, t: float) -> float:
-        k = abs(float(path.curvature_at(s + 4.0)))  # look ahead: slow into the bends
-        return speed_mps * (1.0 + 0.06 * np.sin(2 * np.pi * s / wavelength + phase)) / (1.0 + 6.0 * k)
-
-    s_frames = integrate_speed(speed, 0.0, num_frames, dt)
-    xy = path.offset(s_frames, LANE_OFFSET_M)
-    yaw = path.at(s_frames)[1]
-    poses = np.stack([_pose(p, y) for p, y in zip(xy, yaw)])
-    info = {"path_length_m": float(s_frames[-1] - s_frames[0]), "turns_in_scene": turns, **counts,
-            "num_triangles": mesh.num_triangles, "num_surfaces": len(mesh.surfaces)}
-    return Scene(mesh=mesh, poses_world_base=poses, lighting="sun", info=info)
 
 
 def _plate_u_offset(centre_xy, yaw: float, tile_m: float) -> float:
