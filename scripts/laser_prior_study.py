@@ -2,8 +2,9 @@
 
     python scripts/laser_prior_study.py ROOT:SEQ:A:B [--none-ckpt CKPT]
 
-Prints the laser-only depth's AbsRel (metric depth against the projected LiDAR, all pixels, as
-``fusionmapping eval`` scores it) on the frames of one source, and beside it:
+Prints the laser-only depth's AbsRel and RMSE (metric depth against the projected LiDAR, all
+pixels, frame-averaged: ``fusionmapping eval``'s Table I metrics) on the frames of one source, and
+beside it:
 
 - **see-through fill** (``MaskConfig.see_through_m``, :mod:`fusionmapping.data.mask`): a run of
   laser returns farther than the returns on both its sides, which agree with each other, and
@@ -31,7 +32,7 @@ from fusionmapping.data.laser_prior import laser_only_depth
 from fusionmapping.data.mask import MaskConfig, build_mask, build_mask_with_source
 from fusionmapping.data.types import LaserScan
 from fusionmapping.errors import ConfigError
-from fusionmapping.evaluation.metrics import project_lidar_depth
+from fusionmapping.evaluation.metrics import depth_metrics, mean_depth_metrics, project_lidar_depth
 from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.pipeline import Pipeline, PipelineConfig
 from fusionmapping.train.sources import development_frames, parse_source
@@ -83,19 +84,15 @@ def main(argv: list[str]) -> int:
     laser_pipe = Pipeline.laser_only(PipelineConfig(compute_metrics=False))
     none_pipe = (Pipeline.from_checkpoints(depth_ckpt=args.none_ckpt, config=PipelineConfig(compute_metrics=False))
                  if args.none_ckpt else None)
-    sums: dict[str, float] = {}
-    pixels = 0
+    rows: dict[str, list] = {}
     for i in frames:
         frame = seq[int(i)]
         scan = laser_pipe.laser_scan(frame, seq, [])
         ground = laser_pipe.ground_plane(seq, scan)
         gt = project_lidar_depth(frame.points_velo, frame.calib)
-        valid = (gt > 0) & (gt <= 80.0)
-        pixels += int(valid.sum())
 
         def score(row: str, depth: np.ndarray) -> None:
-            err = np.abs(np.clip(depth[valid], 1e-3, 80.0) - gt[valid]) / gt[valid]
-            sums[row] = sums.get(row, 0.0) + float(err.sum())
+            rows.setdefault(row, []).append(depth_metrics(depth, gt))
 
         md = build_mask(scan, frame.calib, PAPER).depth_m
         score("laser-only, the paper's 3D-Mask", laser_only_depth(md, frame.calib, ground))
@@ -112,9 +109,10 @@ def main(argv: list[str]) -> int:
             score("none", d)
             score("none x median(mask / none)", s * d)
             score("the same outside the 3D-Mask, laser inside", np.where(m, md, s * d))
-    print(f"{args.source}: {len(frames)} frames, AbsRel")
-    for row, total in sums.items():
-        print(f"  {row:48s} {total / pixels:.4f}")
+    print(f"{args.source}: {len(frames)} frames, AbsRel, RMSE (m)")
+    for row, per_frame in rows.items():
+        m = mean_depth_metrics(per_frame)
+        print(f"  {row:48s} {m.abs_rel:.4f}  {m.rmse:.3f}")
     return 0
 
 
