@@ -176,6 +176,42 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+@dataclass
+class _RowScores:
+    """One row's per-frame scores, gathered over the frames and averaged into its :class:`RowResult`."""
+
+    depth: dict[str, list] = field(default_factory=lambda: {"/".join(p): [] for p in PROTOCOLS_2D})
+    """``"<gt>/<region>/<scaling>"`` -> per-frame DepthMetrics (None where no pixel qualified)."""
+    emd: list = field(default_factory=list)
+    efs: list = field(default_factory=list)
+    emd_hat: list = field(default_factory=list)
+    efs_hat: list = field(default_factory=list)
+    long_tail: list = field(default_factory=list)
+    misaligned: list = field(default_factory=list)
+    ms: list = field(default_factory=list)
+
+    def add_depth(self, depth_m: np.ndarray, gts: dict[str, np.ndarray | None], outside_mask: np.ndarray) -> None:
+        """Every 2D protocol of one frame's (H, W) depth against its ground truths ``gts``."""
+        for gt_name, region, scaling in PROTOCOLS_2D:
+            gt = gts[gt_name]
+            if gt is None:
+                continue
+            pixels = {"all": None, "outside_mask": outside_mask, "inside_mask": ~outside_mask}[region]
+            self.depth[f"{gt_name}/{region}/{scaling}"].append(
+                depth_metrics(depth_m, gt, pixels, median_scaling=scaling == "median"))
+
+    def into(self, r: RowResult) -> None:
+        """The means over the frames, written into ``r``."""
+        for key, items in self.depth.items():
+            m = mean_depth_metrics(items)
+            r.metrics_2d[key] = m.as_dict() if m is not None else None
+        r.emd_m, r.efs_m2 = _mean(self.emd), _mean(self.efs)
+        r.emd_hat_m, r.efs_hat_m2 = _mean(self.emd_hat), _mean(self.efs_hat)
+        r.frames_3d = sum(v is not None for v in self.efs)
+        r.long_tail_frac, r.misaligned_frac = _mean(self.long_tail), _mean(self.misaligned)
+        r.ms_per_frame = _mean(self.ms)
+
+
 def evaluate(cfg: EvalConfig) -> dict:
     """Run the table; returns the JSON-able result (see the module docstring)."""
     import torch
@@ -214,9 +250,7 @@ def _evaluate(cfg: EvalConfig) -> dict:
         r.variant = pipes[s.name].variant
     map_pipe = Pipeline.laser_only(pcfg)   # builds Map_t once per frame for every row
 
-    per_row: dict[str, dict[str, list]] = {n: {"2d": {"/".join(p): [] for p in PROTOCOLS_2D}, "emd": [], "efs": [],
-                                               "emd_hat": [], "efs_hat": [], "lt": [], "ma": [], "ms": []}
-                                           for n in pipes}
+    scores = {name: _RowScores() for name in pipes}
     map_notes: list[str] = []
     skips = FrameSkips("eval", seq.name)
     iterator = frames
@@ -236,31 +270,23 @@ def _evaluate(cfg: EvalConfig) -> dict:
         gt_lidar = project_lidar_depth(frame.points_velo, frame.calib)
         gts = {"lidar": gt_lidar, "dense": frame.gt_depth_m}
         for name, pipe in pipes.items():
-            acc = per_row[name]
+            acc = scores[name]
             t0 = time.perf_counter()
             res = pipe.process(seq, i, local_map=lm, frame=frame)
-            acc["ms"].append((time.perf_counter() - t0) * 1e3)
-            outside = res.mask.depth_m <= 0
-            if name != "ef2+refine":
-                for gt_name, region, scaling in PROTOCOLS_2D:
-                    gt = gts[gt_name]
-                    key = f"{gt_name}/{region}/{scaling}"
-                    if gt is None:
-                        continue
-                    pixels = {"all": None, "outside_mask": outside, "inside_mask": ~outside}[region]
-                    acc["2d"][key].append(depth_metrics(res.depth_m, gt, pixels,
-                                                        median_scaling=scaling == "median"))
+            acc.ms.append((time.perf_counter() - t0) * 1e3)
+            if name != "ef2+refine":        # F_refine moves points, not the depth image: no 2D cells
+                acc.add_depth(res.depth_m, gts, res.mask.depth_m <= 0)
             if lm is None:
                 continue
             cloud = res.pl_tilde_velo if res.pl_tilde_velo is not None else res.pl_hat_velo
             c = cloud_metrics(cloud, lm.points_velo, cloud_cfg, frame.calib, compute_emd=not cfg.no_emd)
-            acc["emd"].append(c.emd_m)
-            acc["efs"].append(c.efs_m2)
+            acc.emd.append(c.emd_m)
+            acc.efs.append(c.efs_m2)
             if res.pl_tilde_velo is not None:
                 ch = cloud_metrics(res.pl_hat_velo, lm.points_velo, cloud_cfg, frame.calib,
                                    compute_emd=not cfg.no_emd)
-                acc["emd_hat"].append(ch.emd_m)
-                acc["efs_hat"].append(ch.efs_m2)
+                acc.emd_hat.append(ch.emd_m)
+                acc.efs_hat.append(ch.efs_m2)
                 errs = (res.errors_tilde if res.errors_tilde is not None
                         else point_errors(cloud, lm.points_velo, max_range_m=lm.crop_radius_m))
                 lt, ma = label_points(errs, cloud, res.pl_uv, res.band_score > pcfg.diagnostics.band_rel_residual,
@@ -268,23 +294,15 @@ def _evaluate(cfg: EvalConfig) -> dict:
             else:
                 lt, ma = res.long_tail, res.misaligned
             if len(cloud):
-                acc["lt"].append(float(lt.mean()))
-                acc["ma"].append(float(ma.mean()))
+                acc.long_tail.append(float(lt.mean()))
+                acc.misaligned.append(float(ma.mean()))
             for n_ in res.notes:
                 if n_ not in results[name].notes:
                     results[name].notes.append(n_)
 
     skips.require_some(len(frames) - skips.count, seq.data_dir)
-    for name, acc in per_row.items():
-        r = results[name]
-        for key, items in acc["2d"].items():
-            m = mean_depth_metrics(items)
-            r.metrics_2d[key] = m.as_dict() if m is not None else None
-        r.emd_m, r.efs_m2 = _mean(acc["emd"]), _mean(acc["efs"])
-        r.emd_hat_m, r.efs_hat_m2 = _mean(acc["emd_hat"]), _mean(acc["efs_hat"])
-        r.frames_3d = sum(v is not None for v in acc["efs"])
-        r.long_tail_frac, r.misaligned_frac = _mean(acc["lt"]), _mean(acc["ma"])
-        r.ms_per_frame = _mean(acc["ms"])
+    for name, acc in scores.items():
+        acc.into(results[name])
     return {
         "sequence": seq.name,
         "data_root": str(root),
