@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from typing import Callable
 
 # torch's OpenMP threads busy-wait by default, which on a small or shared CPU makes several
 # threads slower than one. Must be set before torch is imported.
@@ -38,10 +39,15 @@ def _usage() -> str:
 
 
 def run_subcommand(module_name: str, argv: list[str], prog: str) -> int:
-    """Import ``module_name`` and run its ``main(argv)``, mapping our errors to exit code 2."""
+    """Import ``module_name`` and run its ``main(argv)`` (:func:`run_main`)."""
+    return run_main(lambda: importlib.import_module(module_name).main(argv, prog=prog))
+
+
+def run_main(main: Callable[[], int | None]) -> int:
+    """Run ``main()``, mapping our errors to one line on stderr and exit code 2 (the subcommands
+    and the scripts in ``scripts/``)."""
     try:
-        module = importlib.import_module(module_name)
-        return int(module.main(argv, prog=prog) or 0)
+        return int(main() or 0)
     except FusionMappingError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 
+from fusionmapping.cli import run_main
 from fusionmapping.data.laser import fit_ground_plane_velo
 from fusionmapping.errors import ConfigError
 from fusionmapping.evaluation.diagnostics import crop_map_to_view
@@ -51,8 +52,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(run_main(lambda: main(sys.argv[1:])))

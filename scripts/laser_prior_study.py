@@ -28,10 +28,10 @@ import sys
 
 import numpy as np
 
+from fusionmapping.cli import run_main
 from fusionmapping.data.laser_prior import laser_only_depth
 from fusionmapping.data.mask import MaskConfig, build_mask, build_mask_with_source
 from fusionmapping.data.types import LaserScan
-from fusionmapping.errors import ConfigError
 from fusionmapping.evaluation.metrics import depth_metrics, mean_depth_metrics, project_lidar_depth
 from fusionmapping.geometry import backproject_pixels, transform_points
 from fusionmapping.pipeline import Pipeline, PipelineConfig
@@ -117,8 +117,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(run_main(lambda: main(sys.argv[1:])))
