@@ -262,4 +262,3 @@ def test_laser_only_depth_fills_a_gap_in_the_mask_from_its_farther_side():
     np.testing.assert_array_equal(top[900:1000], 25.0)
     np.testing.assert_array_equal(top[1100:], 9.0)
     assert (depth[mask > 0] == mask[mask > 0]).all()
-

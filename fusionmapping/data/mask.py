@@ -113,10 +113,10 @@ def fill_see_through(pts: np.ndarray, az: np.ndarray, bin_w: float, config: Mask
         (azimuth and height kept), and the (M,) bool of the points that moved.
     """
     pts = np.array(pts, dtype=np.float64)
+    if config.see_through_m <= 0 or len(pts) < 3:    # the paper's mask: nothing moves
+        return pts, np.zeros(len(pts), dtype=bool)
     r0 = np.hypot(pts[:, 0], pts[:, 1])
     r = r0.copy()
-    if config.see_through_m <= 0 or len(r) < 3:
-        return pts, np.zeros(len(r), dtype=bool)
     max_gap = math.radians(config.max_gap_deg)
     for _ in range(len(r)):                          # a filled run joins its sides: look again
         starts = np.flatnonzero(np.r_[True, ~_joined(r, az, bin_w, config)])
