@@ -61,7 +61,8 @@ def _human(info: dict) -> str:
     lines = [
         f"{info['sequence']}  ({info['layout']}{', synthetic' if info['is_synthetic'] else ''})",
         f"  folder      {info['data_dir']}",
-        f"  frames      {info['num_frames']}  ({info['first_frame']} .. {info['last_frame']})",
+        f"  frames      {info['num_frames']}  ({info['first_frame']} .. {info['last_frame']})"
+        + (f"; gaps: {info['gaps']} ({info['consecutive_runs']} runs of consecutive frames)" if info.get("gaps") else ""),
         f"  image       {w}x{h}, fx={info['fx']:.2f} fy={info['fy']:.2f} cx={info['cx']:.2f} cy={info['cy']:.2f}"
         + ("  (frame 0; calibration differs per frame)" if info["per_frame_calibration"] else ""),
         f"  cam2<-velo  t = [{', '.join(f'{row[3]:+.3f}' for row in info['T_cam2_velo'][:3])}] m",

@@ -393,8 +393,10 @@ class Pipeline:
             notes.append("Map_t is empty: errors and 3D metrics left out")
             return None
         if len(lm.frame_indices) + len(lm.skipped) < cfg.num_scans:
-            notes.append(f"Map_t built from {len(lm.frame_indices)} scan(s) instead of {cfg.num_scans} "
-                         "(frame near the start of the sequence)")
+            oldest = min(lm.frame_indices + [k for k, _ in lm.skipped])
+            why = ("frame near the start of the sequence" if oldest == 0 else
+                   f"frame {int(sequence.frame_ids[oldest]) - 1} is not in the folder: a gap in the frame numbers")
+            notes.append(f"Map_t built from {len(lm.frame_indices)} scan(s) instead of {cfg.num_scans} ({why})")
         return lm
 
     def _load_scan(self, sequence: Sequence, index: int, points: np.ndarray | None = None) -> np.ndarray:

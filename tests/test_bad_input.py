@@ -137,8 +137,10 @@ def test_times_and_poses_counts_checked(odo, capsys):
     (d / "times.txt").write_text("0.0\n0.1\n")
     _fails(root, "00", "times.txt", "2 timestamps", "3 frames", capsys=capsys)
     (d / "times.txt").write_text("0.0\n0.1\n0.2\n")
-    (root / "poses" / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 4)
-    _fails(root, "00", "00.txt", "4 poses", "3 frames", capsys=capsys)
+    (root / "poses" / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 4)   # line i is frame i: a longer file is fine
+    assert len(open_sequence(root, "00").poses_world_velo) == 3
+    (root / "poses" / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 2)
+    _fails(root, "00", "00.txt", "2 poses", "frame 2 needs line 3", "3 frames", capsys=capsys)
     (root / "poses" / "00.txt").write_text("1 0 0 0 0 1 0 0 0 0 1\n" * 3)
     _fails(root, "00", "00.txt", "line 1", "12 numbers", capsys=capsys)
 

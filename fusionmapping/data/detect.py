@@ -27,6 +27,7 @@ from .kitti import KittiSequence, validate_sequence_id
 from .kitti_object import KittiObjectSequence, find_object_dir, object_ids
 from .kitti_odometry import KittiOdometrySequence, find_odometry_dir, odometry_ids
 from .kitti_raw import KittiRawSequence, find_raw_dirs, raw_ids
+from .types import describe_gaps
 
 
 def resolve_data_root(data_root: str | Path) -> Path:
@@ -86,6 +87,8 @@ def describe(seq: KittiSequence) -> dict:
     """A JSON-ready summary of a sequence (what ``fusionmapping info --json`` prints)."""
     c = seq.calib
     t = seq.timestamps_s
+    ids = seq.frame_ids
+    runs = seq.consecutive_runs()
     poses = seq.poses_world_velo
     out = {
         "layout": seq.layout,
@@ -109,7 +112,11 @@ def describe(seq: KittiSequence) -> dict:
         "poses_source": None if seq.poses_source is None else str(seq.poses_source),
         "timestamps_source": seq.timestamps_source,
         "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
-        "hz": float((len(t) - 1) / (t[-1] - t[0])) if seq.is_continuous and len(t) > 1 and t[-1] > t[0] else None,
+        "hz": float((ids[-1] - ids[0]) / (t[-1] - t[0])) if seq.is_continuous and len(t) > 1 and t[-1] > t[0] else None,
+        "first_frame_number": int(ids[0]),
+        "last_frame_number": int(ids[-1]),
+        "consecutive_runs": len(runs),
+        "gaps": describe_gaps(ids) if seq.is_continuous else "",
         "is_synthetic": bool(seq.is_synthetic),
     }
     if poses is not None:

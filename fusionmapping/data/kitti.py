@@ -172,8 +172,47 @@ def homogeneous(Rt: np.ndarray) -> np.ndarray:
     return T
 
 
-def read_poses_txt(path: Path, expected: int | None = None) -> np.ndarray:
-    """(N, 4, 4) float64 poses from a KITTI poses file (12 numbers per line, row-major 3x4)."""
+def frame_numbers(files: list[Path]) -> np.ndarray | None:
+    """(N,) int64 frame numbers from file stems (``0000000025.bin`` -> 25), or None when a stem is
+    not a number or the numbers do not ascend with the (name-sorted) files."""
+    try:
+        ids = np.array([int(p.stem) for p in files], dtype=np.int64)
+    except ValueError:
+        return None
+    if len(ids) > 1 and not np.all(np.diff(ids) > 0):
+        return None
+    return ids
+
+
+def lines_for_frames(values: np.ndarray, frame_ids: np.ndarray | None, path: Path, what: str,
+                     expected: int) -> np.ndarray:
+    """The rows of a per-frame file (timestamps, poses) that belong to the sequence's frames.
+
+    The rule: **line i is frame i**, so a folder holding frames 5, 25, 45 of a drive, with the
+    drive's whole ``timestamps.txt``, gets lines 5, 25 and 45. A file with exactly one line per
+    frame file present is taken line by line (the layout of a folder whose files were cut to
+    match; logged once when the frame numbers do not start at 0 or have gaps). Anything else is a
+    :class:`DataError` naming the file.
+    """
+    n = len(values)
+    if frame_ids is None or len(frame_ids) == 0:
+        if n != expected:
+            raise DataError(path, f"{n} {what} but the sequence has {expected} frames")
+        return values
+    ids = np.asarray(frame_ids, dtype=np.int64)
+    if n > int(ids[-1]):
+        return values[ids]
+    if n == len(ids):
+        warn_once(f"{path}:lines", f"{path}: {n} {what} for frames {ids[0]}..{ids[-1]} ({n} files): taken as "
+                                   "one line per frame file (a drive's whole file has line i for frame i)")
+        return values
+    raise DataError(path, f"{n} {what}, but frame {int(ids[-1])} needs line {int(ids[-1]) + 1} "
+                          f"(line i is frame i) and the folder has {len(ids)} frames")
+
+
+def read_poses_txt(path: Path, expected: int | None = None, frame_ids: np.ndarray | None = None) -> np.ndarray:
+    """(N, 4, 4) float64 poses from a KITTI poses file (12 numbers per line, row-major 3x4); with
+    ``frame_ids``, the lines of those frames (:func:`lines_for_frames`)."""
     rows = []
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
@@ -194,13 +233,14 @@ def read_poses_txt(path: Path, expected: int | None = None) -> np.ndarray:
         poses[:, :3, :4] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
     if not np.all(np.isfinite(poses)):
         raise DataError(path, "contains non-finite numbers")
-    if expected is not None and len(poses) != expected:
-        raise DataError(path, f"{len(poses)} poses but the sequence has {expected} frames")
+    if expected is not None:
+        poses = lines_for_frames(poses, frame_ids, path, "poses", expected)
     return poses
 
 
-def read_times_txt(path: Path, expected: int) -> np.ndarray:
-    """(N,) float64 seconds from a KITTI odometry ``times.txt`` (one number per line)."""
+def read_times_txt(path: Path, expected: int, frame_ids: np.ndarray | None = None) -> np.ndarray:
+    """(N,) float64 seconds since the first frame from a KITTI odometry ``times.txt`` (one number
+    per line; with ``frame_ids``, the lines of those frames: :func:`lines_for_frames`)."""
     vals = []
     for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         if not line.strip():
@@ -209,14 +249,13 @@ def read_times_txt(path: Path, expected: int) -> np.ndarray:
             vals.append(float(line.split()[0]))
         except ValueError:
             raise DataError(path, f"line {lineno}: not a number: {line[:60]!r}") from None
-    if len(vals) != expected:
-        raise DataError(path, f"{len(vals)} timestamps but the sequence has {expected} frames")
-    t = np.asarray(vals, dtype=np.float64)
+    t = lines_for_frames(np.asarray(vals, dtype=np.float64), frame_ids, path, "timestamps", expected)
     return t - t[0] if len(t) else t
 
 
-def read_datetime_timestamps(path: Path, expected: int) -> np.ndarray:
-    """(N,) float64 seconds since the first line of a KITTI raw ``timestamps.txt``.
+def read_datetime_timestamps(path: Path, expected: int, frame_ids: np.ndarray | None = None) -> np.ndarray:
+    """(N,) float64 seconds since the first frame from a KITTI raw ``timestamps.txt`` (with
+    ``frame_ids``, the lines of those frames: line i is frame i, :func:`lines_for_frames`).
 
     Lines look like ``2011-09-26 13:02:25.964389445`` (nanoseconds; parsed exactly with
     ``datetime64[ns]``, which Python's ``datetime`` cannot do).
@@ -230,11 +269,10 @@ def read_datetime_timestamps(path: Path, expected: int) -> np.ndarray:
             stamps.append(np.datetime64(line.replace(" ", "T"), "ns"))
         except ValueError:
             raise DataError(path, f"line {lineno}: not a 'YYYY-MM-DD hh:mm:ss.fffffffff' timestamp: {line[:40]!r}") from None
-    if len(stamps) != expected:
-        raise DataError(path, f"{len(stamps)} timestamps but the sequence has {expected} frames")
-    if not stamps:
-        return np.zeros(0)
     ns = np.asarray(stamps, dtype="datetime64[ns]").astype(np.int64)
+    ns = lines_for_frames(ns, frame_ids, path, "timestamps", expected)
+    if not len(ns):
+        return np.zeros(0)
     return (ns - ns[0]).astype(np.float64) * 1e-9
 
 
@@ -378,9 +416,23 @@ class KittiSequence(Sequence):
 
     _timestamps: np.ndarray
     _poses: np.ndarray | None = None
+    _frame_ids: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.scan_files)
+
+    @property
+    def frame_ids(self) -> np.ndarray:
+        """(N,) int64 frame numbers from the scan files' names (their indices where the names are
+        not ascending numbers, with a warning: nothing can tell which frames are neighbours then)."""
+        if self._frame_ids is None or len(self._frame_ids) != len(self.scan_files):
+            ids = frame_numbers(self.scan_files)
+            if ids is None:
+                warn_once(f"{self.data_dir}:ids", f"{self.data_dir}: frame file names are not ascending numbers; "
+                                                  "frames are taken as consecutive in name order")
+                ids = np.arange(len(self.scan_files), dtype=np.int64)
+            self._frame_ids = ids
+        return self._frame_ids.copy()
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.data_dir)!r}, frames={len(self)})"

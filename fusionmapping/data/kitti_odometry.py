@@ -107,7 +107,7 @@ class KittiOdometrySequence(KittiSequence):
 
         times = data_dir / "times.txt"
         if times.is_file():
-            self._timestamps = read_times_txt(self._open(times), n)
+            self._timestamps = read_times_txt(self._open(times), n, self.frame_ids)
             self.timestamps_source = "times.txt"
         else:
             self._timestamps = np.arange(n, dtype=np.float64) * 0.1
@@ -117,7 +117,7 @@ class KittiOdometrySequence(KittiSequence):
         self._poses = None
         self.poses_source = None
         if poses_path is not None and poses_path.is_file():
-            poses_cam0 = read_poses_txt(self._open(poses_path), expected=n)
+            poses_cam0 = read_poses_txt(self._open(poses_path), expected=n, frame_ids=self.frame_ids)
             self._poses = cam0_poses_to_velo(poses_cam0, self.calib.T_cam0_velo)
             self.poses_source = poses_path
 

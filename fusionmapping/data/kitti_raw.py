@@ -122,7 +122,7 @@ class KittiRawSequence(KittiSequence):
         for sub in ("velodyne_points", "image_02"):
             ts = drive_dir / sub / "timestamps.txt"
             if ts.is_file():
-                self._timestamps = read_datetime_timestamps(self._open(ts), n)
+                self._timestamps = read_datetime_timestamps(self._open(ts), n, self.frame_ids)
                 self.timestamps_source = f"{sub}/timestamps.txt"
                 break
         else:

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ConfigError, DataError
 from ..geometry import invert_T, transform_points
-from .types import LocalMap, Sequence
+from .types import LocalMap, Sequence, neighbour_indices
 
 logger = logging.getLogger(__name__)
 
@@ -43,9 +43,18 @@ class LocalMapConfig:
             raise ConfigError(f"local map voxel_m must be positive, got {self.voxel_m}")
 
 
-def map_frame_indices(index: int, num_scans: int) -> list[int]:
-    """Frames Map_t is built from, newest first (fewer at the start of a sequence)."""
-    return list(range(index, max(index - num_scans, -1), -1))
+def map_frame_indices(index: int, num_scans: int, frame_ids: np.ndarray | None = None) -> list[int]:
+    """Frames Map_t is built from, newest first: frame t and the frames numbered t-1, t-2, ...
+    that are in the sequence (``frame_ids``, :attr:`Sequence.frame_ids`; None: numbered by index),
+    stopping at the first frame number that is missing. Fewer at the start of a sequence and after
+    a gap in the frame numbers; never a scan from across a gap."""
+    if frame_ids is None:
+        return list(range(index, max(index - num_scans, -1), -1))
+    previous = neighbour_indices(frame_ids, -1)
+    out = [index]
+    while len(out) < num_scans and previous[out[-1]] >= 0:
+        out.append(int(previous[out[-1]]))
+    return out
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -109,8 +118,9 @@ def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray
 
     Returns:
         :class:`LocalMap` with the merged points in the current Velodyne frame and the frame
-        indices used, newest first. Near the start of a sequence fewer scans are available and
-        fewer are merged (logged at debug level). A scan that cannot be read (DataError) is left
+        indices used, newest first. Near the start of a sequence, and after a gap in the frame
+        numbers (:func:`map_frame_indices`), fewer scans are available and fewer are merged
+        (logged at debug level). A scan that cannot be read (DataError) is left
         out as a gap and listed in ``LocalMap.skipped``.
     """
     n = len(sequence)
@@ -119,7 +129,8 @@ def build_local_map(sequence: Sequence, index: int, poses_world_velo: np.ndarray
     poses = np.asarray(poses_world_velo, dtype=np.float64)
     if poses.shape != (n, 4, 4):
         raise ValueError(f"poses_world_velo must be ({n}, 4, 4) for sequence {sequence.name!r}, got {poses.shape}")
-    frames = map_frame_indices(index, config.num_scans)
+    continuous = getattr(sequence, "is_continuous", True)
+    frames = map_frame_indices(index, config.num_scans if continuous else 1, sequence.frame_ids)
     if len(frames) < config.num_scans:
         logger.debug("local map of frame %d: only %d of %d scans available", index, len(frames), config.num_scans)
     load = load_points if load_points is not None else sequence.load_points

@@ -40,14 +40,12 @@ EVALUATION_ONLY: tuple[EvaluationOnly, ...] = (
 
 
 def frame_stems(sequence: Sequence) -> np.ndarray:
-    """(N,) int64 numeric stem of each frame's scan file (its index where the names are not numbers)."""
-    files = getattr(sequence, "scan_files", None)
-    if files is None or len(files) != len(sequence):
+    """(N,) int64 frame number of each frame (:attr:`Sequence.frame_ids`: its numeric file stem,
+    its index where the names are not numbers)."""
+    ids = getattr(sequence, "frame_ids", None)
+    if ids is None or len(ids) != len(sequence):
         return np.arange(len(sequence))
-    try:
-        return np.array([int(p.stem) for p in files], dtype=np.int64)
-    except ValueError:
-        return np.arange(len(sequence))
+    return np.asarray(ids, dtype=np.int64)
 
 
 def evaluation_only(sequence: Sequence) -> tuple[np.ndarray, str]:

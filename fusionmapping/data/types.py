@@ -17,6 +17,60 @@ from ..geometry import invert_T
 Layout = Literal["kitti_odometry", "kitti_raw", "kitti_object"]
 
 
+# ---- frame numbers: the one rule for which frames are neighbours ---------------------------------
+
+def neighbour_indices(frame_ids: np.ndarray, offset: int) -> np.ndarray:
+    """(N,) int64: for each frame, the index of the frame numbered ``frame_ids[i] + offset``, or -1
+    where that frame is not in the sequence.
+
+    This is the one rule for neighbours (photometric sources, Map_t's earlier scans, odometry's
+    consecutive scans): frames are neighbours only when their *frame numbers* (file names) are, so
+    a folder holding frames 5, 25, 45 has none, and frames 9 and 20 of a folder with a gap between
+    them are not chained. ``frame_ids`` is ascending (:attr:`Sequence.frame_ids`).
+    """
+    ids = np.asarray(frame_ids, dtype=np.int64)
+    if len(ids) == 0:
+        return np.zeros(0, dtype=np.int64)
+    want = ids + int(offset)
+    pos = np.searchsorted(ids, want)
+    ok = (pos < len(ids)) & (ids[np.minimum(pos, len(ids) - 1)] == want)
+    return np.where(ok, pos, -1).astype(np.int64)
+
+
+def sequence_neighbours(sequence, offset: int) -> np.ndarray:
+    """:func:`neighbour_indices` of a sequence (:meth:`Sequence.neighbours`), for anything with a
+    length: frame numbers from its ``frame_ids`` (else its indices), none at all for independent
+    snapshots (``is_continuous`` False)."""
+    n = len(sequence)
+    if not getattr(sequence, "is_continuous", True):
+        return np.full(n, -1, dtype=np.int64)
+    ids = getattr(sequence, "frame_ids", None)
+    return neighbour_indices(np.arange(n, dtype=np.int64) if ids is None else ids, offset)
+
+
+def consecutive_runs(frame_ids: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]``: index ranges (stop exclusive) of frames with consecutive frame
+    numbers, in order; one run for a folder without gaps."""
+    ids = np.asarray(frame_ids, dtype=np.int64)
+    if len(ids) == 0:
+        return []
+    cuts = (np.flatnonzero(np.diff(ids) != 1) + 1).tolist()
+    bounds = [0, *cuts, len(ids)]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def describe_gaps(frame_ids: np.ndarray, limit: int = 4) -> str:
+    """``"frame 9 is followed by 20, 29 by 40"``: the gaps in ``frame_ids``, for one-line notes and
+    errors ("" when there is none)."""
+    ids = np.asarray(frame_ids, dtype=np.int64)
+    at = np.flatnonzero(np.diff(ids) != 1)
+    if len(at) == 0:
+        return ""
+    parts = [f"{ids[k]} {'is followed ' if j == 0 else ''}by {ids[k + 1]}" for j, k in enumerate(at[:limit])]
+    more = f" ({len(at) - limit} more gaps)" if len(at) > limit else ""
+    return "frame " + ", ".join(parts) + more
+
+
 @dataclass(frozen=True)
 class Calibration:
     """Camera 2 (left colour) intrinsics and the LiDAR-to-camera extrinsics of one sequence."""
@@ -148,6 +202,35 @@ class Sequence(abc.ABC):
     @property
     def is_synthetic(self) -> bool:
         return False
+
+    @property
+    def frame_ids(self) -> np.ndarray:
+        """(N,) int64 frame numbers, ascending: the number in each frame's file name (a KITTI raw
+        folder holding frames 5, 25, 45 of a drive has ``[5, 25, 45]``), else the index. Frame
+        ``index`` is the position in the sequence; its neighbours are found by number
+        (:meth:`neighbours`)."""
+        return np.arange(len(self), dtype=np.int64)
+
+    def neighbours(self, offset: int) -> np.ndarray:
+        """(N,) int64 index of each frame's neighbour ``offset`` frame numbers away, -1 where it is
+        not in the folder (:func:`neighbour_indices`); all -1 for independent snapshots
+        (``is_continuous`` False, the object benchmark)."""
+        return sequence_neighbours(self, offset)
+
+    def neighbour(self, index: int, offset: int) -> int | None:
+        """Index of frame ``index``'s neighbour ``offset`` frame numbers away, or None."""
+        n = len(self)
+        if not 0 <= index < n:
+            raise IndexError(f"frame {index} out of range for sequence {self.name!r} with {n} frames")
+        j = int(self.neighbours(offset)[index])
+        return None if j < 0 else j
+
+    def consecutive_runs(self) -> list[tuple[int, int]]:
+        """Index ranges ``(start, stop)`` of frames with consecutive numbers (one per frame for
+        independent snapshots)."""
+        if not getattr(self, "is_continuous", True):
+            return [(i, i + 1) for i in range(len(self))]
+        return consecutive_runs(self.frame_ids)
 
     def load_points(self, index: int) -> np.ndarray:
         """(N, 4) float32 scan of frame ``index`` without reading the image (odometry, maps)."""

@@ -283,7 +283,7 @@ def _local_map_voxel(ctx: BenchContext) -> Timed:
 
     poses = ctx.odometry().poses_world_velo
     cfg = LocalMapConfig(voxel_m=0.1)
-    frames = map_frame_indices(ctx.frame_index, cfg.num_scans)
+    frames = map_frame_indices(ctx.frame_index, cfg.num_scans, ctx.sequence.frame_ids)
     scans = [ctx.sequence.load_points(k) for k in frames]
     return lambda: merge_scans(scans, [poses[k] for k in frames], poses[ctx.frame_index], cfg)
 

@@ -35,7 +35,8 @@ def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
     """sha256 of what the poses depend on, or None for a sequence without scan files on disk.
 
     Inputs: the resolved scan folder, frame count, every scan file's name, size and mtime, the
-    calibration, the config and the kiss-icp version.
+    calibration, the config, the kiss-icp version and, where the frame numbers have gaps, the
+    runs of consecutive frames (registered separately).
     """
     files = getattr(sequence, "scan_files", None)
     if not files:
@@ -55,6 +56,9 @@ def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
         "config": {k: v for k, v in asdict(config.resolved(sequence)).items() if k != "preset"},
         "T_cam2_velo": np.round(sequence.calib.T_cam2_velo, 12).tolist(),
     }
+    runs = sequence.consecutive_runs() if hasattr(sequence, "consecutive_runs") else []
+    if len(runs) > 1:   # gaps in the frame numbers: kiss-icp runs per run (keys without gaps unchanged)
+        head["runs"] = runs
     h.update(json.dumps(head, sort_keys=True).encode())
     for f in files:
         st = Path(f).stat()

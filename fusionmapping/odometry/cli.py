@@ -18,7 +18,7 @@ import numpy as np
 import tyro
 
 from ..data.selection import SequenceArgs, open_selected
-from ..data.types import Sequence
+from ..data.types import Sequence, describe_gaps
 from ..io import atomic_write, check_output_file
 from .kiss import OdometryConfig, OdometryResult, load_or_run_odometry
 from .metrics import ate_m, kitti_drift, path_distances_m
@@ -47,7 +47,8 @@ class OdometryCommand(SequenceArgs):
 def summarise(sequence: Sequence, result: OdometryResult) -> dict:
     """The JSON-ready report of ``fusionmapping odometry``."""
     poses = result.poses_world_velo
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    runs = result.runs or [(0, len(poses))]
+    steps = np.concatenate([np.linalg.norm(np.diff(poses[a:b, :3, 3], axis=0), axis=1) for a, b in runs])
     out: dict = {
         "sequence": sequence.name,
         "layout": sequence.layout,
@@ -58,23 +59,29 @@ def summarise(sequence: Sequence, result: OdometryResult) -> dict:
         "cache_path": None if result.cache_path is None else str(result.cache_path),
         "path_length_m": round(float(steps.sum()), 4),
         "final_position_m": np.round(poses[-1, :3, 3], 4).tolist(),
-        "mean_step_m": round(float(steps.mean()), 5),
+        "mean_step_m": round(float(steps.mean()), 5) if len(steps) else 0.0,
         "config": asdict(result.config),
         "gt_poses": False,
         "num_skipped": len(result.skipped),
         "skipped_frames": [{"index": i, "reason": r} for i, r in result.skipped],
     }
+    if len(runs) > 1:
+        ids = sequence.frame_ids
+        out["runs"] = [[int(ids[a]), int(ids[b - 1])] for a, b in runs]   # first, last frame number
+        out["note"] = (f"gaps in the frame numbers ({describe_gaps(ids)}): kiss-icp ran on each of the "
+                       f"{len(runs)} runs of consecutive frames, each in its own world; drift and ATE per run, pooled")
     gt = sequence.poses_world_velo
     if gt is not None:
-        drift = kitti_drift(gt, poses)
+        drift = kitti_drift(gt, poses, runs=runs)
         out.update({
             "gt_poses": True,
-            "gt_path_length_m": round(float(path_distances_m(gt)[-1]), 4),
+            "gt_poses_source": None if getattr(sequence, "poses_source", None) is None else str(sequence.poses_source),
+            "gt_path_length_m": round(float(sum(path_distances_m(gt[a:b])[-1] for a, b in runs)), 4),
             "trans_err_pct": None if drift.trans_err_pct is None else round(drift.trans_err_pct, 4),
             "rot_err_deg_per_m": None if drift.rot_err_deg_per_m is None else round(drift.rot_err_deg_per_m, 6),
             "segment_lengths_m": list(drift.lengths_m),
             "num_segments": drift.num_segments,
-            "ate_m": round(ate_m(gt, poses), 5),
+            "ate_m": round(ate_m(gt, poses, runs), 5),
         })
     return out
 
@@ -109,6 +116,8 @@ def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
                   f"rotational {re_ if re_ is None else f'{re_:.5f}'} deg/m over "
                   f"{report['segment_lengths_m']} m segments ({report['num_segments']}), "
                   f"ATE {report['ate_m']:.4f} m")
+        if "note" in report:
+            print(f"  {report['note']}")
         if report["num_skipped"]:
             shown = ", ".join(str(s["index"]) for s in report["skipped_frames"][:20])
             print(f"  skipped {report['num_skipped']} unreadable frame(s) (poses predicted across the gap): {shown}")

@@ -24,8 +24,9 @@ from typing import Literal
 
 import numpy as np
 
+from ..data.kitti import warn_once
 from ..data.readable import FrameSkips
-from ..data.types import Sequence
+from ..data.types import Sequence, describe_gaps
 from ..errors import ConfigError, DataError
 from ..geometry import invert_T
 from .cache import cache_key, cache_path_for, read_cache, write_cache
@@ -125,7 +126,9 @@ class OdometryResult:
     """LiDAR odometry of one sequence."""
 
     poses_world_velo: np.ndarray
-    """(N, 4, 4) float64 LiDAR poses; world = the first LiDAR pose (so ``[0]`` is the identity)."""
+    """(N, 4, 4) float64 LiDAR poses; world = the first LiDAR pose (so ``[0]`` is the identity).
+    Where the frame numbers have gaps, each run of consecutive frames has its own world, its
+    first pose (``runs``); poses of different runs are not related."""
     poses_world_cam2: np.ndarray
     """(N, 4, 4) float64 camera-2 poses ``T_world_velo @ inv(T_cam2_velo)`` (camera-to-world)."""
     frame_time_s: np.ndarray
@@ -140,6 +143,10 @@ class OdometryResult:
     skipped: list[tuple[int, str]] = field(default_factory=list)
     """Scans that could not be read: (frame index, one-line reason). Their poses are gaps,
     predicted with kiss-icp's constant-velocity model."""
+
+    runs: list[tuple[int, int]] = field(default_factory=list)
+    """Index ranges (start, stop) of the runs of consecutive frame numbers registered separately
+    (one run, the whole sequence, for a folder without gaps; empty when not known)."""
 
     @property
     def num_frames(self) -> int:
@@ -166,7 +173,9 @@ class OdometryResult:
 
 # ---- running kiss-icp ---------------------------------------------------------------------------
 
-def _check_runnable(sequence: Sequence) -> None:
+def _check_runnable(sequence: Sequence) -> list[tuple[int, int]]:
+    """The runs of consecutive frame numbers kiss-icp registers (:meth:`Sequence.consecutive_runs`),
+    or a one-line DataError when there is no pair of consecutive scans to register."""
     n = len(sequence)
     where = getattr(sequence, "data_dir", None) or sequence.root
     if n < 2:
@@ -175,6 +184,17 @@ def _check_runnable(sequence: Sequence) -> None:
     if not getattr(sequence, "is_continuous", True):
         raise DataError(where, f"sequence {sequence.name!r} ({sequence.layout}) holds independent "
                                "snapshots, not a drive: LiDAR odometry cannot chain them")
+    runs = sequence.consecutive_runs()
+    if all(b - a < 2 for a, b in runs):
+        ids = sequence.frame_ids
+        shown = ", ".join(str(i) for i in ids[:10]) + (", ..." if n > 10 else "")
+        raise DataError(where, f"sequence {sequence.name!r}: no two frames are consecutive (frame numbers "
+                               f"{shown}): LiDAR odometry needs consecutive scans")
+    if len(runs) > 1:
+        warn_once(f"odometry-runs:{where}", f"odometry: sequence {sequence.name} has gaps in its frame numbers "
+                  f"({describe_gaps(sequence.frame_ids)}): kiss-icp runs on each of its {len(runs)} runs of "
+                  "consecutive frames, each with its own world (its first LiDAR pose)")
+    return runs
 
 
 def _use_kitti_correction(sequence: Sequence, config: OdometryConfig) -> bool:
@@ -253,6 +273,10 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
     """Run kiss-icp over every scan of ``sequence`` (``config`` is resolved for it first).
 
     Returns ``(poses_world_velo (N, 4, 4), frame_time_s (N,))``; world = the first LiDAR pose.
+    Frames are chained only where their frame numbers are consecutive (a folder holding frames
+    0-9 and 20-29 has two runs): each run is registered by its own kiss-icp, in its own world
+    (the run's first LiDAR pose), so poses of different runs are not related; a frame alone in
+    its run gets the identity. A sequence without two consecutive frames is refused (one line).
     A scan with fewer than 10 usable points is not registered: its pose is predicted with
     kiss-icp's constant-velocity model and a warning is logged. A scan that cannot be read is a
     gap treated the same way, and recorded in ``skips`` (one warning line each); a sequence
@@ -260,9 +284,10 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
     """
     from kiss_icp.kiss_icp import KissICP
 
-    _check_runnable(sequence)
+    runs = _check_runnable(sequence)
     config = (config or OdometryConfig()).resolved(sequence)
-    odo = KissICP(config.kiss_config())
+    starts = {a for a, _ in runs}
+    odo = None
     n = len(sequence)
     poses = np.zeros((n, 4, 4))
     times = np.zeros(n)
@@ -275,6 +300,8 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
     skips = skips if skips is not None else FrameSkips("odometry", sequence.name)
     try:
         for i in range(n):
+            if i in starts:                # a new run of consecutive frames: a fresh kiss-icp
+                odo = KissICP(config.kiss_config())
             gap = False
             try:
                 pts = prepare_scan(sequence, i, config)
@@ -300,7 +327,8 @@ def run_odometry(sequence: Sequence, config: OdometryConfig | None = None, *,
         if bar is not None:
             bar.close()
     skips.require_some(n - skips.count, getattr(sequence, "data_dir", None) or sequence.root)
-    poses = invert_T(poses[0])[None] @ poses
+    for a, b in runs:
+        poses[a:b] = invert_T(poses[a])[None] @ poses[a:b]
     return poses, times
 
 
@@ -310,8 +338,8 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
     (and cached). ``config`` (default ``OdometryConfig()``) is resolved for the sequence's
     platform first (:meth:`OdometryConfig.resolved`); the result carries the resolved one.
     Raises :class:`~fusionmapping.errors.DataError` for a sequence that cannot be run (fewer
-    than 2 frames, independent snapshots)."""
-    _check_runnable(sequence)
+    than 2 frames, independent snapshots, no two consecutive frame numbers)."""
+    runs = _check_runnable(sequence)
     config = (config or OdometryConfig()).resolved(sequence)
     n = len(sequence)
     key = cache_key(sequence, config)
@@ -325,7 +353,7 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
             poses, times, skipped = hit
             FrameSkips("odometry (cached)", sequence.name).extend(skipped)   # one warning line each
             return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=True, key=key,
-                                  config=config, cache_path=path, skipped=skipped)
+                                  config=config, cache_path=path, skipped=skipped, runs=runs)
     skips = FrameSkips("odometry", sequence.name)
     poses, times = run_odometry(sequence, config, progress=progress, skips=skips)
     if path is not None:
@@ -334,4 +362,4 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
         except OSError as e:
             logger.warning("odometry: could not write the cache %s (%s)", path, e)
     return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=False, key=key or "",
-                          config=config, cache_path=path, skipped=list(skips.skipped))
+                          config=config, cache_path=path, skipped=list(skips.skipped), runs=runs)

@@ -58,32 +58,46 @@ class DriftErrors:
     """length -> (trans %, rot deg/m, segments)."""
 
 
+def _runs(n: int, runs: list[tuple[int, int]] | None) -> list[tuple[int, int]]:
+    return [(0, n)] if not runs else [(int(a), int(b)) for a, b in runs]
+
+
 def kitti_drift(poses_gt: np.ndarray, poses_est: np.ndarray, lengths_m: tuple[float, ...] | None = None,
-                *, step_frames: int = 1) -> DriftErrors:
+                *, step_frames: int = 1, runs: list[tuple[int, int]] | None = None) -> DriftErrors:
     """Translational (%) and rotational (deg/m) drift, the KITTI devkit way.
 
     For every first frame (every ``step_frames``) and every length L: the last frame is the first
     whose path distance exceeds the first's by L; the error is
     ``inv(inv(E_f) E_l) @ (inv(G_f) G_l)``, its translation norm and rotation angle divided by L.
+    ``runs``: index ranges (start, stop) of separately registered runs of consecutive frames
+    (:attr:`OdometryResult.runs`); segments never span two runs, and the default lengths are
+    those the longest run fits. None: one run.
     """
     if poses_gt.shape != poses_est.shape:
         raise ValueError(f"gt {poses_gt.shape} and estimate {poses_est.shape} differ")
-    lengths = default_segment_lengths(poses_gt) if lengths_m is None else tuple(lengths_m)
-    dist = path_distances_m(poses_gt)
+    parts = _runs(len(poses_gt), runs)
+    if lengths_m is None:
+        longest = max(parts, key=lambda r: path_distances_m(poses_gt[r[0]:r[1]])[-1] if r[1] > r[0] else 0.0)
+        lengths = default_segment_lengths(poses_gt[longest[0]:longest[1]])
+    else:
+        lengths = tuple(lengths_m)
     t_all, r_all = [], []
     per: dict = {}
     for L in lengths:
         t_l, r_l = [], []
-        for first in range(0, len(poses_gt), step_frames):
-            ahead = np.flatnonzero(dist > dist[first] + L)
-            if len(ahead) == 0:
-                break
-            last = int(ahead[0])
-            d_gt = invert_T(poses_gt[first]) @ poses_gt[last]
-            d_est = invert_T(poses_est[first]) @ poses_est[last]
-            err = invert_T(d_est) @ d_gt
-            t_l.append(np.linalg.norm(err[:3, 3]) / L)
-            r_l.append(_angle_rad(err[:3, :3]) / L)
+        for a, b in parts:
+            gt, est = poses_gt[a:b], poses_est[a:b]
+            dist = path_distances_m(gt)
+            for first in range(0, len(gt), step_frames):
+                ahead = np.flatnonzero(dist > dist[first] + L)
+                if len(ahead) == 0:
+                    break
+                last = int(ahead[0])
+                d_gt = invert_T(gt[first]) @ gt[last]
+                d_est = invert_T(est[first]) @ est[last]
+                err = invert_T(d_est) @ d_gt
+                t_l.append(np.linalg.norm(err[:3, 3]) / L)
+                r_l.append(_angle_rad(err[:3, :3]) / L)
         if t_l:
             per[L] = (100.0 * float(np.mean(t_l)), math.degrees(float(np.mean(r_l))), len(t_l))
             t_all += t_l
@@ -94,9 +108,13 @@ def kitti_drift(poses_gt: np.ndarray, poses_est: np.ndarray, lengths_m: tuple[fl
                        lengths, len(t_all), step_frames, per)
 
 
-def ate_m(poses_gt: np.ndarray, poses_est: np.ndarray) -> float:
-    """Absolute trajectory error (RMSE of positions, metres) after aligning the first poses."""
-    align = poses_gt[0] @ invert_T(poses_est[0])
-    est = align[None] @ poses_est
-    d = est[:, :3, 3] - poses_gt[:, :3, 3]
-    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+def ate_m(poses_gt: np.ndarray, poses_est: np.ndarray, runs: list[tuple[int, int]] | None = None) -> float:
+    """Absolute trajectory error (RMSE of positions, metres) after aligning the first poses (of
+    each run of ``runs``, see :func:`kitti_drift`)."""
+    d2 = []
+    for a, b in _runs(len(poses_gt), runs):
+        align = poses_gt[a] @ invert_T(poses_est[a])
+        est = align[None] @ poses_est[a:b]
+        d = est[:, :3, 3] - poses_gt[a:b, :3, 3]
+        d2.append(np.sum(d * d, axis=1))
+    return float(np.sqrt(np.mean(np.concatenate(d2))))

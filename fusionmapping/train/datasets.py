@@ -3,7 +3,8 @@
 A :class:`DepthDataset` wraps any :class:`~fusionmapping.data.types.Sequence` plus camera-2
 poses (from LiDAR odometry or ground truth). Sample ``i`` is target frame ``t = targets[i]`` (the
 frames whose neighbours are all in ``frames``; without the LiDAR term, static ones are dropped)
-with sources ``t - 1`` and ``t + 1``:
+with sources the frames numbered ``t - 1`` and ``t + 1`` (:meth:`Sequence.neighbours`: by frame
+number, so a folder with gaps in its frame numbers has no sample across a gap):
 
 * images resized to the network resolution (area interpolation), RGB float in [0, 1];
 * ``K`` of the resized image (:meth:`Calibration.scaled`);
@@ -24,6 +25,7 @@ concatenates the datasets of several training sources (:mod:`fusionmapping.train
 
 from __future__ import annotations
 
+import logging
 from collections import OrderedDict
 from dataclasses import dataclass, fields
 from typing import Callable, Literal
@@ -34,10 +36,12 @@ from torch import Tensor
 
 from ..data.laser import GroundPlane
 from ..data.laser_prior import laser_only_depth
-from ..data.types import Calibration, Frame, Sequence
+from ..data.types import Calibration, Frame, Sequence, describe_gaps, sequence_neighbours
 from ..errors import DataError
 from ..geometry import invert_T, project, transform_points
 from ..models.inputs import resize_image, to_unit_float
+
+logger = logging.getLogger(__name__)
 
 LaserSource = Literal["extracted", "native"]
 MaskFn = Callable[[Frame, Calibration], np.ndarray]
@@ -141,7 +145,9 @@ class DepthDataset(torch.utils.data.Dataset):
         poses_world_cam2: (N, 4, 4) camera-2-to-world poses, one per frame.
         height, width: network resolution.
         mask_fn: builds the 3D-Mask at network resolution; default :class:`LaserMask`.
-        source_offsets: neighbours used as sources (Monodepth2: -1, +1).
+        source_offsets: neighbours used as sources, in frame numbers (Monodepth2: -1, +1); a target
+            whose neighbour is not in the folder (a gap in the frame numbers) is left out
+            (``num_gapped``).
         with_mask: build the 3D-Mask (not needed by the ``none`` variant).
         with_lidar: also return the sparse LiDAR depth image.
         prior_ground: also return the laser-only depth of the 3D-Mask on this ground plane
@@ -172,6 +178,7 @@ class DepthDataset(torch.utils.data.Dataset):
         if limit is not None:
             n = min(n, int(limit))
         lo, hi = -min(min(source_offsets), 0), max(max(source_offsets), 0)
+        self.source_offsets = tuple(source_offsets)
         if n - lo - hi < 1:
             raise DataError(getattr(sequence, "root", None),
                             f"sequence {sequence.name!r} has {n} frames; self-supervision needs at least "
@@ -184,20 +191,36 @@ class DepthDataset(torch.utils.data.Dataset):
 
             mask_fn = LaserMask(laser_config=laser_config_for(sequence))
         self.mask_fn = mask_fn
-        self.source_offsets = tuple(source_offsets)
         self.with_mask = with_mask
         self.with_lidar = with_lidar
         if prior_ground is not None and not with_mask:
             raise ValueError("the laser prior is built from the 3D-Mask: prior_ground needs with_mask")
         self.prior_ground = prior_ground
-        targets = np.arange(lo, n - hi)
+        # sources by frame number (the one neighbour rule), -1 where not in the folder or past `limit`
+        sources = np.stack([sequence_neighbours(sequence, o)[:n] for o in self.source_offsets], axis=1)
+        sources[sources >= n] = -1
+        targets = np.arange(n)
+        has_all = np.all(sources >= 0, axis=1)
+        in_range = (targets >= lo) & (targets < n - hi)
+        self.num_gapped = int((in_range & ~has_all).sum())   # targets left out: a neighbour is not in the folder
+        ids = getattr(sequence, "frame_ids", np.arange(len(sequence)))[:n]
+        if not has_all.any():
+            raise DataError(getattr(sequence, "data_dir", None) or getattr(sequence, "root", None),
+                            f"sequence {sequence.name!r}: no frame has its neighbours {list(source_offsets)} "
+                            f"in the folder (frame numbers {ids[0]}..{ids[-1]}, {n} frames; "
+                            f"{describe_gaps(ids) or 'independent snapshots'}); "
+                            "self-supervision needs consecutive frames")
+        if self.num_gapped:
+            logger.warning("sequence %s: %d target frame(s) left out of self-supervision: a neighbour's frame number "
+                           "is not in the folder (%s)", sequence.name, self.num_gapped, describe_gaps(ids))
+        targets = targets[has_all]
         if frames is not None:
             allowed = np.zeros(len(sequence), dtype=bool)
             allowed[np.asarray(frames, dtype=np.int64)] = True
-            targets = targets[np.all([allowed[targets + o] for o in (0, *source_offsets)], axis=0)]
+            targets = targets[allowed[targets] & np.all(allowed[sources[targets]], axis=1)]
         # camera travel (m) from each target to its nearest-travelled source
-        motion = np.min([np.linalg.norm(poses[targets + o, :3, 3] - poses[targets, :3, 3], axis=1)
-                         for o in source_offsets], axis=0)
+        motion = np.min([np.linalg.norm(poses[sources[targets, k], :3, 3] - poses[targets, :3, 3], axis=1)
+                         for k in range(len(self.source_offsets))], axis=0) if len(targets) else np.zeros(0)
         moving = motion >= min_motion_m
         self.num_static = int((~moving).sum())
         if not with_lidar:
@@ -207,6 +230,7 @@ class DepthDataset(torch.utils.data.Dataset):
                             f"sequence {sequence.name!r}: no training sample left (every target lacks a usable "
                             f"neighbour or stands still, < {min_motion_m} m)")
         self.targets = targets
+        self.sources = sources   # (n, S) int64 index of each frame's sources (-1: not in the folder)
         self.moving = moving
         self._cache: OrderedDict[int, _FrameTensors] = OrderedDict()
         self.cache_frames = int(cache_frames)
@@ -241,10 +265,10 @@ class DepthDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> DepthBatch:
         t = int(self.targets[i])
         target = self._frame_tensors(t, is_target=True)
-        sources = torch.stack([to_unit_float(self._frame_tensors(t + o, is_target=False).image)
-                               for o in self.source_offsets])
+        src = [int(j) for j in self.sources[t]]
+        sources = torch.stack([to_unit_float(self._frame_tensors(j, is_target=False).image) for j in src])
         P_t = self.poses_world_cam2[t]
-        T = np.stack([invert_T(self.poses_world_cam2[t + o]) @ P_t for o in self.source_offsets])  # T_f_t
+        T = np.stack([invert_T(self.poses_world_cam2[j]) @ P_t for j in src])  # T_f_t
         return DepthBatch(image=to_unit_float(target.image), sources=sources, K=target.K,
                           T_source_target=torch.from_numpy(T.astype(np.float32)),
                           mask_depth_m=target.mask, index=torch.tensor(t, dtype=torch.int64),
