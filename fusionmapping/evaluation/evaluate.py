@@ -9,7 +9,12 @@ pipeline's odometry poses). Columns:
 * 2D (:func:`fusionmapping.evaluation.metrics.depth_metrics`): Eigen metrics of the predicted depth at
   image resolution against the frame's projected LiDAR (KITTI protocol, 80 m cap), metric
   (primary) and median-scaled; over all ground-truth pixels, the pixels outside the 3D-Mask
-  and those inside it; on synthetic sequences also against the dense ground-truth depth. The refinement
+  and those inside it; on synthetic sequences also against the dense ground-truth depth; with
+  ``--depth-gt-root``, also against KITTI's annotated depth (:mod:`fusionmapping.data.kitti_depth`,
+  ``data_depth_annotated``: 11 scans accumulated, about 4x the pixels of one projected scan). Ground-truth
+  pixels count within Monodepth2's range (1e-3 < d < 80 m), predictions are clipped to it; no crop,
+  except the annotated depth's ``--depth-gt-crop garg`` (Monodepth2's ``eigen`` crop; its
+  ``eigen_benchmark`` split, scored on this ground truth, has none). The refinement
   row moves 3D points, not the depth image: its 2D cells are NA, as in the paper.
 * 3D (:mod:`fusionmapping.evaluation.metrics` protocol): EMD and EFS of hat PL_t (tilde PL_t for the
   refinement row) against Map_t; and the share of points labelled long tail / misaligned
@@ -32,20 +37,32 @@ from typing import Literal
 import numpy as np
 import tyro
 
+from ..data.kitti_depth import annotated_depth_dir, annotated_depth_file, read_annotated_depth
 from ..data.readable import FrameSkips
 from ..data.selection import SequenceFramesArgs, parse_frames, resolve_sequence
-from ..defaults import PSEUDO_LIDAR_STRIDE
+from ..defaults import MAX_DEPTH_M, PSEUDO_LIDAR_STRIDE
 from ..errors import ConfigError, DataError
 from ..io import atomic_write_json, check_output_file
-from .metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, mean_depth_metrics, project_lidar_depth
+from .metrics import (
+    METRIC_NAMES,
+    MIN_DEPTH_M,
+    CloudEvalConfig,
+    cloud_metrics,
+    depth_metrics,
+    garg_crop_mask,
+    mean_depth_metrics,
+    project_lidar_depth,
+)
 
 logger = logging.getLogger(__name__)
 
 ROWS: tuple[str, ...] = ("laser-only", "none", "ef1", "ef2", "ef3", "ef2+refine")
 PROTOCOLS_2D: tuple[tuple[str, str, str], ...] = tuple(
-    (gt, region, scaling) for gt in ("lidar", "dense") for region in ("all", "outside_mask", "inside_mask")
-    for scaling in ("metric", "median"))
-"""(ground truth, pixel set, scaling) combinations, keyed ``gt/region/scaling``. ``inside_mask``: the
+    (gt, region, scaling) for gt in ("lidar", "dense", "annotated")
+    for region in ("all", "outside_mask", "inside_mask") for scaling in ("metric", "median"))
+"""(ground truth, pixel set, scaling) combinations, keyed ``gt/region/scaling``. Ground truths: ``lidar``
+the frame's projected scan, ``dense`` the synthetic depth, ``annotated`` KITTI's annotated depth
+(``--depth-gt-root``). ``inside_mask``: the
 pixels where the 3D-Mask gives F_est the laser's depth (laser-only copies it there), which shows how
 much of that input a network keeps."""
 
@@ -92,6 +109,12 @@ class EvalConfig(SequenceFramesArgs):
     """EMD is averaged over this many subsamples per frame and cloud."""
     no_emd: bool = False
     """Skip EMD (the slowest metric)."""
+    depth_gt_root: Path | None = None
+    """Also score against KITTI's annotated depth (depth completion's data_depth_annotated: uint16 PNG,
+    metres = value / 256, 0 = none), in a table of its own: the folder holding train/ or val/, one of
+    them, or the drive's folder (holding proj_depth/). Frames without a file are left out of that table."""
+    depth_gt_crop: Literal["none", "garg"] = "none"
+    """Crop of the annotated-depth tables: none (as Monodepth2's eigen_benchmark) or garg (as its eigen split)."""
     output: Path | None = None
     """Also write the JSON result to this file (atomically). Checked before any work; the table
     is printed even when writing it fails."""
@@ -190,13 +213,19 @@ class _RowScores:
     misaligned: list = field(default_factory=list)
     ms: list = field(default_factory=list)
 
-    def add_depth(self, depth_m: np.ndarray, gts: dict[str, np.ndarray | None], outside_mask: np.ndarray) -> None:
-        """Every 2D protocol of one frame's (H, W) depth against its ground truths ``gts``."""
+    def add_depth(self, depth_m: np.ndarray, gts: dict[str, np.ndarray | None], outside_mask: np.ndarray,
+                  crops: dict[str, np.ndarray] | None = None) -> None:
+        """Every 2D protocol of one frame's (H, W) depth against its ground truths ``gts`` (a ground
+        truth left out or None is not scored; ``crops[gt]``: the (H, W) pixels that count for it)."""
+        crops = crops or {}
         for gt_name, region, scaling in PROTOCOLS_2D:
-            gt = gts[gt_name]
+            gt = gts.get(gt_name)
             if gt is None:
                 continue
             pixels = {"all": None, "outside_mask": outside_mask, "inside_mask": ~outside_mask}[region]
+            crop = crops.get(gt_name)
+            if crop is not None:
+                pixels = crop if pixels is None else pixels & crop
             self.depth[f"{gt_name}/{region}/{scaling}"].append(
                 depth_metrics(depth_m, gt, pixels, median_scaling=scaling == "median"))
 
@@ -233,6 +262,9 @@ def _evaluate(cfg: EvalConfig) -> dict:
     root, seq_id = resolve_sequence(cfg)
     seq = open_sequence(root, seq_id)
     frames = parse_frames(cfg.frames, len(seq))
+    gt_dir = annotated_depth_dir(cfg.depth_gt_root, seq.name) if cfg.depth_gt_root is not None else None
+    gt_missing: list[dict] = []         # frames read without an annotated-depth file
+    gt_scored = 0
     cloud_cfg = CloudEvalConfig(num_points=cfg.emd_points, emd_draws=cfg.emd_draws)
     pcfg = PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
                           prior_resolution=cfg.prior_resolution, keep_laser_depth=cfg.keep_laser_depth,
@@ -269,13 +301,24 @@ def _evaluate(cfg: EvalConfig) -> dict:
         map_notes += [f"frame {i}: {n}" for n in notes]
         gt_lidar = project_lidar_depth(frame.points_velo, frame.calib)
         gts = {"lidar": gt_lidar, "dense": frame.gt_depth_m}
+        crops = {}
+        if gt_dir is not None:          # a bad file stops the command (one line); a missing one costs its frame
+            gt_file = annotated_depth_file(gt_dir, frame.name)
+            if gt_file is None:
+                gt_missing.append({"index": i, "name": frame.name})
+            else:
+                H, W = frame.image.shape[:2]
+                gts["annotated"] = read_annotated_depth(gt_file, (W, H))
+                gt_scored += 1
+                if cfg.depth_gt_crop == "garg":
+                    crops["annotated"] = garg_crop_mask(H, W)
         for name, pipe in pipes.items():
             acc = scores[name]
             t0 = time.perf_counter()
             res = pipe.process(seq, i, local_map=lm, frame=frame)
             acc.ms.append((time.perf_counter() - t0) * 1e3)
             if name != "ef2+refine":        # F_refine moves points, not the depth image: no 2D cells
-                acc.add_depth(res.depth_m, gts, res.mask.depth_m <= 0)
+                acc.add_depth(res.depth_m, gts, res.mask.depth_m <= 0, crops)
             if lm is None:
                 continue
             cloud = res.pl_tilde_velo if res.pl_tilde_velo is not None else res.pl_hat_velo
@@ -303,6 +346,15 @@ def _evaluate(cfg: EvalConfig) -> dict:
     skips.require_some(len(frames) - skips.count, seq.data_dir)
     for name, acc in scores.items():
         acc.into(results[name])
+    depth_gt = None
+    if gt_dir is not None:
+        if gt_missing:
+            names = ", ".join(m["name"] for m in gt_missing[:10]) + (", ..." if len(gt_missing) > 10 else "")
+            logger.warning("eval %s: no annotated depth in %s for %d of %d frames (%s); the annotated-depth table "
+                           "scores the other %d", seq.name, gt_dir, len(gt_missing), gt_scored + len(gt_missing),
+                           names, gt_scored)
+        depth_gt = {"root": str(cfg.depth_gt_root), "dir": str(gt_dir), "crop": cfg.depth_gt_crop,
+                    "num_frames": gt_scored, "missing_frames": gt_missing}
     return {
         "sequence": seq.name,
         "data_root": str(root),
@@ -317,6 +369,9 @@ def _evaluate(cfg: EvalConfig) -> dict:
         "laser_source": cfg.laser_source,
         "pose_source": cfg.pose_source,
         "cloud_protocol": asdict(cloud_cfg),
+        "depth_protocol": {"min_depth_m": MIN_DEPTH_M, "max_depth_m": MAX_DEPTH_M, "lidar_crop": "none",
+                           "dense_crop": "none", "annotated_crop": cfg.depth_gt_crop if gt_dir is not None else None},
+        "depth_gt": depth_gt,
         "map_notes": sorted(set(n.split(": ", 1)[1] for n in map_notes)) if map_notes else [],
         "rows": [asdict(results[s.name]) for s in specs],
     }
@@ -347,6 +402,13 @@ def markdown(result: dict) -> str:
                  f"EMD exact on {cp['num_points']} points after {cp['emd_voxel_m']} m voxels, mean of "
                  f"{cp['emd_draws']} draws (mean matched distance, m); EFS = PCL fitness score (m^2). "
                  f"Map_t poses: {result['pose_source']}.")
+    dp = result.get("depth_protocol") or {"min_depth_m": MIN_DEPTH_M, "max_depth_m": MAX_DEPTH_M}
+    rng = f"{dp['min_depth_m']:g} < d < {dp['max_depth_m']:g} m"
+    gt = result.get("depth_gt")
+    ann_crop = "Garg crop" if gt and gt["crop"] == "garg" else "no crop"
+    lines += ["", f"2D protocol: Eigen metrics over the ground-truth pixels with {rng} (Monodepth2's range; "
+                  "predictions clipped to it), means over frames; projected LiDAR: the frame's scan, nearest return "
+                  "per pixel, no crop" + (f"; KITTI annotated depth: {ann_crop}" if gt else "") + "."]
     lines.append("")
     head = "| row | AbsRel | SqRel | RMSE | RMSE log | d<1.25 | d<1.25^2 | d<1.25^3 |"
     sep = "|---|" + "---|" * 7
@@ -356,7 +418,11 @@ def markdown(result: dict) -> str:
             return " NA |" * 7
         return "".join(f" {m[k]:.3f} |" for k in METRIC_NAMES)
 
-    lines += ["## Table I: metric depth vs projected LiDAR (all GT pixels); 3D vs Map_t", "",
+    def table(key: str, title: str) -> list[str]:
+        out = ["", f"## {title}", "", head, sep]
+        return out + [f"| {r['name']} |{metric_cells(r['metrics_2d'].get(key))}" for r in rows if not r["skipped"]]
+
+    lines += [f"## Table I: metric depth vs projected LiDAR (all GT pixels, {rng}, no crop); 3D vs Map_t", "",
               head + " EMD (m) | EFS (m^2) | long tail % | misaligned % | ms/frame | checkpoint |",
               sep + "---|" * 6]
     for r in rows:
@@ -371,6 +437,12 @@ def markdown(result: dict) -> str:
         ma = None if r["misaligned_frac"] is None else 100 * r["misaligned_frac"]
         lines.append(f"| {r['name']} |{metric_cells(m)} {_fmt(r['emd_m'])} | {_fmt(r['efs_m2'], 4)} | "
                      f"{_fmt(lt, 1)} | {_fmt(ma, 1)} | {_fmt(r['ms_per_frame'], 0)} | {ck} |")
+    if gt:
+        missing = gt["missing_frames"]
+        frames_text = f"{gt['num_frames']} frames" + (
+            f"; none for {len(missing)}: " + ", ".join(m["name"] for m in missing[:20]) if missing else "")
+        lines += table("annotated/all/metric", f"metric depth vs KITTI annotated depth (data_depth_annotated, all GT "
+                                               f"pixels, {rng}, {ann_crop}; {frames_text})")
     titles = {"lidar/all/median": "median-scaled vs projected LiDAR (all GT pixels)",
               "lidar/outside_mask/metric": "metric depth vs projected LiDAR, outside the 3D-Mask",
               "lidar/outside_mask/median": "median-scaled vs projected LiDAR, outside the 3D-Mask",
@@ -381,14 +453,14 @@ def markdown(result: dict) -> str:
               "lidar/inside_mask/metric": "metric depth vs projected LiDAR, inside the 3D-Mask (where F_est is given "
                                           "the laser's depth)",
               "dense/inside_mask/metric": "metric depth vs dense ground-truth depth, inside the 3D-Mask"}
+    if gt:
+        titles |= {"annotated/all/median": f"median-scaled vs KITTI annotated depth ({ann_crop})",
+                   "annotated/outside_mask/metric": f"metric depth vs KITTI annotated depth, outside the 3D-Mask "
+                                                    f"({ann_crop})"}
     for key, title in titles.items():
         if key.startswith("dense") and not result["synthetic"]:
             continue
-        lines += ["", f"## {title}", "", head, sep]
-        for r in rows:
-            if r["skipped"]:
-                continue
-            lines.append(f"| {r['name']} |{metric_cells(r['metrics_2d'].get(key))}")
+        lines += table(key, title)
     refine = [r for r in rows if r["name"] == "ef2+refine" and not r["skipped"]]
     if refine:
         r = refine[0]

@@ -107,6 +107,19 @@ def project_lidar_depth(points_velo: np.ndarray, calib: Calibration, *,
     return out
 
 
+GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+"""Garg et al.'s crop (ECCV 2016) as fractions of (top, bottom, left, right), the one Monodepth2's
+``eigen`` evaluation applies; its ``eigen_benchmark`` split (KITTI's annotated depth) has none."""
+
+
+def garg_crop_mask(height: int, width: int) -> np.ndarray:
+    """(H, W) bool, True inside the Garg crop (bounds truncated to integers, as Monodepth2 does)."""
+    t, b, lft, r = GARG_CROP
+    m = np.zeros((height, width), bool)
+    m[int(t * height):int(b * height), int(lft * width):int(r * width)] = True
+    return m
+
+
 def depth_metrics(pred_m: np.ndarray, gt_m: np.ndarray, mask: np.ndarray | None = None, *,
                   median_scaling: bool = False, min_depth_m: float = MIN_DEPTH_M,
                   max_depth_m: float = MAX_DEPTH_M) -> DepthMetrics | None:
