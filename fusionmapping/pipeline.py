@@ -128,9 +128,9 @@ class PipelineConfig:
     network_size: tuple[int, int] | None = None
     """If set, (height, width) the depth checkpoint must have been trained at."""
     prior_resolution: Literal["image", "network"] = "image"
-    """For a network with the laser prior: ``image`` applies its correction (upsampled bilinearly)
-    to the laser-only depth computed at the image's resolution (:meth:`FusionDepthNet.correct_depth`);
-    ``network`` upsamples the corrected network-resolution depth like any other network's."""
+    """For a network with a prior: ``image`` applies its output (upsampled bilinearly) to the
+    laser-only depth computed at the image's resolution (:meth:`FusionDepthNet.depth_from_prior`);
+    ``network`` upsamples the network-resolution depth like any other network's."""
     overlap: bool = True
     """Build Map_t (and find hat PL_t's errors) on a worker thread while F_est (and F_refine) run:
     faster on a multi-core machine. False runs every stage in line, so that each stage's time in
@@ -321,9 +321,9 @@ class Pipeline:
                        mask_depth_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """F_est's depth ``(at the image size (H, W), at network resolution (h, w))``, metres, float32.
 
-        The first is the second upsampled bilinearly in disparity, except for a network with the
-        laser prior under ``prior_resolution="image"``: its correction is applied to the laser-only
-        depth of the image-resolution 3D-Mask (``mask_depth_m``, (H, W) metres, built here when
+        The first is the second upsampled bilinearly in disparity, except for a network with a
+        prior under ``prior_resolution="image"``: its output is applied to the laser-only depth of
+        the image-resolution 3D-Mask (:meth:`FusionDepthNet.depth_from_prior`) (``mask_depth_m``, (H, W) metres, built here when
         not given). With ``keep_laser_depth`` a fused network's masked pixels then take the mask's
         depth. ``sequence`` gives the platform's ground height, which the prior needs."""
         from .models.inputs import image_to_tensor
@@ -349,7 +349,7 @@ class Pipeline:
             depth = net[0, 0].numpy()
         elif at_image:
             full = laser_only_depth(mask_depth_m, frame.calib, ground)
-            depth = self.depth_net.correct_depth(torch.from_numpy(full)[None, None], out.correction[0])[0, 0].numpy()
+            depth = self.depth_net.depth_from_prior(torch.from_numpy(full)[None, None], out)[0, 0].numpy()
         else:
             depth = 1.0 / F.interpolate(1.0 / net, size=(H, W), mode="bilinear", align_corners=False)[0, 0].numpy()
         if self.config.keep_laser_depth and self.depth_net.uses_mask:
@@ -365,7 +365,8 @@ class Pipeline:
         if self.config.pose_source == "ground-truth":
             poses = sequence.poses_world_velo
             if poses is None:
-                note = "no ground-truth poses for this sequence: no Map_t"
+                why = getattr(sequence, "poses_problem", None)
+                note = "no ground-truth poses for this sequence" + (f" ({why})" if why else "") + ": no Map_t"
         else:
             try:
                 poses = load_or_run_odometry(sequence, self.config.odometry).poses_world_velo

@@ -17,6 +17,7 @@ from fusionmapping.models import (
     load_depth_checkpoint,
     load_torchvision_state_dict,
 )
+from fusionmapping.models.depth import depth_to_disp
 from fusionmapping.models.resnet import STAGE_NAMES
 
 TINY = dict(width_mult=0.25, height=64, width=192)
@@ -145,6 +146,34 @@ def test_correct_depth_reproduces_the_network_and_moves_a_full_resolution_prior_
         big = net.correct_depth(prior.repeat_interleave(2, -1).repeat_interleave(2, -2), c)
         torch.testing.assert_close(big[..., ::2, ::2], net.correct_depth(prior, c), rtol=1e-5, atol=0)
         assert big.shape == (1, 1, 128, 384) and bool((big < prior.repeat_interleave(2, -1).repeat_interleave(2, -2)).all())
+
+
+def test_the_confidence_prior_blends_the_laser_only_and_the_networks_own_disparity():
+    """prior="confidence": each head predicts the network's own disparity and a weight w of the
+    laser-only depth, and returns w * disp(P) + (1 - w) * own at every scale; w starts at 0.5, a
+    saturated w returns the prior (w -> 1) or the network's own depth (w -> 0); depth_from_prior
+    at the network's resolution is the network's own output."""
+    torch.manual_seed(0)
+    img, mask = torch.rand(2, 3, 64, 192), torch.zeros(2, 1, 64, 192)
+    mask[..., 30:34, 20:150] = 7.5
+    prior = 2.0 + 60.0 * torch.rand(2, 1, 64, 192)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="confidence", **TINY)).eval()
+    assert net.uses_prior and all(h.out_channels == 2 for h in net.decoder.disp_heads)
+    disp_p = depth_to_disp(prior, 0.1, 100.0)
+    with torch.no_grad():
+        out = net(img, mask, prior_depth_m=prior)
+        assert out.correction is None and len(out.confidence) == len(out.own_disp) == len(out.disp) == 4
+        torch.testing.assert_close(out.confidence[0], torch.full_like(prior, 0.5))
+        torch.testing.assert_close(out.disp[0], 0.5 * disp_p + 0.5 * out.own_disp[0])
+        coarse = torch.nn.functional.avg_pool2d(disp_p, 4)
+        torch.testing.assert_close(out.disp[2], 0.5 * coarse + 0.5 * out.own_disp[2])
+        torch.testing.assert_close(net.depth_from_prior(prior, out), out.depth_full_m, rtol=1e-5, atol=0)
+        for bias, expected in ((30.0, prior), (-30.0, disp_to_depth(out.own_disp[0], 0.1, 100.0))):
+            for head in net.decoder.disp_heads:
+                head.bias[1] = bias                   # the confidence channel saturates
+            torch.testing.assert_close(net(img, mask, prior_depth_m=prior).depth_full_m, expected, rtol=1e-4, atol=0)
+    with pytest.raises(ConfigError, match="needs a fused variant"):
+        DepthNetConfig(fusion="none", prior="confidence")
 
 
 def test_a_prior_corrected_outside_the_mask_keeps_the_laser_depth_inside_it_at_every_scale():

@@ -44,6 +44,17 @@ laser where it has one and predicts the ground and the walls the laser implies e
 training learns where the image says otherwise (an L1 penalty on the correction,
 ``DepthLossConfig.prior_weight``, makes it pay for every departure, so it keeps the laser-only
 depth wherever the image gives no strong reason to leave it).
+
+With ``"confidence"`` each head predicts two maps instead: the network's own disparity ``o_s`` (as
+without a prior) and a per-pixel confidence ``w_s`` in the laser-only depth, and returns their
+blend in disparity::
+
+    disp_s = w_s * disp(P)_s + (1 - w_s) * o_s      w_s = sigmoid(head_s(x)[1]), o_s = sigmoid(head_s(x)[0])
+
+Nothing pulls ``w`` towards the prior: the losses decide per pixel which of the two depths to
+trust, so the laser-only depth's errors (above an object's roof inside the 3D-Mask's band, a wall
+where the street opens) are not pasted into the result wherever the image knows better. The
+confidence heads start at ``w = 0.5``.
 """
 
 from __future__ import annotations
@@ -69,8 +80,8 @@ ENCODERS: tuple[str, ...] = (*BLOCKS_PER_LAYER, "mobilenetv2")
 FusionVariant = Literal["none", "ef1", "ef2", "ef3"]
 FUSION_STAGES: dict[str, int] = {"none": 0, "ef1": 1, "ef2": 2, "ef3": 3}
 """How many encoder stages each variant fuses (stage boundaries in the module docstring)."""
-DepthPrior = Literal["none", "laser"]
-DEPTH_PRIORS: tuple[str, ...] = ("none", "laser")
+DepthPrior = Literal["none", "laser", "confidence"]
+DEPTH_PRIORS: tuple[str, ...] = ("none", "laser", "confidence")
 
 MIN_INPUT_SIZE = 64
 """Smallest input side: the 1/32 features must be >= 2 pixels for reflection padding."""
@@ -106,8 +117,9 @@ class DepthNetConfig:
     """3D-Mask encoding: the branch sees ``clip(mask_near_m / depth, 0, 1)``, 0 where unmasked."""
     prior: DepthPrior = "none"
     """``none``: the heads predict disparity (the paper). ``laser``: they predict a logit-space
-    correction to the laser-only depth, which the network returns untrained (module docstring;
-    fused variants only)."""
+    correction to the laser-only depth, which the network returns untrained. ``confidence``: they
+    predict their own disparity and a per-pixel weight of the laser-only depth, and blend the two
+    (module docstring; fused variants only)."""
     prior_outside_mask: bool = False
     """With the laser prior: correct it outside the 3D-Mask only. Each head's correction is scaled
     by the unmasked fraction of its pixel (area-averaged at coarser scales), so masked pixels keep
@@ -139,8 +151,8 @@ class DepthNetConfig:
             raise ConfigError(f"mask_near_m must be positive, got {self.mask_near_m}")
         if self.prior not in DEPTH_PRIORS:
             raise ConfigError(f"unknown depth prior {self.prior!r}; choose one of {list(DEPTH_PRIORS)}")
-        if self.prior == "laser" and self.fusion == "none":
-            raise ConfigError("the laser prior is built from the 3D-Mask: it needs a fused variant (ef1/ef2/ef3), "
+        if self.prior != "none" and self.fusion == "none":
+            raise ConfigError(f"the {self.prior} prior is built from the 3D-Mask: it needs a fused variant (ef1/ef2/ef3), "
                               "not 'none'")
         if self.prior_outside_mask and self.prior != "laser":
             raise ConfigError("prior_outside_mask limits the laser prior's correction: it needs prior='laser'")
@@ -175,7 +187,13 @@ class DepthOutput:
     correction: list[Tensor] | None = None
     """With the laser prior: what each head adds to the prior's disparity logit, per scale,
     (B, 1, H/2**s, W/2**s) (with ``prior_outside_mask``, already scaled by the unmasked fraction);
-    None without a prior."""
+    None otherwise."""
+    own_disp: list[Tensor] | None = None
+    """With the confidence prior: the network's own disparity per scale, (B, 1, H/2**s, W/2**s) in
+    [0, 1]; None otherwise."""
+    confidence: list[Tensor] | None = None
+    """With the confidence prior: the weight of the laser-only depth per pixel and scale,
+    (B, 1, H/2**s, W/2**s) in [0, 1]; None otherwise."""
 
     @property
     def depth_full_m(self) -> Tensor:
@@ -202,6 +220,12 @@ def corrected_disp(prior_disp: Tensor, correction: Tensor) -> Tensor:
 
     ``prior_disp`` in (0, 1) and ``correction`` (a head's output, logit units) share one shape."""
     return torch.sigmoid(torch.logit(prior_disp, eps=1e-6) + correction)
+
+
+def blended_disp(prior_disp: Tensor, own_disp: Tensor, confidence: Tensor) -> Tensor:
+    """The confidence prior's blend (module docstring): ``w * prior_disp + (1 - w) * own_disp``,
+    all (B, 1, H, W) in [0, 1]."""
+    return confidence * prior_disp + (1.0 - confidence) * own_disp
 
 
 def encode_mask(mask_depth_m: Tensor, near_m: float) -> Tensor:
@@ -257,14 +281,16 @@ class ConvELU(nn.Module):
 
 
 class DepthDecoder(nn.Module):
-    """Upsampling decoder with skip connections; a sigmoid disparity head at each output scale.
+    """Upsampling decoder with skip connections; a disparity head at each output scale.
 
     Level i (4 .. 0) works at 1/2**i of the input: it convolves the coarser features, upsamples
     them to the size of encoder stage i (the input size for i = 0), concatenates that stage's
-    features as the skip and convolves again. Levels 0 .. num_scales-1 emit a disparity.
+    features as the skip and convolves again. Levels 0 .. num_scales-1 emit ``head_channels``
+    logit maps (:class:`FusionDepthNet` turns them into a disparity as its prior says).
     """
 
-    def __init__(self, enc_channels: tuple[int, ...], dec_channels: tuple[int, ...], num_scales: int):
+    def __init__(self, enc_channels: tuple[int, ...], dec_channels: tuple[int, ...], num_scales: int,
+                 head_channels: int = 1):
         super().__init__()
         self.num_scales = num_scales
         self.upconv_a = nn.ModuleList()
@@ -275,18 +301,14 @@ class DepthDecoder(nn.Module):
             self.upconv_a.append(ConvELU(in_a, dec_channels[i]))
             self.upconv_b.append(ConvELU(in_b, dec_channels[i]))
         self.disp_heads = nn.ModuleList(
-            nn.Conv2d(dec_channels[s], 1, 3, padding=1, padding_mode="reflect") for s in range(num_scales)
+            nn.Conv2d(dec_channels[s], head_channels, 3, padding=1, padding_mode="reflect") for s in range(num_scales)
         )
 
-    def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None,
-                prior_disp: Tensor | None = None, free: Tensor | None = None) -> tuple[list[Tensor], list[Tensor]]:
-        """``(disparities, head outputs)`` of scales ``0 .. scales - 1`` (default: all
-        ``num_scales``); inference needs only scale 0, and skips the coarser heads.
-        ``prior_disp`` (B, 1, H, W) in (0, 1): the heads correct its logit instead of predicting
-        the disparity outright; ``free`` (B, 1, H, W) in [0, 1], if given, scales each correction
-        (area-averaged to its scale), and the head outputs returned are the scaled corrections."""
+    def forward(self, feats: list[Tensor], image_size: tuple[int, int], scales: int | None = None) -> list[Tensor]:
+        """The head outputs of scales ``0 .. scales - 1`` (default: all ``num_scales``), each
+        (B, head_channels, H/2**s, W/2**s) in logit units; inference needs only scale 0, and skips
+        the coarser heads."""
         scales = self.num_scales if scales is None else min(int(scales), self.num_scales)
-        disps: list[Tensor] = [None] * scales  # type: ignore[list-item]
         heads: list[Tensor] = [None] * scales  # type: ignore[list-item]
         x = feats[4]  # (B, c5, H/32, W/32)
         for i in range(4, -1, -1):
@@ -297,14 +319,8 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, feats[i - 1]], dim=1)
             x = self.upconv_b[i](x)
             if i < scales:
-                heads[i] = logit = self.disp_heads[i](x)  # (B, 1, H/2**i, W/2**i)
-                if prior_disp is None:
-                    disps[i] = torch.sigmoid(logit)
-                else:
-                    if free is not None:
-                        heads[i] = logit = logit * F.interpolate(free, size=logit.shape[-2:], mode="area")
-                    disps[i] = corrected_disp(F.interpolate(prior_disp, size=logit.shape[-2:], mode="area"), logit)
-        return disps, heads
+                heads[i] = self.disp_heads[i](x)  # (B, head_channels, H/2**i, W/2**i)
+        return heads
 
 
 class FusionDepthNet(nn.Module):
@@ -327,15 +343,20 @@ class FusionDepthNet(nn.Module):
         dec = tuple(max(8, int(round(c * config.width_mult))) for c in config.decoder_channels)
         self.encoder = FusionEncoder(config.encoder, width_mult=config.width_mult,
                                      fusion_stages=config.fusion_stages)
-        self.decoder = DepthDecoder(self.encoder.channels, dec, config.num_scales)
+        self.decoder = DepthDecoder(self.encoder.channels, dec, config.num_scales,
+                                    head_channels=2 if config.prior == "confidence" else 1)
         if config.prior == "laser":  # zero correction: the untrained network returns the prior
             for head in self.decoder.disp_heads:
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
-        elif config.init_depth_m is not None:
+        elif config.init_depth_m is not None:  # channel 0: the own disparity
             disp = depth_to_disp(config.init_depth_m, config.min_depth_m, config.max_depth_m)
             for head in self.decoder.disp_heads:
-                nn.init.constant_(head.bias, math.log(disp / (1.0 - disp)))  # sigmoid^-1
+                nn.init.constant_(head.bias[:1], math.log(disp / (1.0 - disp)))  # sigmoid^-1
+        if config.prior == "confidence":  # channel 1: the confidence, 0.5 everywhere untrained
+            for head in self.decoder.disp_heads:
+                nn.init.zeros_(head.weight[1:])
+                nn.init.zeros_(head.bias[1:])
 
     @property
     def uses_mask(self) -> bool:
@@ -351,7 +372,7 @@ class FusionDepthNet(nn.Module):
     @property
     def uses_prior(self) -> bool:
         """Whether ``forward`` needs ``prior_depth_m`` (the laser-only depth)."""
-        return self.config.prior == "laser"
+        return self.config.prior != "none"
 
     def forward(self, image: Tensor, mask_depth_m: Tensor | None = None, *, prior_depth_m: Tensor | None = None,
                 scales: int | None = None) -> DepthOutput:
@@ -392,9 +413,22 @@ class FusionDepthNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
             mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
         feats = self.encoder(x, mask)
-        disps, heads = self.decoder(feats, image.shape[-2:], scales, prior_disp, free)
-        return DepthOutput(disp=disps, depth_m=[disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in disps],
-                           correction=heads if self.uses_prior else None)
+        heads = self.decoder(feats, image.shape[-2:], scales)                  # per scale (B, 1 or 2, h, w)
+        out = DepthOutput(disp=[], depth_m=[])
+        if c.prior == "none":
+            out.disp = [torch.sigmoid(h) for h in heads]
+        elif c.prior == "laser":
+            if free is not None:  # area-averaged to each scale
+                heads = [h * F.interpolate(free, size=h.shape[-2:], mode="area") for h in heads]
+            out.correction = heads
+            out.disp = [corrected_disp(F.interpolate(prior_disp, size=h.shape[-2:], mode="area"), h) for h in heads]
+        else:  # confidence
+            out.own_disp = [torch.sigmoid(h[:, :1]) for h in heads]
+            out.confidence = [torch.sigmoid(h[:, 1:]) for h in heads]
+            out.disp = [blended_disp(F.interpolate(prior_disp, size=o.shape[-2:], mode="area"), o, w)
+                        for o, w in zip(out.own_disp, out.confidence)]
+        out.depth_m = [disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in out.disp]
+        return out
 
     def _prior_disp(self, prior_depth_m: Tensor) -> Tensor:
         c = self.config
@@ -413,6 +447,25 @@ class FusionDepthNet(nn.Module):
         if correction.shape[-2:] != prior_depth_m.shape[-2:]:
             correction = F.interpolate(correction, size=prior_depth_m.shape[-2:], mode="bilinear", align_corners=False)
         return disp_to_depth(corrected_disp(self._prior_disp(prior_depth_m), correction), c.min_depth_m, c.max_depth_m)
+
+    def depth_from_prior(self, prior_depth_m: Tensor, out: DepthOutput) -> Tensor:
+        """F_est's scale-0 output applied to a laser-only depth of any resolution, (B, 1, H, W)
+        metres -> (B, 1, H, W) metres: the laser prior's correction (:meth:`correct_depth`), or
+        the confidence prior's own disparity and weight, upsampled bilinearly and blended with the
+        prior's disparity. At the network's resolution this returns its own depth; at the image's
+        the laser-only depth keeps the band edges and thin segments the network's blurs
+        (``PipelineConfig.prior_resolution``)."""
+        c = self.config
+        if c.prior == "laser":
+            return self.correct_depth(prior_depth_m, out.correction[0])
+        if c.prior != "confidence":
+            raise ValueError(f"depth_from_prior needs a network with a prior, not prior={c.prior!r}")
+        size = prior_depth_m.shape[-2:]
+        own, w = out.own_disp[0], out.confidence[0]
+        if own.shape[-2:] != size:
+            own = F.interpolate(own, size=size, mode="bilinear", align_corners=False)
+            w = F.interpolate(w, size=size, mode="bilinear", align_corners=False)
+        return disp_to_depth(blended_disp(self._prior_disp(prior_depth_m), own, w), c.min_depth_m, c.max_depth_m)
 
     # -- inference -------------------------------------------------------------------------
 
