@@ -394,5 +394,9 @@ def test_init_from_starts_a_new_run_from_a_checkpoints_weights(synth_root, tmp_p
         main([*_data_args(synth_root), "--poses", "gt", *TINY[:4], "--width-mult", "0.5", *TINY[6:], "--fusion", "ef2",
               "--no-cost-probe", "--steps", "1", "--run-dir", str(tmp_path / "bad"),
               "--init-from", str(tmp_path / "first" / "checkpoints" / "last.pt")])
+    # the refusal names every field that differs, and only those (one prior differs here)
+    with pytest.raises(ConfigError, match=r"asks for: prior 'none', not 'confidence'$"):
+        main([*common, "--prior", "confidence", "--steps", "1", "--run-dir", str(tmp_path / "bad2"),
+              "--init-from", str(tmp_path / "first" / "checkpoints" / "last.pt")])
     with pytest.raises(ConfigError, match="fused variant"):
         TrainDepthConfig(model=DepthNetConfig(fusion="none"), loss=DepthLossConfig(mask_weight=1.0))

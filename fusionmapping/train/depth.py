@@ -346,11 +346,11 @@ def _build_model(config: TrainDepthConfig, dist: Dist, ckpt):
         from ..models.depth import load_depth_checkpoint
 
         start, _ = load_depth_checkpoint(config.init_from, channels_last=False)
-        size = {"height": None, "width": None}
-        if start.config.to_dict() | size != config.model.to_dict() | size:
+        theirs, ours = start.config.to_dict(), config.model.to_dict()
+        differ = [k for k in ours if k not in ("height", "width") and theirs[k] != ours[k]]  # any input size fits
+        if differ:
             raise ConfigError(f"{config.init_from}: holds a depth network of another configuration than this run "
-                              f"asks for ({start.config.fusion} {start.config.encoder} x{start.config.width_mult}, "
-                              f"not {config.model.fusion} {config.model.encoder} x{config.model.width_mult})")
+                              f"asks for: " + ", ".join(f"{k} {theirs[k]!r}, not {ours[k]!r}" for k in differ))
         model.load_state_dict(start.state_dict())
     model.freeze_image_stages(config.freeze_image_stages)
     model.to(dist.device)
