@@ -1,0 +1,224 @@
+"""Leave-one-drive-out validation of a training recipe on the real development drives.
+
+    python scripts/lodo.py --work DIR [--recipe scripts/recipe] [--steps 600] [--folds 0005,0013]
+
+Each fold holds out one drive of ``fusionmapping/configs/kitti_development.txt`` and trains, on the
+other drives plus the synthetic training sequence, ``none`` and ``ef2`` with the recipe's flags
+(``common.args`` + ``none.args`` / ``fused.args``) and then F_refine behind that ef2
+(``refine.args``). It scores the held-out drive's development frames with ``fusionmapping eval``
+(laser-only, none, ef2, ef2+refine; metric depth against the projected LiDAR, EMD against Map_t)
+and prints the fold table with the mean over folds. Every recipe choice is made on this table,
+never on evaluation-only frames.
+
+Two jobs run at a time, one thread each (two cores); a fold's evaluation overlaps the next fold's
+training. Runs, logs and evaluations live under ``--work``; a run or evaluation that finished is
+kept, and an interrupted run resumes from its last checkpoint, so rerunning the same command
+continues where it stopped. ``$FM_KITTI_REAL`` (default ``../shared/kitti-real``) and
+``$FM_KITTI_MORE`` (default ``~/.cache/fusionmapping/kitti-more``, the folder
+``../shared/kitti-real/more/lay_out.py`` wrote) locate the drives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fusionmapping.cli import run_main
+from fusionmapping.errors import ConfigError
+from fusionmapping.train.sources import SourceSpec, development_frames, read_sources_file
+
+REPO = Path(__file__).resolve().parents[1]
+FM = str(Path(sys.executable).with_name("fusionmapping"))
+DRIVES_FILE = REPO / "fusionmapping" / "configs" / "kitti_development.txt"
+REFINE_FRAMES_PER_DRIVE = 50
+"""F_refine prepares every training frame once (about a second each here): the first 50 frames of
+each training drive and 100 synthetic frames give it enough."""
+ROWS = ("laser-only", "none", "ef2", "ef2+refine")
+
+
+def default_roots() -> None:
+    """``$FM_KITTI_REAL`` and ``$FM_KITTI_MORE`` with their defaults, for the drives file."""
+    cache = Path(os.environ.get("FM_CACHE_DIR") or Path.home() / ".cache" / "fusionmapping")
+    os.environ.setdefault("FM_KITTI_REAL", str(REPO.parent / "shared" / "kitti-real"))
+    os.environ.setdefault("FM_KITTI_MORE", str(cache / "kitti-more"))
+
+
+def read_args(path: Path) -> list[str]:
+    """A recipe file's flags (``#`` comments, any layout)."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: recipe file not found")
+    return shlex.split(path.read_text(), comments=True)
+
+
+@dataclass
+class Job:
+    name: str
+    argv: list[str]
+    log: Path
+    done: Path
+    """Exists once the job finished (a run's checkpoint or an evaluation's JSON)."""
+    after: list["Job"] = field(default_factory=list)
+    proc: subprocess.Popen | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.done.is_file() and self.proc is None
+
+
+def run_jobs(jobs: list[Job], slots: int) -> None:
+    """Run ``jobs`` (each once its ``after`` jobs are done), ``slots`` at a time."""
+    todo = [j for j in jobs if not j.done.is_file()]
+    running: list[Job] = []
+    while todo or running:
+        for j in list(running):
+            if j.proc.poll() is not None:
+                rc, j.proc = j.proc.returncode, None
+                running.remove(j)
+                if rc != 0 or not j.done.is_file():
+                    raise ConfigError(f"{j.name} failed (exit {rc}): see {j.log}")
+                print(f"[lodo] {time.strftime('%H:%M:%S')} done {j.name}", flush=True)
+        for j in list(todo):
+            if len(running) < slots and all(d.done.is_file() and d.proc is None for d in j.after):
+                todo.remove(j)
+                j.log.parent.mkdir(parents=True, exist_ok=True)
+                print(f"[lodo] {time.strftime('%H:%M:%S')} start {j.name}", flush=True)
+                j.proc = subprocess.Popen(j.argv, stdout=j.log.open("a"), stderr=subprocess.STDOUT)
+                running.append(j)
+        time.sleep(2)
+
+
+def drive_label(spec: SourceSpec) -> str:
+    """A short name for a drive: ``0005`` for ``2011_09_26_drive_0005_sync``, ``04`` for odometry 04."""
+    parts = spec.sequence.split("_")
+    return parts[4] if len(parts) > 4 and spec.sequence.startswith("20") else spec.sequence
+
+
+def first_frames(spec: SourceSpec, n: int) -> str:
+    """``spec`` limited to its first ``n`` development frames (the source syntax)."""
+    _, frames, _ = development_frames(spec)
+    first = int(frames[0])
+    return str(SourceSpec(spec.root, spec.sequence, f"{first}:{min(int(frames[-1]) + 1, first + n)}", spec.weight))
+
+
+def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str, args) -> tuple[list[Job], Path]:
+    """The jobs of one fold and the path of its evaluation JSON."""
+    fold = work / f"fold-{drive_label(held)}"
+    common = read_args(args.recipe / "common.args")
+    sources = [a for s in train for a in ("--source", str(s))] + ["--source", synth + "@0.5"]
+
+    def depth(variant: str, own: str) -> Job:
+        run = fold / f"depth-{variant}"
+        resume = ["--resume"] if (run / "checkpoints" / "last.pt").is_file() else []
+        argv = [FM, "train-depth", *common, *read_args(args.recipe / own), "--steps", str(args.steps),
+                "--fusion", variant, *sources, "--run-dir", str(run), *resume]
+        # the recipe's weight average once there is one (checkpoints/average.pt), else the last step
+        avg = common.index("--average-every") if "--average-every" in common else None
+        ckpt = "average.pt" if avg is not None and args.steps >= int(common[avg + 1]) else "last.pt"
+        return Job(f"{fold.name} {variant}", argv, fold / f"depth-{variant}.log", run / "checkpoints" / ckpt)
+
+    none, ef2 = depth("none", "none.args"), depth("ef2", "fused.args")
+    refine_run = fold / "refine-ef2"
+    refine_sources = [a for s in train for a in ("--source", first_frames(s, REFINE_FRAMES_PER_DRIVE))]
+    refine_sources += ["--source", synth + ":0:100"]
+    resume = ["--resume"] if (refine_run / "checkpoints" / "last.pt").is_file() else []
+    refine = Job(f"{fold.name} refine", [FM, "train-refine", "--depth-ckpt", str(ef2.done), *refine_sources,
+                                         *read_args(args.recipe / "refine.args"), "--steps", str(args.refine_steps),
+                                         "--run-dir", str(refine_run), *resume],
+                 fold / "refine-ef2.log", refine_run / "checkpoints" / "last.pt", after=[ef2])
+    _, frames, _ = development_frames(held)
+    span = f"{int(frames[0])}:{int(frames[-1]) + 1}:{args.eval_stride}"
+    common_eval = [FM, "eval", "--data-root", str(held.root), "--sequence", held.sequence, "--frames", span,
+                   "--ckpt-none", str(none.done), "--ckpt-ef2", str(ef2.done), "--threads", "1", "--no-progress"]
+    out = fold / "eval.json"
+    ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS, "--ckpt-refine", str(refine.done),
+                                   "--output", str(out)], fold / "eval.log", out, after=[none, ef2, refine])
+    # ef2 with F_est's own depth inside the 3D-Mask too (the pipeline's other keep_laser_depth setting)
+    other = fold / "eval-ef2-own-mask.json"
+    ev_own = Job(f"{fold.name} eval ef2 (own depth in the mask)",
+                 [*common_eval, "--rows", "ef2", "--no-emd", "--no-keep-laser-depth", "--output", str(other)],
+                 fold / "eval-own.log", other, after=[ef2])
+    return [none, ef2, refine, ev, ev_own], fold
+
+
+def fold_rows(fold: Path) -> dict[str, dict]:
+    """Row name -> {abs_rel, rmse, delta1, emd_m} of a finished fold."""
+    rows = {}
+    for name, path in (("", fold / "eval.json"), (" (own depth in mask)", fold / "eval-ef2-own-mask.json")):
+        for r in json.loads(path.read_text())["rows"]:
+            m = r["metrics_2d"].get("lidar/all/metric") or {}
+            rows[r["name"] + name] = {"abs_rel": m.get("abs_rel"), "rmse": m.get("rmse"), "delta1": m.get("delta1"),
+                                      "emd_m": r.get("emd_m")}
+    return rows
+
+
+def table(results: dict[str, dict[str, dict]]) -> str:
+    """The fold table (Markdown): one line per fold and row, then the mean over folds."""
+    def f(v, d=3):
+        return "" if v is None else f"{v:.{d}f}"
+    names = list(next(iter(results.values())))
+    lines = ["| held-out drive | row | AbsRel | RMSE (m) | d<1.25 | EMD (m) |", "|---|---|---:|---:|---:|---:|"]
+    for drive, rows in results.items():
+        lines += [f"| {drive} | {n} | {f(r['abs_rel'])} | {f(r['rmse'], 2)} | {f(r['delta1'])} | {f(r['emd_m'])} |"
+                  for n, r in rows.items()]
+    for n in names:
+        mean = {}
+        for k in ("abs_rel", "rmse", "delta1", "emd_m"):
+            vals = [rows[n][k] for rows in results.values() if rows.get(n, {}).get(k) is not None]
+            mean[k] = sum(vals) / len(vals) if len(vals) == len(results) else None
+        lines.append(f"| mean | {n} | {f(mean['abs_rel'])} | {f(mean['rmse'], 2)} | {f(mean['delta1'])} | "
+                     f"{f(mean['emd_m'])} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, required=True, help="folder for the fold runs, logs and tables")
+    ap.add_argument("--recipe", type=Path, default=REPO / "scripts" / "recipe",
+                    help="folder with common.args, fused.args, none.args, refine.args")
+    ap.add_argument("--steps", type=int, default=600, help="F_est steps per run (none and ef2 alike)")
+    ap.add_argument("--refine-steps", type=int, default=500)
+    ap.add_argument("--folds", default=None, help="held-out drives to run, e.g. 0005,0013 (default: all)")
+    ap.add_argument("--eval-stride", type=int, default=3, help="score every N-th development frame")
+    ap.add_argument("--jobs", type=int, default=2, help="jobs at a time (one thread each)")
+    ap.add_argument("--table-only", action="store_true", help="print the table of the folds that finished")
+    args = ap.parse_args(argv)
+    default_roots()
+    drives = read_sources_file(DRIVES_FILE)
+    for d in drives:
+        if not d.root.is_dir():
+            raise ConfigError(f"{d.root}: development drive {d.sequence} not found (lay it out with "
+                              "../shared/kitti-real/more/lay_out.py and set FM_KITTI_MORE, or set FM_KITTI_REAL)")
+    wanted = set(args.folds.split(",")) if args.folds else {drive_label(d) for d in drives}
+    args.work.mkdir(parents=True, exist_ok=True)
+    synth_root = args.work / "urban_s1"
+    if not (synth_root / "sequences" / "00").is_dir() and not args.table_only:
+        subprocess.run([FM, "synth", "--scene", "urban", "--frames", "200", "--seed", "1", "--out", str(synth_root)],
+                       check=True, stdout=subprocess.DEVNULL)
+    jobs, folds = [], {}
+    for held in drives:
+        if drive_label(held) not in wanted:
+            continue
+        fj, fold = fold_jobs(args.work, held, [d for d in drives if d is not held], f"{synth_root}:00", args)
+        jobs += fj
+        folds[drive_label(held)] = fold
+    if not args.table_only:
+        run_jobs(jobs, args.jobs)
+    results = {k: fold_rows(f) for k, f in folds.items() if (f / "eval.json").is_file()
+               and (f / "eval-ef2-own-mask.json").is_file()}
+    if not results:
+        raise ConfigError(f"no finished fold under {args.work}")
+    text = table(results)
+    (args.work / "lodo.md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))
