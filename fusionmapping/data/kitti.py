@@ -398,6 +398,7 @@ class KittiSequence(Sequence):
     - ``image_files`` / ``scan_files``: one per frame, same stems;
     - ``timestamps_source``: where ``timestamps_s`` came from (a file, or ``"assumed 10 Hz"``);
     - ``poses_source``: the poses file, or ``None``;
+    - ``poses_problem``: why there are no poses (one line), where a poses source was looked for;
     - ``is_continuous``: ``False`` when frames are independent snapshots (object benchmark), so
       nothing should chain them with odometry or merge them into a local map;
     - ``synth_meta``: the parsed ``synth.json`` of a synthetic sequence, else ``None``.
@@ -409,6 +410,7 @@ class KittiSequence(Sequence):
     scan_files: list[Path]
     timestamps_source: str
     poses_source: Path | None = None
+    poses_problem: str | None = None
     is_continuous: bool = True
     synth_meta: dict | None = None
     size_image: Path | None = None

@@ -116,7 +116,9 @@ class KittiOdometrySequence(KittiSequence):
 
         self._poses = None
         self.poses_source = None
-        if poses_path is not None and poses_path.is_file():
+        if poses_path is None or not poses_path.is_file():
+            self.poses_problem = f"no poses file {poses_path or root / 'poses' / f'{sequence}.txt'}"
+        else:
             poses_cam0 = read_poses_txt(self._open(poses_path), expected=n, frame_ids=self.frame_ids)
             self._poses = cam0_poses_to_velo(poses_cam0, self.calib.T_cam0_velo)
             self.poses_source = poses_path

@@ -10,6 +10,12 @@
 <date>/<date>_drive_<n>_sync/oxts/data/%010d.txt                         (optional)
 ```
 
+A drive folder may hold only some of the drive's frames: frame numbers come from the file names,
+the timestamps files are the drive's whole ones (line i is frame i), and the oxts packets are
+matched to frames by name. Ground-truth poses come from ``oxts/`` (pykitti's convention, see
+:func:`oxts_to_imu_poses`); when they cannot be made, the drive still opens and
+``poses_problem`` says why.
+
 The sequence id is the drive folder's name; ``--data-root`` is the folder above ``<date>`` or
 ``<date>`` itself.
 """
@@ -82,18 +88,38 @@ def _rot(axis: int, a: np.ndarray) -> np.ndarray:
 
 
 def oxts_to_imu_poses(lat_lon_alt_rpy: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) IMU poses from oxts packets (N, 6: lat, lon deg, alt m, roll, pitch, yaw rad).
+    """(N, 4, 4) IMU poses ``T_w_imu`` from oxts packets (N, 6+: lat, lon deg, alt m, roll, pitch,
+    yaw rad, as the packet files start).
 
-    KITTI devkit convention: Mercator projection with the scale of the first latitude,
-    ``R = Rz(yaw) Ry(pitch) Rx(roll)``, translations relative to the first packet.
+    pykitti's ``load_oxts_packets_and_poses`` exactly, written with its expressions: a Mercator
+    projection scaled at the *first* packet's latitude (``scale = cos(lat0)``, ``tx = scale * lon
+    * pi * er / 180``, ``ty = scale * er * log(tan((90 + lat) * pi / 360))``, ``tz = alt``, ``er =
+    6378137 m``), ``R = Rz(yaw) Ry(pitch) Rx(roll)``, translations relative to the first packet
+    (the rotation is not: the world is East-North-Up at the first GPS position).
     """
-    lat, lon, alt, roll, pitch, yaw = lat_lon_alt_rpy.T
-    scale = np.cos(np.deg2rad(lat[0]))
-    tx = scale * np.deg2rad(lon) * EARTH_RADIUS_M
-    ty = scale * EARTH_RADIUS_M * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0))
+    p = np.asarray(lat_lon_alt_rpy, dtype=np.float64)
+    lat, lon, alt, roll, pitch, yaw = p[:, :6].T
+    er = EARTH_RADIUS_M
+    scale = np.cos(lat[0] * np.pi / 180.0)
+    tx = scale * lon * np.pi * er / 180.0
+    ty = scale * er * np.log(np.tan((90.0 + lat) * np.pi / 360.0))
     t = np.stack([tx, ty, alt], axis=-1)
-    R = _rot(2, yaw) @ _rot(1, pitch) @ _rot(0, roll)
+    R = _rot(2, yaw) @ (_rot(1, pitch) @ _rot(0, roll))
     return make_T(R, t - t[0])
+
+
+def read_oxts_packet(path: Path) -> np.ndarray:
+    """(6,) lat, lon, alt, roll, pitch, yaw of one oxts packet file (30 numbers on one line), or a
+    :class:`DataError` naming the file."""
+    try:
+        vals = [float(x) for x in path.read_text(encoding="utf-8", errors="replace").split()]
+    except ValueError:
+        raise DataError(path, "oxts packet is not numbers") from None
+    except OSError as e:
+        raise DataError(path, f"cannot read: {e.strerror or e}") from None
+    if len(vals) < 6 or not np.all(np.isfinite(vals[:6])):
+        raise DataError(path, f"oxts packet needs lat, lon, alt, roll, pitch, yaw; found {len(vals)} numbers")
+    return np.asarray(vals[:6], dtype=np.float64)
 
 
 class KittiRawSequence(KittiSequence):
@@ -131,32 +157,45 @@ class KittiRawSequence(KittiSequence):
 
         self._poses = None
         self.poses_source = None
+        self.poses_problem = None
         oxts_dir = drive_dir / "oxts" / "data"
         if oxts_dir.is_dir():
-            self._poses = self._read_oxts_poses(oxts_dir, n)
+            try:
+                self._poses = self._read_oxts_poses(oxts_dir)
+                self.poses_source = oxts_dir
+            except DataError as e:   # the drive still opens; what needs ground truth says why it has none
+                self.poses_problem = str(e)
+                warn_once(f"{oxts_dir}:poses", f"{e}; the drive has no ground-truth poses")
+        else:
+            self.poses_problem = f"{drive_dir}: no oxts/data folder (KITTI raw's GPS/IMU packets)"
 
-    def _read_oxts_poses(self, oxts_dir: Path, n: int) -> np.ndarray | None:
+    def _read_oxts_poses(self, oxts_dir: Path) -> np.ndarray:
+        """(N, 4, 4) LiDAR poses (world = the first frame's LiDAR pose) from the oxts packets of
+        the frames present (by file name: a folder holding frames 5, 25, 45 uses packets 5, 25,
+        45, the first of them fixing the Mercator scale, as pykitti does with ``frames=``).
+
+        ``T_world_velo_i = T_velo_imu @ inv(T_w_imu_0) @ T_w_imu_i @ inv(T_velo_imu)`` with
+        ``T_velo_imu`` from the date's ``calib_imu_to_velo.txt``: pykitti's IMU poses moved to the
+        LiDAR (pykitti's camera poses are ``T_w_imu @ inv(T_cam_imu)``, ``T_cam_imu = T_cam_velo @
+        T_velo_imu``, so camera poses follow with this reader's ``T_cam2_velo``). Raises
+        :class:`DataError` (one line) for a missing calibration, frames without a packet, or a
+        packet that is not numbers.
+        """
         imu_calib = self.date_dir / "calib_imu_to_velo.txt"
         if not imu_calib.is_file():
-            warn_once(str(imu_calib), f"{imu_calib} not found: oxts/ is ignored, the drive has no ground-truth poses")
-            return None
+            raise DataError(imu_calib, "not found: oxts/ packets need the IMU -> Velodyne calibration")
         c = read_key_values(self._open(imu_calib))
         T_velo_imu = make_T(calib_matrix(c, "R", (3, 3), imu_calib), calib_matrix(c, "T", (3,), imu_calib))
-        files = list_files(self._open(oxts_dir), (".txt",))
-        if [p.stem for p in files] != [p.stem for p in self.scan_files]:
-            raise DataError(oxts_dir, f"{len(files)} oxts packets but the drive has {n} scans (or their names differ)")
-        packets = np.zeros((n, 6))
-        for i, p in enumerate(files):
-            try:
-                vals = [float(x) for x in self._open(p).read_text().split()]
-            except ValueError:
-                raise DataError(p, "oxts packet is not numbers") from None
-            if len(vals) < 6 or not np.all(np.isfinite(vals[:6])):
-                raise DataError(p, f"oxts packet needs lat, lon, alt, roll, pitch, yaw; found {len(vals)} numbers")
-            packets[i] = vals[:6]
+        files = {p.stem: p for p in list_files(self._open(oxts_dir), (".txt",))}
+        missing = [p.stem for p in self.scan_files if p.stem not in files]
+        if missing:
+            ids = ", ".join(str(int(m)) if m.isdigit() else m for m in missing[:8])
+            more = f" and {len(missing) - 8} more" if len(missing) > 8 else ""
+            raise DataError(oxts_dir, f"no oxts packet for {len(missing)} of the {len(self.scan_files)} frames "
+                                      f"(frames {ids}{more})")
+        packets = np.stack([read_oxts_packet(self._open(files[p.stem])) for p in self.scan_files])
         T_w_imu = oxts_to_imu_poses(packets)
         T_imu_velo = np.linalg.inv(T_velo_imu)  # exact: the file's R is orthonormal to ~1e-7 only
-        self.poses_source = oxts_dir
         return T_velo_imu @ invert_T(T_w_imu[0]) @ T_w_imu @ T_imu_velo
 
 

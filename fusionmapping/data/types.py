@@ -12,9 +12,22 @@ from typing import Iterator, Literal
 
 import numpy as np
 
-from ..geometry import invert_T
+from ..errors import DataError
 
 Layout = Literal["kitti_odometry", "kitti_raw", "kitti_object"]
+
+
+def ground_truth_poses(sequence: "Sequence", hint: str = "") -> np.ndarray:
+    """(N, 4, 4) ground-truth LiDAR poses of ``sequence`` (``poses_world_velo``), or a one-line
+    :class:`DataError` saying why it has none (its ``poses_problem``, e.g. oxts packets missing
+    for some frames); ``hint`` (what to use instead) is appended."""
+    poses = sequence.poses_world_velo
+    if poses is not None:
+        return poses
+    why = getattr(sequence, "poses_problem", None)
+    where = getattr(sequence, "data_dir", None) or getattr(sequence, "root", None)
+    msg = f"sequence {sequence.name!r} has no ground-truth poses" + (f" ({why})" if why else "")
+    raise DataError(where, msg + (f"; {hint}" if hint else ""))
 
 
 # ---- frame numbers: the one rule for which frames are neighbours ---------------------------------
@@ -88,7 +101,10 @@ class Calibration:
 
     @property
     def T_velo_cam2(self) -> np.ndarray:
-        return invert_T(self.T_cam2_velo)
+        """(4, 4) camera 2 -> Velodyne: the exact inverse of ``T_cam2_velo`` (not ``R^T``: KITTI's
+        calibration rotations are orthonormal only to ~1e-7, and camera poses ``T_world_velo @
+        T_velo_cam2`` then agree with pykitti's ``T_w_imu @ inv(T_cam2_imu)`` to 1e-9 m)."""
+        return np.linalg.inv(self.T_cam2_velo)
 
     @property
     def width(self) -> int:

@@ -12,13 +12,13 @@ import logging
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
 
 from ..data.selection import SequenceArgs, open_selected
-from ..data.types import Sequence, describe_gaps
+from ..data.types import Sequence, describe_gaps, ground_truth_poses
 from ..io import atomic_write, check_output_file
 from .kiss import OdometryConfig, OdometryResult, load_or_run_odometry
 from .metrics import ate_m, kitti_drift, path_distances_m
@@ -31,6 +31,9 @@ class OdometryCommand(SequenceArgs):
     Settings left unset come from the sequence's platform preset (real KITTI: kiss-icp's
     defaults; synthetic: ground/ceiling dropped; see fusionmapping.odometry.kiss.odometry_config_for).
 
+    Drift and ATE are reported against the sequence's ground-truth poses where it has them (KITTI
+    odometry's poses/, KITTI raw's oxts/); --poses gt requires them.
+
     Example: fusionmapping odometry --data-root ../shared/kitti-real/raw --sequence 2011_09_26_drive_unknown_sync --json
     """
 
@@ -40,12 +43,16 @@ class OdometryCommand(SequenceArgs):
     """Reuse (and write) the pose cache; ``--no-cache`` recomputes and overwrites it."""
     poses_out: Path | None = None
     """Also write the camera-2 poses (KITTI format: 12 numbers per line, camera-to-world)."""
+    poses: Literal["auto", "gt", "none"] = "auto"
+    """Ground truth to score kiss-icp against: ``auto`` where the sequence has it, ``gt`` requires
+    it (one line saying why it is missing: no oxts/, packets missing for some frames, ...),
+    ``none`` reports no drift."""
     odometry: Annotated[OdometryConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=OdometryConfig)
     """kiss-icp settings."""
 
 
-def summarise(sequence: Sequence, result: OdometryResult) -> dict:
-    """The JSON-ready report of ``fusionmapping odometry``."""
+def summarise(sequence: Sequence, result: OdometryResult, poses_gt: Literal["auto", "gt", "none"] = "auto") -> dict:
+    """The JSON-ready report of ``fusionmapping odometry`` (``poses_gt``: as ``--poses``)."""
     poses = result.poses_world_velo
     runs = result.runs or [(0, len(poses))]
     steps = np.concatenate([np.linalg.norm(np.diff(poses[a:b, :3, 3], axis=0), axis=1) for a, b in runs])
@@ -70,7 +77,10 @@ def summarise(sequence: Sequence, result: OdometryResult) -> dict:
         out["runs"] = [[int(ids[a]), int(ids[b - 1])] for a, b in runs]   # first, last frame number
         out["note"] = (f"gaps in the frame numbers ({describe_gaps(ids)}): kiss-icp ran on each of the "
                        f"{len(runs)} runs of consecutive frames, each in its own world; drift and ATE per run, pooled")
-    gt = sequence.poses_world_velo
+    gt = (None if poses_gt == "none" else
+          ground_truth_poses(sequence, "use --poses auto or none") if poses_gt == "gt" else sequence.poses_world_velo)
+    if gt is None and poses_gt == "auto" and getattr(sequence, "poses_problem", None):
+        out["gt_poses_problem"] = sequence.poses_problem
     if gt is not None:
         drift = kitti_drift(gt, poses, runs=runs)
         out.update({
@@ -99,8 +109,10 @@ def main(argv: list[str], prog: str = "fusionmapping odometry") -> int:
     if cmd.poses_out is not None:
         check_output_file(cmd.poses_out, need_bytes=1_000_000, what="poses file")
     seq = open_selected(cmd)
+    if cmd.poses == "gt":   # before kiss-icp runs: refuse at once
+        ground_truth_poses(seq, "use --poses auto or none")
     result = load_or_run_odometry(seq, cmd.odometry, use_cache=cmd.cache, progress=len(seq) > 20)
-    report = summarise(seq, result)
+    report = summarise(seq, result, cmd.poses)
     if cmd.poses_out is not None:
         write_kitti_poses(cmd.poses_out, result.poses_world_cam2)
         report["poses_out"] = str(cmd.poses_out)

@@ -344,7 +344,7 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
     n = len(sequence)
     key = cache_key(sequence, config)
     path = cache_path_for(sequence, key) if key else None
-    T_velo_cam2 = invert_T(sequence.calib.T_cam2_velo)
+    T_velo_cam2 = sequence.calib.T_velo_cam2
     if key is None:
         logger.info("odometry: sequence %s has no scan files on disk; not cached", sequence.name)
     if path is not None and use_cache:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import tyro
 
-from ..errors import ConfigError, DataError
+from ..errors import ConfigError
 from .datasets import LaserSource
 
 logger = logging.getLogger(__name__)
@@ -125,10 +125,9 @@ def open_training_sources(config: DataConfig, report: Callable[[str], None] = lo
 def camera_poses(sequence, source: Literal["odometry", "gt"]) -> np.ndarray:
     """(N, 4, 4) camera-2-to-world poses of ``sequence`` from odometry or ground truth."""
     if source == "gt":
-        poses_velo = sequence.poses_world_velo
-        if poses_velo is None:
-            raise DataError(sequence.root, f"sequence {sequence.name!r} has no ground-truth poses; "
-                                           "use --poses odometry")
+        from ..data.types import ground_truth_poses
+
+        poses_velo = ground_truth_poses(sequence, "use --poses odometry")   # one line naming why
         return np.asarray(poses_velo, dtype=np.float64) @ sequence.calib.T_velo_cam2
     from ..odometry.kiss import OdometryConfig, load_or_run_odometry
 
