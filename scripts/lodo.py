@@ -63,8 +63,10 @@ class Job:
     argv: list[str]
     log: Path
     done: Path
-    """Exists once the job finished (a run's checkpoint or an evaluation's JSON)."""
+    """Exists once the job finished (a run's ``run.json``, an evaluation's JSON)."""
     after: list["Job"] = field(default_factory=list)
+    ckpt: Path | None = None
+    """A training job's checkpoint, for the jobs after it."""
     proc: subprocess.Popen | None = None
 
     @property
@@ -121,23 +123,25 @@ def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str,
         # the recipe's weight average once there is one (checkpoints/average.pt), else the last step
         avg = common.index("--average-every") if "--average-every" in common else None
         ckpt = "average.pt" if avg is not None and args.steps >= int(common[avg + 1]) else "last.pt"
-        return Job(f"{fold.name} {variant}", argv, fold / f"depth-{variant}.log", run / "checkpoints" / ckpt)
+        return Job(f"{fold.name} {variant}", argv, fold / f"depth-{variant}.log", run / "run.json",
+                   ckpt=run / "checkpoints" / ckpt)
 
     none, ef2 = depth("none", "none.args"), depth("ef2", "fused.args")
     refine_run = fold / "refine-ef2"
     refine_sources = [a for s in train for a in ("--source", first_frames(s, REFINE_FRAMES_PER_DRIVE))]
     refine_sources += ["--source", synth + ":0:100"]
     resume = ["--resume"] if (refine_run / "checkpoints" / "last.pt").is_file() else []
-    refine = Job(f"{fold.name} refine", [FM, "train-refine", "--depth-ckpt", str(ef2.done), *refine_sources,
+    refine = Job(f"{fold.name} refine", [FM, "train-refine", "--depth-ckpt", str(ef2.ckpt), *refine_sources,
                                          *read_args(args.recipe / "refine.args"), "--steps", str(args.refine_steps),
                                          "--run-dir", str(refine_run), *resume],
-                 fold / "refine-ef2.log", refine_run / "checkpoints" / "last.pt", after=[ef2])
+                 fold / "refine-ef2.log", refine_run / "run.json", after=[ef2],
+                 ckpt=refine_run / "checkpoints" / "last.pt")
     _, frames, _ = development_frames(held)
     span = f"{int(frames[0])}:{int(frames[-1]) + 1}:{args.eval_stride}"
     common_eval = [FM, "eval", "--data-root", str(held.root), "--sequence", held.sequence, "--frames", span,
-                   "--ckpt-none", str(none.done), "--ckpt-ef2", str(ef2.done), "--threads", "1", "--no-progress"]
+                   "--ckpt-none", str(none.ckpt), "--ckpt-ef2", str(ef2.ckpt), "--threads", "1", "--no-progress"]
     out = fold / "eval.json"
-    ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS, "--ckpt-refine", str(refine.done),
+    ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS, "--ckpt-refine", str(refine.ckpt),
                                    "--output", str(out)], fold / "eval.log", out, after=[none, ef2, refine])
     # ef2 with F_est's own depth inside the 3D-Mask too (the pipeline's other keep_laser_depth setting)
     other = fold / "eval-ef2-own-mask.json"

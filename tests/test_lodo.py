@@ -43,8 +43,9 @@ def test_a_fold_never_trains_on_the_drive_it_holds_out(lodo, synth_sequence, tmp
         assert ev[ev.index("--frames") + 1] == "0:6:2"          # every development frame, every 2nd
         # the evaluation waits for the fold's networks and scores those checkpoints
         assert by_name["eval"].after == [by_name["none"], by_name["ef2"], by_name["refine"]]
-        assert ev[ev.index("--ckpt-ef2") + 1] == str(by_name["ef2"].done)
-        assert by_name["ef2"].done.name == "average.pt" and "--prior" in by_name["ef2"].argv
+        assert ev[ev.index("--ckpt-ef2") + 1] == str(by_name["ef2"].ckpt)
+        assert by_name["ef2"].ckpt.name == "average.pt" and by_name["ef2"].done.name == "run.json"
+        assert "--prior" in by_name["ef2"].argv
         assert "--prior" not in by_name["none"].argv
         assert fold == tmp_path / f"fold-{held.sequence}"
 
