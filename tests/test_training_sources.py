@@ -43,6 +43,26 @@ def test_sources_file_skips_comments_and_names_the_bad_line(tmp_path):
         read_sources_file(tmp_path / "missing.txt")
 
 
+def test_the_development_drives_file_names_a_drive_that_was_not_laid_out_in_one_line(tmp_path, monkeypatch, capsys):
+    """fusionmapping/configs/kitti_development.txt: an unset root variable or a drive that is not
+    where the variable points is one error line from train-depth, before any work."""
+    from fusionmapping import cli
+
+    drives = Path(__file__).resolve().parents[1] / "fusionmapping" / "configs" / "kitti_development.txt"
+    monkeypatch.setenv("FM_KITTI_REAL", str(tmp_path / "real"))
+    monkeypatch.delenv("FM_KITTI_MORE", raising=False)
+    argv = ["train-depth", "--fusion", "ef2", "--sources-file", str(drives), "--steps", "1",
+            "--run-dir", str(tmp_path / "run")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "kitti_development.txt:8" in err[0] and "FM_KITTI_MORE" in err[0]
+    monkeypatch.setenv("FM_KITTI_MORE", str(tmp_path / "more"))
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(tmp_path / "real" / "raw") in err[0] and "not found" in err[0]
+    assert not (tmp_path / "run").exists()
+
+
 def test_sources_replace_data_root_and_sequence():
     with pytest.raises(ConfigError, match="replace --data-root"):
         DataConfig(data_root=Path("/x"), sequence="00", source=("/y:01",)).specs()
