@@ -49,6 +49,18 @@ def test_object_frames_never_reach_training(tmp_path, capsys):
     assert "no frame left" in _one_line_error(capsys)
 
 
+def test_drive_0001_never_reaches_training(tmp_path, capsys):
+    """The five frames with KITTI's annotated depth are evaluation only, whatever the range."""
+    from fusionmapping.data import open_sequence
+    from fusionmapping.data.splits import evaluation_only
+
+    flags, why = evaluation_only(open_sequence(RAW_ROOT, "2011_09_26_drive_0001_sync"))
+    assert flags.tolist() == [True] * 5 and "annotated depth" in why
+    assert cli.main(["train-depth", *TINY, "--steps", "1", "--run-dir", str(tmp_path / "run"),
+                     "--source", f"{RAW_ROOT}:2011_09_26_drive_0001_sync"]) == 2
+    assert "no frame left" in _one_line_error(capsys)
+
+
 def test_a_source_naming_a_missing_sequence_is_one_line(tmp_path, capsys):
     assert cli.main(["train-depth", *TINY, "--steps", "1", "--run-dir", str(tmp_path / "run"),
                      "--source", f"{ODO_ROOT}:04:0:10", "--source", f"{ODO_ROOT}:99"]) == 2

@@ -3,7 +3,8 @@
 A rule names a sequence (its layout and name, and for KITTI raw its date folder) and the frame
 files it covers (by their numeric file stem, so a rule holds however the folder is cut). The
 rules are those of the real KITTI frames this project is evaluated on (the ``kitti-real`` set's
-README): the raw drive's frames 50-77 and every KITTI object-benchmark frame.
+README): the raw drive's frames 50-77, every frame of drive 0001 (the five with KITTI's annotated
+depth) and every KITTI object-benchmark frame.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ class EvaluationOnly:
 EVALUATION_ONLY: tuple[EvaluationOnly, ...] = (
     EvaluationOnly("kitti_raw", "2011_09_26_drive_unknown_sync", 50, 77,
                    "the kitti-real raw drive's frames 50-77 are evaluation only"),
+    EvaluationOnly("kitti_raw", "2011_09_26_drive_0001_sync", 0, None,
+                   "drive 0001 (the frames with KITTI's annotated depth) is evaluation only"),
     EvaluationOnly("kitti_object", None, 0, None, "KITTI object-benchmark frames are evaluation only"),
 )
 
