@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -163,3 +165,25 @@ def test_loss_is_lowest_for_true_depth_and_automask_drops_static_pixels():
     with pytest.raises(ValueError, match="3D-Mask"):
         self_supervised_loss(_gt_output(gt), target=target, sources=sources, K=K, T_source_target=T,
                              config=DepthLossConfig(mask_weight=1.0))
+
+
+def test_the_confidence_term_pulls_w_towards_the_depth_nearer_the_lidar():
+    """confidence_term: the own depth's LiDAR error plus BCE(w, [laser-only nearer the LiDAR]), over
+    the LiDAR pixels only; its gradient raises w where the laser-only depth is the better one and
+    lowers it where the own depth is."""
+    from fusionmapping.train.losses import confidence_term
+
+    lidar = torch.zeros(1, 1, 2, 3)
+    lidar[0, 0, 0] = torch.tensor([10.0, 10.0, 10.0])                     # row 1: no returns
+    prior = torch.tensor([[10.0, 20.0, 10.0], [99.0, 99.0, 99.0]]).reshape(1, 1, 2, 3)
+    own = torch.tensor([[20.0, 10.0, 10.0 * math.e], [1.0, 1.0, 1.0]]).reshape(1, 1, 2, 3)
+    logit = torch.zeros(1, 1, 2, 3, requires_grad=True)                  # w = 0.5 everywhere
+    out = DepthOutput(disp=[], depth_m=[], own_depth_m=[own], own_disp=[], confidence=[torch.sigmoid(logit)])
+    loss = confidence_term(out, prior, lidar)
+    own_err = (math.log(2) + 0.0 + 1.0) / 3                                # |log own - log r| over row 0
+    assert float(loss) == pytest.approx(own_err + math.log(2), rel=1e-5)   # BCE of w = 0.5 is log 2
+    loss.backward()
+    g = logit.grad[0, 0]
+    assert g[0, 0] < 0 and g[0, 2] < 0          # laser nearer: descending the loss raises w
+    assert g[0, 1] > 0                          # own nearer: it lowers w
+    assert bool((g[1] == 0).all())              # no LiDAR return: no say

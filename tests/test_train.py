@@ -362,6 +362,21 @@ def test_user_errors_are_one_line_messages(tmp_path, capsys):
     assert "must be positive" in capsys.readouterr().err
 
 
+def test_the_supervised_confidence_prior_trains_its_confidence(synth_root, tmp_path, capsys):
+    """--prior confidence --confidence-weight: the confidence heads (zero at the start) train, the
+    term is logged, and it is refused without the LiDAR term it is built on."""
+    run = tmp_path / "run"
+    assert main([*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef2", "--prior", "confidence",
+                 "--confidence-weight", "1", "--lidar-weight", "1", "--lidar-error", "log", "--no-cost-probe",
+                 "--steps", "2", "--run-dir", str(run)]) == 0
+    model = FusionDepthNet.from_checkpoint(run / "checkpoints" / "last.pt")
+    assert model.config.prior == "confidence"
+    assert any(float(h.weight[1].detach().abs().max()) > 0 for h in model.decoder.disp_heads)
+    with pytest.raises(ConfigError, match="needs --prior confidence and --lidar-weight"):
+        main([*_data_args(synth_root), *TINY, "--fusion", "ef2", "--prior", "confidence", "--confidence-weight", "1",
+              "--steps", "1", "--run-dir", str(tmp_path / "x")])
+
+
 def test_laser_prior_option_trains_and_is_stored_in_the_checkpoint(synth_root, tmp_path, capsys):
     run = tmp_path / "run"
     assert main([*_data_args(synth_root), "--poses", "gt", *TINY, "--fusion", "ef1", "--prior", "laser",

@@ -191,6 +191,8 @@ class DepthOutput:
     own_disp: list[Tensor] | None = None
     """With the confidence prior: the network's own disparity per scale, (B, 1, H/2**s, W/2**s) in
     [0, 1]; None otherwise."""
+    own_depth_m: list[Tensor] | None = None
+    """With the confidence prior: the same as depth (metres); None otherwise."""
     confidence: list[Tensor] | None = None
     """With the confidence prior: the weight of the laser-only depth per pixel and scale,
     (B, 1, H/2**s, W/2**s) in [0, 1]; None otherwise."""
@@ -424,6 +426,7 @@ class FusionDepthNet(nn.Module):
             out.disp = [corrected_disp(F.interpolate(prior_disp, size=h.shape[-2:], mode="area"), h) for h in heads]
         else:  # confidence
             out.own_disp = [torch.sigmoid(h[:, :1]) for h in heads]
+            out.own_depth_m = [disp_to_depth(o, c.min_depth_m, c.max_depth_m) for o in out.own_disp]
             out.confidence = [torch.sigmoid(h[:, 1:]) for h in heads]
             out.disp = [blended_disp(F.interpolate(prior_disp, size=o.shape[-2:], mode="area"), o, w)
                         for o, w in zip(out.own_disp, out.confidence)]

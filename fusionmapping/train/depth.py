@@ -144,6 +144,9 @@ class TrainDepthConfig:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if self.loss.prior_weight > 0 and self.model.prior != "laser":
             raise ConfigError("--prior-weight penalises the correction to the laser prior: it needs --prior laser")
+        if self.loss.confidence_weight > 0 and (self.model.prior != "confidence" or self.loss.lidar_weight <= 0):
+            raise ConfigError("--confidence-weight supervises the confidence prior with the LiDAR: it needs "
+                              "--prior confidence and --lidar-weight > 0")
         if self.loss.mask_weight > 0 and self.model.fusion_stages == 0:
             raise ConfigError(f"--mask-weight needs a fused variant (ef1/ef2/ef3); {self.model.fusion!r} "
                               "has no 3D-Mask input")
@@ -189,7 +192,7 @@ def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig) ->
     return self_supervised_loss(out, target=batch.image, sources=batch.sources, K=batch.K,
                                 T_source_target=batch.T_source_target, config=config,
                                 lidar_depth_m=batch.lidar_depth_m, mask_depth_m=batch.mask_depth_m,
-                                photometric_samples=batch.photometric)
+                                prior_depth_m=batch.prior_depth_m, photometric_samples=batch.photometric)
 
 
 def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: DepthLossConfig,

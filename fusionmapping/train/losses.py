@@ -56,6 +56,12 @@ class DepthLossConfig:
     """Weight of an L1 penalty on the correction a network with the laser prior adds to it (mean
     |head output| in logit units over scales and pixels; 0 = off): the network departs from the
     laser-only depth only where the other terms pay for it."""
+    confidence_weight: float = 0.0
+    """Weight of a supervised term on a confidence-prior network's two outputs, over the pixels with
+    a LiDAR return (0 = off): the LiDAR term (``lidar_error``) on its own depth, so that it keeps
+    learning where the blend trusts the laser, plus a binary cross-entropy pulling the confidence
+    w towards 1 where the laser-only depth is nearer the LiDAR than the own depth (in log depth)
+    and towards 0 where it is farther. Without it w learns only through the blend's gradient."""
 
     def __post_init__(self) -> None:
         from ..errors import ConfigError
@@ -63,7 +69,7 @@ class DepthLossConfig:
         if not 0.0 <= self.ssim_weight <= 1.0:
             raise ConfigError(f"ssim_weight must be in [0, 1], got {self.ssim_weight}")
         if min(self.smoothness_weight, self.lidar_weight, self.mask_weight, self.photometric_weight,
-               self.prior_weight) < 0:
+               self.prior_weight, self.confidence_weight) < 0:
             raise ConfigError("loss weights must be non-negative")
 
 
@@ -79,12 +85,15 @@ class LossTerms:
     """The 3D-Mask consistency term (0 when ``mask_weight`` is 0)."""
     prior: Tensor
     """The laser-prior correction penalty (0 when ``prior_weight`` is 0)."""
+    confidence: Tensor
+    """The confidence prior's supervised term (0 when ``confidence_weight`` is 0)."""
     automask_fraction: Tensor
     """Share of pixels kept by auto-masking (1.0 when auto-masking is off)."""
 
     def as_floats(self) -> dict[str, float]:
         return {k: float(getattr(self, k).detach()) for k in
-                ("total", "photometric", "smoothness", "lidar", "mask", "prior", "automask_fraction")}
+                ("total", "photometric", "smoothness", "lidar", "mask", "prior", "confidence",
+                 "automask_fraction")}
 
 
 # -- geometry -------------------------------------------------------------------------------
@@ -242,9 +251,29 @@ def _masked_mean(per_pixel: Tensor, samples: Tensor | None) -> Tensor:
     return (per_sample * w).sum() / w.sum().clamp(min=1.0)
 
 
+def confidence_term(output: DepthOutput, prior_depth_m: Tensor, lidar_depth_m: Tensor, *,
+                    error: str = "log") -> Tensor:
+    """The confidence prior's supervised term (``DepthLossConfig.confidence_weight``) at scale 0.
+
+    ``prior_depth_m`` (B, 1, H, W) the laser-only depth the network blended, ``lidar_depth_m``
+    (B, 1, H, W) the sparse LiDAR depth (0 = no return). Over the LiDAR pixels: the own depth's
+    LiDAR error plus BCE(w, [laser-only error < own error]), the errors in log depth."""
+    valid = lidar_depth_m > 0
+    if not bool(valid.any()):
+        return lidar_depth_m.new_zeros(())
+    own, r = output.own_depth_m[0][valid], lidar_depth_m[valid]
+    laser_err = (torch.log(prior_depth_m[valid]) - torch.log(r)).abs()
+    own_err = (torch.log(own) - torch.log(r)).abs()
+    trust_laser = (laser_err < own_err).to(own.dtype)                  # the better of the two, per pixel
+    w = output.confidence[0][valid].clamp(1e-6, 1 - 1e-6)
+    return _sparse_depth_error(output.own_depth_m[0], lidar_depth_m, error=error) + \
+        F.binary_cross_entropy(w, trust_laser)
+
+
 def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor, K: Tensor,
                          T_source_target: Tensor, config: DepthLossConfig,
                          lidar_depth_m: Tensor | None = None, mask_depth_m: Tensor | None = None,
+                         prior_depth_m: Tensor | None = None,
                          photometric_samples: Tensor | None = None) -> LossTerms:
     """Monodepth2's loss with external poses.
 
@@ -257,6 +286,8 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
         config: weights.
         lidar_depth_m: (B, 1, H, W) sparse LiDAR depth (0 = no point); used if lidar_weight > 0.
         mask_depth_m: (B, 1, H, W) 3D-Mask depth (0 = unmasked); used if mask_weight > 0.
+        prior_depth_m: (B, 1, H, W) the laser-only depth the network was given; used if
+            confidence_weight > 0.
         photometric_samples: (B,) bool, the samples the photometric term covers (the others stood
             still); None: all.
     """
@@ -312,5 +343,12 @@ def self_supervised_loss(output: DepthOutput, *, target: Tensor, sources: Tensor
             raise ValueError("prior_weight > 0 needs a network with the laser prior (--prior laser)")
         prior = sum(c.abs().mean() for c in output.correction) / len(output.correction)
         total = total + config.prior_weight * prior
+    confidence = target.new_zeros(())
+    if config.confidence_weight > 0:
+        if output.confidence is None or prior_depth_m is None or lidar_depth_m is None:
+            raise ValueError("confidence_weight > 0 needs a confidence-prior network, its laser-only depth and "
+                             "the LiDAR depth in the batch")
+        confidence = confidence_term(output, prior_depth_m, lidar_depth_m, error=config.lidar_error)
+        total = total + config.confidence_weight * confidence
     return LossTerms(total=total, photometric=photometric, smoothness=smooth, lidar=lidar, mask=mask,
-                     prior=prior, automask_fraction=kept)
+                     prior=prior, confidence=confidence, automask_fraction=kept)
