@@ -84,6 +84,9 @@ def run_jobs(jobs: list[Job], slots: int) -> None:
                 rc, j.proc = j.proc.returncode, None
                 running.remove(j)
                 if rc != 0 or not j.done.is_file():
+                    for other in running:          # no job outlives the run (a rerun resumes them)
+                        other.proc.terminate()
+                        other.proc.wait()
                     raise ConfigError(f"{j.name} failed (exit {rc}): see {j.log}")
                 print(f"[lodo] {time.strftime('%H:%M:%S')} done {j.name}", flush=True)
         for j in list(todo):
@@ -141,14 +144,18 @@ def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str,
     common_eval = [FM, "eval", "--data-root", str(held.root), "--sequence", held.sequence, "--frames", span,
                    "--ckpt-none", str(none.ckpt), "--ckpt-ef2", str(ef2.ckpt), "--threads", "1", "--no-progress"]
     out = fold / "eval.json"
-    ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS, "--ckpt-refine", str(refine.ckpt),
-                                   "--output", str(out)], fold / "eval.log", out, after=[none, ef2, refine])
+    if args.refine_steps > 0:
+        ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS, "--ckpt-refine", str(refine.ckpt),
+                                       "--output", str(out)], fold / "eval.log", out, after=[none, ef2, refine])
+    else:  # --refine-steps 0: F_est only (a quicker comparison of F_est recipes)
+        ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS[:-1], "--output", str(out)],
+                 fold / "eval.log", out, after=[none, ef2])
     # ef2 with F_est's own depth inside the 3D-Mask too (the pipeline's other keep_laser_depth setting)
     other = fold / "eval-ef2-own-mask.json"
     ev_own = Job(f"{fold.name} eval ef2 (own depth in the mask)",
                  [*common_eval, "--rows", "ef2", "--no-emd", "--no-keep-laser-depth", "--output", str(other)],
                  fold / "eval-own.log", other, after=[ef2])
-    return [none, ef2, refine, ev, ev_own], fold
+    return [none, ef2, *([refine] if args.refine_steps > 0 else []), ev, ev_own], fold
 
 
 def fold_rows(fold: Path) -> dict[str, dict]:
@@ -187,10 +194,13 @@ def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
     ap.add_argument("--recipe", type=Path, default=REPO / "scripts" / "recipe",
                     help="folder with common.args, fused.args, none.args, refine.args")
     ap.add_argument("--steps", type=int, default=600, help="F_est steps per run (none and ef2 alike)")
-    ap.add_argument("--refine-steps", type=int, default=500)
+    ap.add_argument("--refine-steps", type=int, default=1000, help="F_refine steps (0: no F_refine, no ef2+refine row)")
     ap.add_argument("--folds", default=None, help="held-out drives to run, e.g. 0005,0013 (default: all)")
     ap.add_argument("--eval-stride", type=int, default=3, help="score every N-th development frame")
     ap.add_argument("--jobs", type=int, default=2, help="jobs at a time (one thread each)")
+    ap.add_argument("--synth", type=Path, default=None,
+                    help="synthetic training root (sequence 00; default: WORK/urban_s1, generated: urban, 200 frames, "
+                         "seed 1, as scripts/train_weights.sh)")
     ap.add_argument("--table-only", action="store_true", help="print the table of the folds that finished")
     args = ap.parse_args(argv)
     default_roots()
@@ -201,7 +211,7 @@ def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
                               "../shared/kitti-real/more/lay_out.py and set FM_KITTI_MORE, or set FM_KITTI_REAL)")
     wanted = set(args.folds.split(",")) if args.folds else {drive_label(d) for d in drives}
     args.work.mkdir(parents=True, exist_ok=True)
-    synth_root = args.work / "urban_s1"
+    synth_root = (args.synth or args.work / "urban_s1").resolve()
     if not (synth_root / "sequences" / "00").is_dir() and not args.table_only:
         subprocess.run([FM, "synth", "--scene", "urban", "--frames", "200", "--seed", "1", "--out", str(synth_root)],
                        check=True, stdout=subprocess.DEVNULL)
