@@ -158,18 +158,22 @@ def _to_cpu(obj: Any) -> Any:
     return obj
 
 
-def export_for_release(src: str | Path, dst: str | Path, *, dtype: torch.dtype = torch.float16) -> Path:
+def export_for_release(src: str | Path, dst: str | Path, *, dtype: torch.dtype = torch.float16,
+                       inference: dict[str, Any] | None = None) -> Path:
     """Write a shippable copy of checkpoint ``src``: weights only, floating tensors as ``dtype``.
 
     Drops the optimizer state (two thirds of a training checkpoint's size with Adam) and stores
     weights in half precision; loading casts them back to the model's float32 parameters
     (``load_state_dict`` copies across dtypes), so predictions differ only by fp16 rounding.
-    The step, config and extra info are kept, plus ``extra["exported_from"]``.
+    ``inference`` sets model-config fields that act at inference only (a depth network's
+    ``confidence_offset``; loading the copy refuses a field its model does not know). The step,
+    config and extra info are kept, plus ``extra["exported_from"]``.
     """
     ck = load_checkpoint(src)
+    config = dict(ck.model_config) | dict(inference or {})
     state = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in ck.model_state.items()}
     extra = dict(ck.extra)
     extra["exported_from"] = str(Path(src).resolve())
     extra["stored_dtype"] = str(dtype).removeprefix("torch.")
-    return save_checkpoint(dst, kind=ck.kind, model_config=ck.model_config, model_state=state,
+    return save_checkpoint(dst, kind=ck.kind, model_config=config, model_state=state,
                            step=ck.step, optimizer_state=None, extra=extra)

@@ -176,6 +176,22 @@ def test_the_confidence_prior_blends_the_laser_only_and_the_networks_own_dispari
         DepthNetConfig(fusion="none", prior="confidence")
 
 
+def test_the_confidence_offset_shifts_w_at_inference_only():
+    """confidence_offset is added to the confidence logit in eval mode (w = sigmoid(0 + 2) for an
+    untrained net) and ignored in training; only the confidence prior takes it."""
+    torch.manual_seed(0)
+    img, mask = torch.rand(1, 3, 64, 192), torch.zeros(1, 1, 64, 192)
+    prior = 2.0 + 60.0 * torch.rand(1, 1, 64, 192)
+    net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="confidence", confidence_offset=2.0, **TINY))
+    with torch.no_grad():
+        trained = net.train()(img, mask, prior_depth_m=prior).confidence[0]
+        inferred = net.eval()(img, mask, prior_depth_m=prior).confidence[0]
+    torch.testing.assert_close(trained, torch.full_like(prior, 0.5))
+    torch.testing.assert_close(inferred, torch.full_like(prior, float(torch.sigmoid(torch.tensor(2.0)))))
+    with pytest.raises(ConfigError, match="needs prior='confidence'"):
+        DepthNetConfig(fusion="ef2", prior="laser", confidence_offset=1.0)
+
+
 def test_a_prior_corrected_outside_the_mask_keeps_the_laser_depth_inside_it_at_every_scale():
     torch.manual_seed(0)
     net = FusionDepthNet(DepthNetConfig(fusion="ef2", prior="laser", prior_outside_mask=True, **TINY)).eval()

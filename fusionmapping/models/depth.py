@@ -120,6 +120,12 @@ class DepthNetConfig:
     correction to the laser-only depth, which the network returns untrained. ``confidence``: they
     predict their own disparity and a per-pixel weight of the laser-only depth, and blend the two
     (module docstring; fused variants only)."""
+    confidence_offset: float = 0.0
+    """With the confidence prior, at inference only (eval mode): added to the confidence logit, so
+    ``w = sigmoid(head + offset)``. The confidence is learned on the training drives, where the
+    network's own depth is at its best; on a drive it has not seen, the own depth is worse and a
+    positive offset trusts the laser-only depth more. Chosen on the leave-one-drive-out table
+    (``scripts/lodo.py``), never in training."""
     prior_outside_mask: bool = False
     """With the laser prior: correct it outside the 3D-Mask only. Each head's correction is scaled
     by the unmasked fraction of its pixel (area-averaged at coarser scales), so masked pixels keep
@@ -154,6 +160,8 @@ class DepthNetConfig:
         if self.prior != "none" and self.fusion == "none":
             raise ConfigError(f"the {self.prior} prior is built from the 3D-Mask: it needs a fused variant (ef1/ef2/ef3), "
                               "not 'none'")
+        if self.confidence_offset != 0 and self.prior != "confidence":
+            raise ConfigError("confidence_offset shifts the confidence prior's weight: it needs prior='confidence'")
         if self.prior_outside_mask and self.prior != "laser":
             raise ConfigError("prior_outside_mask limits the laser prior's correction: it needs prior='laser'")
 
@@ -427,7 +435,8 @@ class FusionDepthNet(nn.Module):
         else:  # confidence
             out.own_disp = [torch.sigmoid(h[:, :1]) for h in heads]
             out.own_depth_m = [disp_to_depth(o, c.min_depth_m, c.max_depth_m) for o in out.own_disp]
-            out.confidence = [torch.sigmoid(h[:, 1:]) for h in heads]
+            offset = 0.0 if self.training else c.confidence_offset
+            out.confidence = [torch.sigmoid(h[:, 1:] + offset) for h in heads]
             out.disp = [blended_disp(F.interpolate(prior_disp, size=o.shape[-2:], mode="area"), o, w)
                         for o, w in zip(out.own_disp, out.confidence)]
         out.depth_m = [disp_to_depth(d, c.min_depth_m, c.max_depth_m) for d in out.disp]
