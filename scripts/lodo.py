@@ -130,38 +130,60 @@ def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str,
                    ckpt=run / "checkpoints" / ckpt)
 
     none, ef2 = depth("none", "none.args"), depth("ef2", "fused.args")
-    refine_run = fold / "refine-ef2"
+    jobs = [none, ef2]
+    tag = offset_tag(args.confidence_offset)
+    if args.confidence_offset is not None:  # the fused network as shipped: its confidence offset set
+        shifted = ef2.ckpt.with_name(f"offset{args.confidence_offset:g}.pt")
+        code = ("from fusionmapping.checkpoint import export_for_release; import torch; "
+                f"export_for_release({str(ef2.ckpt)!r}, {str(shifted)!r}, dtype=torch.float32, "
+                f"inference={{'confidence_offset': {args.confidence_offset!r}}})")
+        ef2 = Job(f"{fold.name} ef2 offset {args.confidence_offset:g}", [sys.executable, "-c", code],
+                  fold / "export.log", shifted, after=[ef2], ckpt=shifted)
+        jobs.append(ef2)
+    refine_run = fold / f"refine-ef2{tag}"
     refine_sources = [a for s in train for a in ("--source", first_frames(s, REFINE_FRAMES_PER_DRIVE))]
     refine_sources += ["--source", synth + ":0:100"]
     resume = ["--resume"] if (refine_run / "checkpoints" / "last.pt").is_file() else []
     refine = Job(f"{fold.name} refine", [FM, "train-refine", "--depth-ckpt", str(ef2.ckpt), *refine_sources,
                                          *read_args(args.recipe / "refine.args"), "--steps", str(args.refine_steps),
                                          "--run-dir", str(refine_run), *resume],
-                 fold / "refine-ef2.log", refine_run / "run.json", after=[ef2],
+                 fold / f"refine-ef2{tag}.log", refine_run / "run.json", after=[ef2],
                  ckpt=refine_run / "checkpoints" / "last.pt")
     _, frames, _ = development_frames(held)
     span = f"{int(frames[0])}:{int(frames[-1]) + 1}:{args.eval_stride}"
     common_eval = [FM, "eval", "--data-root", str(held.root), "--sequence", held.sequence, "--frames", span,
                    "--ckpt-none", str(none.ckpt), "--ckpt-ef2", str(ef2.ckpt), "--threads", "1", "--no-progress"]
-    out = fold / "eval.json"
+    out = fold / f"eval{tag}.json"
     if args.refine_steps > 0:
         ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS, "--ckpt-refine", str(refine.ckpt),
-                                       "--output", str(out)], fold / "eval.log", out, after=[none, ef2, refine])
+                                       "--output", str(out)], fold / f"eval{tag}.log", out, after=[none, ef2, refine])
     else:  # --refine-steps 0: F_est only (a quicker comparison of F_est recipes)
         ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS[:-1], "--output", str(out)],
-                 fold / "eval.log", out, after=[none, ef2])
+                 fold / f"eval{tag}.log", out, after=[none, ef2])
     # ef2 with F_est's own depth inside the 3D-Mask too (the pipeline's other keep_laser_depth setting)
-    other = fold / "eval-ef2-own-mask.json"
+    other = fold / f"eval-ef2-own-mask{tag}.json"
     ev_own = Job(f"{fold.name} eval ef2 (own depth in the mask)",
                  [*common_eval, "--rows", "ef2", "--no-emd", "--no-keep-laser-depth", "--output", str(other)],
-                 fold / "eval-own.log", other, after=[ef2])
-    return [none, ef2, *([refine] if args.refine_steps > 0 else []), ev, ev_own], fold
+                 fold / f"eval-own{tag}.log", other, after=[ef2])
+    return [*jobs, *([refine] if args.refine_steps > 0 else []), ev, ev_own], fold
 
 
-def fold_rows(fold: Path) -> dict[str, dict]:
+def offset_tag(offset: float | None) -> str:
+    """File-name suffix of a fold's outputs under a confidence offset ("" without one)."""
+    return "" if offset is None else f"-offset{offset:g}"
+
+
+def recipe_offset(recipe: Path) -> float | None:
+    """The ``--confidence-offset`` of the recipe's ``export.args`` (None: the file or the flag absent)."""
+    path = recipe / "export.args"
+    flags = read_args(path) if path.is_file() else []
+    return float(flags[flags.index("--confidence-offset") + 1]) if "--confidence-offset" in flags else None
+
+
+def fold_rows(fold: Path, tag: str = "") -> dict[str, dict]:
     """Row name -> {abs_rel, rmse, delta1, emd_m} of a finished fold."""
     rows = {}
-    for name, path in (("", fold / "eval.json"), (" (own depth in mask)", fold / "eval-ef2-own-mask.json")):
+    for name, path in (("", fold / f"eval{tag}.json"), (" (own depth in mask)", fold / f"eval-ef2-own-mask{tag}.json")):
         for r in json.loads(path.read_text())["rows"]:
             m = r["metrics_2d"].get("lidar/all/metric") or {}
             rows[r["name"] + name] = {"abs_rel": m.get("abs_rel"), "rmse": m.get("rmse"), "delta1": m.get("delta1"),
@@ -201,8 +223,13 @@ def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
     ap.add_argument("--synth", type=Path, default=None,
                     help="synthetic training root (sequence 00; default: WORK/urban_s1, generated: urban, 200 frames, "
                          "seed 1, as scripts/train_weights.sh)")
+    ap.add_argument("--confidence-offset", type=float, default=None,
+                    help="the fused networks' inference-time confidence offset (default: the recipe's export.args)")
     ap.add_argument("--table-only", action="store_true", help="print the table of the folds that finished")
     args = ap.parse_args(argv)
+    if args.confidence_offset is None:
+        args.confidence_offset = recipe_offset(args.recipe)
+    tag = offset_tag(args.confidence_offset)
     default_roots()
     drives = read_sources_file(DRIVES_FILE)
     for d in drives:
@@ -224,12 +251,12 @@ def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
         folds[drive_label(held)] = fold
     if not args.table_only:
         run_jobs(jobs, args.jobs)
-    results = {k: fold_rows(f) for k, f in folds.items() if (f / "eval.json").is_file()
-               and (f / "eval-ef2-own-mask.json").is_file()}
+    results = {k: fold_rows(f, tag) for k, f in folds.items() if (f / f"eval{tag}.json").is_file()
+               and (f / f"eval-ef2-own-mask{tag}.json").is_file()}
     if not results:
         raise ConfigError(f"no finished fold under {args.work}")
     text = table(results)
-    (args.work / "lodo.md").write_text(text + "\n")
+    (args.work / f"lodo{tag}.md").write_text(text + "\n")
     print(text)
     return 0
 

@@ -5,7 +5,7 @@
 # sequence, with the recipe of scripts/recipe/ (the one scripts/lodo.py validates, leaving one drive
 # out at a time); then F_refine behind the new ef2. Runs that exist resume.
 #
-#   bash scripts/train_weights.sh          # data, 4 depth variants, F_refine, export
+#   bash scripts/train_weights.sh          # data, 4 depth variants, export, F_refine behind the new ef2
 #   REFINE_STEPS=0 bash scripts/train_weights.sh   # the F_est variants only (the shipped F_refine stays)
 #
 # Data: $FM_KITTI_REAL (default ../shared/kitti-real: raw drive_unknown 0-49, odometry 04) and
@@ -51,22 +51,25 @@ train() {  # $1 = fusion variant; an interrupted run resumes from its last check
   $FM train-depth $(args common.args) $own --steps "$STEPS" --fusion "$1" "${SOURCES[@]}" \
       --run-dir "$WORK/depth-$1" "${start[@]}" >> "$WORK/depth-$1.log" 2>&1
 }
-# F_refine behind the frozen ef2, supervised by Map_t (5 scans, kiss-icp poses)
+# F_refine behind the shipped ef2 (exported first: fp16 weights and its confidence offset, exactly
+# what the pipeline runs), supervised by Map_t (5 scans, kiss-icp poses)
 REFINE_RUN=${REFINE_RUN:-refine-ef2}
 refine() {
   [ "$REFINE_STEPS" -gt 0 ] || return 0   # REFINE_STEPS=0: the F_est variants only
   local resume=(); [ -f "$WORK/$REFINE_RUN/checkpoints/last.pt" ] && resume=(--resume)
   # shellcheck disable=SC2046
-  $FM train-refine --depth-ckpt "$WORK/depth-ef2/checkpoints/average.pt" "${REFINE_SOURCES[@]}" $(args refine.args) \
+  $FM train-refine --depth-ckpt fusionmapping/weights/depth_ef2.pt "${REFINE_SOURCES[@]}" $(args refine.args) \
       --steps "$REFINE_STEPS" --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" >> "$WORK/$REFINE_RUN.log" 2>&1
 }
-# two at a time, one thread each (2 cores); F_refine needs only ef2
+# two at a time, one thread each (2 cores)
 train ef2 & train none & wait
 train ef1 & train ef3 & wait
+echo "depth variants trained in $WORK"
+# ship: weights only (no optimizer state), stored as float16; the fused variants with the confidence
+# offset of scripts/recipe/export.args (chosen on scripts/lodo.py's table); then F_refine behind them
+# shellcheck disable=SC2046
+.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights - $(args export.args)
 refine
-echo "depth variants and F_refine trained in $WORK"
-
-# ship: weights only (no optimizer state), stored as float16; F_refine too unless REFINE_STEPS=0 (or
-# SHIP_REFINE=0), which keep the refine_ef2.pt already there.
-ship_refine=$REFINE_RUN; { [ "$REFINE_STEPS" -gt 0 ] && [ "${SHIP_REFINE:-1}" = 1 ]; } || ship_refine=-
-.venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$ship_refine"
+{ [ "$REFINE_STEPS" -gt 0 ] && [ "${SHIP_REFINE:-1}" = 1 ]; } && \
+  .venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights "$REFINE_RUN" --refine-only
+echo "shipped into fusionmapping/weights"

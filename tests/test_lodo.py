@@ -29,7 +29,8 @@ def _sources(argv: list[str]) -> list[str]:
 
 def test_a_fold_never_trains_on_the_drive_it_holds_out(lodo, synth_sequence, tmp_path):
     drives = [SourceSpec(*synth_sequence("urban", 6, seed=s)) for s in (0, 1, 2)]
-    args = type("Args", (), dict(recipe=REPO / "scripts" / "recipe", steps=200, refine_steps=10, eval_stride=2))
+    args = type("Args", (), dict(recipe=REPO / "scripts" / "recipe", steps=200, refine_steps=10, eval_stride=2,
+                                 confidence_offset=None))
     for held in drives:
         train = [d for d in drives if d is not held]
         jobs, fold = lodo.fold_jobs(tmp_path, held, train, f"{drives[0].root}:synth", args)
@@ -48,6 +49,15 @@ def test_a_fold_never_trains_on_the_drive_it_holds_out(lodo, synth_sequence, tmp
         assert "--prior" in by_name["ef2"].argv
         assert "--prior" not in by_name["none"].argv
         assert fold == tmp_path / f"fold-{held.sequence}"
+    # with a confidence offset, F_refine and the evaluation use the ef2 exported with it
+    args.confidence_offset = 2.0
+    jobs, fold = lodo.fold_jobs(tmp_path, drives[0], drives[1:], f"{drives[0].root}:synth", args)
+    by_name = {j.name.split(" ", 1)[1]: j for j in jobs}
+    shifted = by_name["ef2 offset 2"]
+    assert shifted.after == [by_name["ef2"]] and shifted.ckpt.name == "offset2.pt"
+    assert by_name["refine"].after == [shifted] and str(shifted.ckpt) in by_name["refine"].argv
+    ev = by_name["eval"].argv
+    assert ev[ev.index("--ckpt-ef2") + 1] == str(shifted.ckpt) and ev[ev.index("--output") + 1].endswith("eval-offset2.json")
 
 
 def test_the_fold_table_averages_each_row_over_the_folds(lodo):
