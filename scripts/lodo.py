@@ -1,11 +1,12 @@
 """Leave-one-drive-out validation of a training recipe on the real development drives.
 
-    python scripts/lodo.py --work DIR [--recipe scripts/recipe] [--steps 600] [--folds 0005,0013]
+    python scripts/lodo.py --work DIR [--recipe scripts/recipe] [--steps 300] [--folds 0005,0013]
 
 Each fold holds out one drive of ``fusionmapping/configs/kitti_development.txt`` and trains, on the
 other drives plus the synthetic training sequence, ``none`` and ``ef2`` with the recipe's flags
 (``common.args`` + ``none.args`` / ``fused.args``) and then F_refine behind that ef2
-(``refine.args``). It scores the held-out drive's development frames with ``fusionmapping eval``
+(``refine.args``), the ef2 exported first with the confidence offset of ``export.args`` as it
+ships. It scores the held-out drive's development frames with ``fusionmapping eval``
 (laser-only, none, ef2, ef2+refine; metric depth against the projected LiDAR, EMD against Map_t)
 and prints the fold table with the mean over folds. Every recipe choice is made on this table,
 never on evaluation-only frames.
@@ -215,7 +216,8 @@ def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
     ap.add_argument("--work", type=Path, required=True, help="folder for the fold runs, logs and tables")
     ap.add_argument("--recipe", type=Path, default=REPO / "scripts" / "recipe",
                     help="folder with common.args, fused.args, none.args, refine.args")
-    ap.add_argument("--steps", type=int, default=600, help="F_est steps per run (none and ef2 alike)")
+    ap.add_argument("--steps", type=int, default=300,
+                    help="F_est steps per run, none and ef2 alike (scripts/train_weights.sh's STEPS)")
     ap.add_argument("--refine-steps", type=int, default=1000, help="F_refine steps (0: no F_refine, no ef2+refine row)")
     ap.add_argument("--folds", default=None, help="held-out drives to run, e.g. 0005,0013 (default: all)")
     ap.add_argument("--eval-stride", type=int, default=3, help="score every N-th development frame")
