@@ -181,7 +181,7 @@ def test_the_confidence_term_pulls_w_towards_the_depth_nearer_the_lidar():
     out = DepthOutput(disp=[], depth_m=[], own_depth_m=[own], own_disp=[], confidence=[torch.sigmoid(logit)])
     loss = confidence_term(out, prior, lidar)
     own_err = (math.log(2) + 0.0 + 1.0) / 3                                # |log own - log r| over row 0
-    assert float(loss) == pytest.approx(own_err + math.log(2), rel=1e-5)   # BCE of w = 0.5 is log 2
+    assert float(loss.detach()) == pytest.approx(own_err + math.log(2), rel=1e-5)   # BCE of w = 0.5: log 2
     loss.backward()
     g = logit.grad[0, 0]
     assert g[0, 0] < 0 and g[0, 2] < 0          # laser nearer: descending the loss raises w
