@@ -495,3 +495,15 @@ def test_frame_range_errors_use_one_wording(raw, tmp_path, capsys):
         _one_error_line(capsys.readouterr().err, wanted)
     with pytest.raises(ConfigError, match=wanted.replace("(", r"\(").replace(")", r"\)")):
         record.main([*base, "--frames", "99", "--variant", "laser-only", "--sessions-dir", str(tmp_path / "s")])
+
+
+def test_a_command_piped_into_head_ends_quietly():
+    """``fusionmapping ... | head``: when the reader closes the pipe mid-output, run_main ends with
+    exit code 0 and nothing on stderr (no BrokenPipeError traceback), as cat does."""
+    code = ("import sys; from fusionmapping.cli import run_main; "
+            "sys.exit(run_main(lambda: [print('x' * 100) for _ in range(200_000)] and 0))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout.read(1000) == (b"x" * 100 + b"\n") * 9 + b"x" * 91   # the first lines, as head reads them
+    proc.stdout.close()                                                    # head exits
+    assert proc.wait(timeout=60) == 0
+    assert proc.stderr.read() == b""
