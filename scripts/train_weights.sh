@@ -61,9 +61,9 @@ refine() {
   $FM train-refine --depth-ckpt fusionmapping/weights/depth_ef2.pt "${REFINE_SOURCES[@]}" $(args refine.args) \
       --steps "$REFINE_STEPS" --run-dir "$WORK/$REFINE_RUN" "${resume[@]}" >> "$WORK/$REFINE_RUN.log" 2>&1
 }
-# two at a time, one thread each (2 cores)
-train ef2 & train none & wait
-train ef1 & train ef3 & wait
+# two at a time, one thread each (2 cores); a run that fails stops the script (set -e on each wait)
+train ef2 & a=$!; train none & b=$!; wait $a; wait $b
+train ef1 & a=$!; train ef3 & b=$!; wait $a; wait $b
 echo "depth variants trained in $WORK"
 # ship: weights only (no optimizer state), stored as float16; the fused variants with the confidence
 # offset of scripts/recipe/export.args (chosen on scripts/lodo.py's table); then F_refine behind them
