@@ -323,8 +323,8 @@ class Pipeline:
 
         The first is the second upsampled bilinearly in disparity, except for a network with a
         prior under ``prior_resolution="image"``: its output is applied to the laser-only depth of
-        the image-resolution 3D-Mask (:meth:`FusionDepthNet.depth_from_prior`) (``mask_depth_m``, (H, W) metres, built here when
-        not given). With ``keep_laser_depth`` a fused network's masked pixels then take the mask's
+        the image-resolution 3D-Mask (:meth:`FusionDepthNet.depth_from_prior`; ``mask_depth_m``,
+        (H, W) metres, built here when not given). With ``keep_laser_depth`` a fused network's masked pixels then take the mask's
         depth. ``sequence`` gives the platform's ground height, which the prior needs."""
         from .models.inputs import image_to_tensor
 

@@ -157,7 +157,7 @@ class DepthNetConfig:
             raise ConfigError(f"mask_near_m must be positive, got {self.mask_near_m}")
         if self.prior not in DEPTH_PRIORS:
             raise ConfigError(f"unknown depth prior {self.prior!r}; choose one of {list(DEPTH_PRIORS)}")
-        if self.prior != "none" and self.fusion == "none":
+        if self.uses_prior and self.fusion == "none":
             raise ConfigError(f"the {self.prior} prior is built from the 3D-Mask: it needs a fused variant (ef1/ef2/ef3), "
                               "not 'none'")
         if self.confidence_offset != 0 and self.prior != "confidence":
@@ -168,6 +168,11 @@ class DepthNetConfig:
     @property
     def fusion_stages(self) -> int:
         return FUSION_STAGES[self.fusion]
+
+    @property
+    def uses_prior(self) -> bool:
+        """Whether the network takes the laser-only depth (``prior`` laser or confidence)."""
+        return self.prior != "none"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -382,7 +387,7 @@ class FusionDepthNet(nn.Module):
     @property
     def uses_prior(self) -> bool:
         """Whether ``forward`` needs ``prior_depth_m`` (the laser-only depth)."""
-        return self.config.prior != "none"
+        return self.config.uses_prior
 
     def forward(self, image: Tensor, mask_depth_m: Tensor | None = None, *, prior_depth_m: Tensor | None = None,
                 scales: int | None = None) -> DepthOutput:

@@ -315,7 +315,7 @@ def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_f
         fn = mask_fn
         if fn is None and fused:
             fn = LaserMask(source=config.data.laser, laser_config=laser_config_for(seq))
-        ground = ground_plane_velo(laser_config_for(seq)) if config.model.prior != "none" else None
+        ground = ground_plane_velo(laser_config_for(seq)) if config.model.uses_prior else None
         return DepthDataset(seq, seq_poses, height=config.model.height, width=config.model.width,
                             mask_fn=fn, with_mask=fused, with_lidar=config.loss.lidar_weight > 0,
                             prior_ground=ground,
