@@ -27,7 +27,13 @@ def test_parse_source_forms(monkeypatch, tmp_path):
     s = parse_source("$KITTI_ROOT:05:10:200@2.5")
     assert (s.root, s.sequence, s.frames, s.weight) == (tmp_path, "05", "10:200", 2.5)
     assert parse_source("/d:drive_sync:0:").frames == "0:"
-    for bad in ("/data", "/data:05:10", "/data:05@0", "/data:05@x", ":05", "$NOT_SET_ANYWHERE:05"):
+    b = parse_source("bag:$KITTI_ROOT/run1.mcap:0:500@2")
+    assert (b.kind, b.root, b.sequence, b.frames, b.weight) == ("bag", tmp_path / "run1.mcap", "run1", "0:500", 2.0)
+    assert str(b) == f"bag:{tmp_path}/run1.mcap:0:500@2" and parse_source(str(b)) == b
+    p = parse_source("pack:/packs/drive_0005")
+    assert (p.kind, p.sequence, p.frames) == ("pack", "drive_0005", None) and str(p) == "pack:/packs/drive_0005"
+    for bad in ("/data", "/data:05:10", "/data:05@0", "/data:05@x", ":05", "$NOT_SET_ANYWHERE:05",
+                "bag:", "bag:/x.bag:3", "pack:$NOT_SET_ANYWHERE/p"):
         with pytest.raises(ConfigError, match="--source"):
             parse_source(bad)
 

@@ -12,6 +12,9 @@ comments), e.g. the paper's KITTI odometry setup::
     ...
     $KITTI_ROOT:10
 
+A source that is one file or folder rather than a sequence under a data root is written with its
+kind first: ``KIND:PATH[:A:B][@W]``, KIND one of :data:`PATH_KINDS` (``bag:run1.mcap:0:500``).
+
 Frames that are for evaluation only (:mod:`fusionmapping.data.splits`) never reach training: a
 source whose explicit range covers one is refused, a source without a range leaves them out.
 Unreadable frames (:mod:`fusionmapping.data.readable`) are left out with one warning line each.
@@ -32,6 +35,9 @@ if TYPE_CHECKING:
     from ..data.types import Sequence
 
 SOURCE_SYNTAX = "ROOT:SEQ[:A:B][@W]"
+PATH_KINDS = ("bag", "pack")
+"""Source kinds written ``KIND:PATH[:A:B][@W]``: a recording (ROS 1/2 bag, MCAP) or a packed sample store."""
+SourceKind = Literal["kitti", "bag", "pack"]
 
 
 @dataclass(frozen=True)
@@ -46,9 +52,12 @@ class SourceSpec:
     """Frame range ``A:B`` (B exclusive); None: every frame."""
     weight: float = 1.0
     """Sampling weight of each of this source's samples."""
+    kind: SourceKind = "kitti"
+    """``kitti``: ``sequence`` under the data root ``root`` (KITTI odometry, raw, object or synthetic);
+    otherwise ``root`` is the bag or pack itself and ``sequence`` its name (the file or folder stem)."""
 
     def __str__(self) -> str:
-        s = f"{self.root}:{self.sequence}"
+        s = f"{self.kind}:{self.root}" if self.kind != "kitti" else f"{self.root}:{self.sequence}"
         return s + (f":{self.frames}" if self.frames else "") + (f"@{self.weight:g}" if self.weight != 1 else "")
 
 
@@ -66,6 +75,15 @@ def parse_source(text: str, *, where: str = "--source") -> SourceSpec:
         if not weight > 0 or not np.isfinite(weight):
             raise ConfigError(f"{where} {raw!r}: the weight after '@' must be a positive number, got {w!r}")
     parts = text.split(":")
+    if parts[0] in PATH_KINDS:
+        if len(parts) not in (2, 4) or not parts[1]:
+            raise ConfigError(f"{where} {raw!r}: expected {parts[0]}:PATH[:A:B][@W], e.g. {parts[0]}:/data/run1:0:500")
+        if "$" in parts[1]:
+            raise ConfigError(f"{where} {raw!r}: {parts[1]!r} names an environment variable that is not set")
+        path = Path(parts[1])
+        frames = f"{parts[2]}:{parts[3]}" if len(parts) == 4 else None
+        return SourceSpec(root=path, sequence=path.stem if path.suffix else path.name, frames=frames,
+                          weight=weight, kind=parts[0])
     if len(parts) not in (2, 4) or not parts[0] or not parts[1]:
         raise ConfigError(f"{where} {raw!r}: expected {SOURCE_SYNTAX}, e.g. $KITTI_ROOT:05:0:500@2")
     if "$" in parts[0]:
@@ -103,17 +121,25 @@ class TrainingSource:
     """Why frames of the range were left out, and how many."""
 
 
+def open_spec_sequence(spec: SourceSpec) -> Sequence:
+    """The sequence a source names, by its kind."""
+    from ..data import open_sequence
+
+    if spec.kind == "kitti":
+        return open_sequence(spec.root, spec.sequence)
+    raise ConfigError(f"source {spec}: {spec.kind} sources are not readable by this version")
+
+
 def development_frames(spec: SourceSpec) -> tuple[Sequence, np.ndarray, dict[str, int]]:
     """Open a source's sequence and choose the frames training (or a study of development frames)
     may use: ``(sequence, (n,) int64 frame indices, why frames of the range were left out -> how
     many)``. Evaluation-only frames refuse an explicit range and are left out of an open one;
     unreadable frames are left out with one warning line each."""
-    from ..data import open_sequence
     from ..data.readable import FrameSkips, readable_frames
     from ..data.selection import parse_frames
     from ..data.splits import evaluation_only
 
-    sequence = open_sequence(spec.root, spec.sequence)
+    sequence = open_spec_sequence(spec)
     n = len(sequence)
     try:
         frames = np.asarray(parse_frames(spec.frames, n, option="--source"), dtype=np.int64)
