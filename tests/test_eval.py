@@ -68,11 +68,13 @@ def test_train_refine_resumes_to_the_new_step_count_and_refuses_a_changed_config
     assert (run / "config.json").is_file() and json.loads((run / "run.json").read_text())["final_step"] == 5
     # resuming the finished run trains nothing and keeps the checkpoint and its loss
     mtime = (run / "checkpoints" / "last.pt").stat().st_mtime_ns
-    assert cli_main(args + ["--steps", "5", "--resume"]) == 0
+    assert cli_main(["train-refine", "--run-dir", str(run), "--resume", "--no-progress"]) == 0   # the short form
     assert (run / "checkpoints" / "last.pt").stat().st_mtime_ns == mtime
     assert json.loads((run / "run.json").read_text())["final_loss"] == ck.extra["loss"] is not None
     assert cli_main(args + ["--steps", "6", "--resume", "--lr", "0.5"]) == 2
     assert "cannot resume" in capsys.readouterr().err
+    assert cli_main(["train-refine", "--run-dir", str(run), "--resume", "--points-per-frame", "256"]) == 2
+    assert "points_per_frame: checkpoint 512 != now 256" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -137,6 +138,34 @@ def test_a_run_saved_before_an_option_existed_resumes_while_the_option_keeps_its
         check_resumable(saved, dataclasses.replace(now, lr=now.lr * 2), keys, tmp_path / "last.pt")
 
 
+def test_resume_takes_every_option_left_out_from_the_saved_config(tmp_path):
+    """--resume: the run's config.json is the default of every option; a repeatable option
+    (--source) given with it replaces the saved list rather than adding to it (open_run then
+    refuses a different one, naming data); a malformed field is one line naming the file."""
+    from fusionmapping.train.common import RUN_CONFIG, parse_train_cli, run_folder
+
+    run = tmp_path / "run"
+    started = TrainDepthConfig(data=DataConfig(source=("/d:00", "/d:01@2"), poses="gt"), lr=3e-4, steps=9,
+                               model=DepthNetConfig(fusion="ef1", height=64, width=192),
+                               encoder_weights=tmp_path / "enc.pt", run_dir=run)
+    run.mkdir()
+    (run / RUN_CONFIG).write_text(json.dumps(jsonable(dataclasses.asdict(started)) | {"world_size": 1}))
+
+    def parse(*argv: str) -> TrainDepthConfig:
+        return parse_train_cli(TrainDepthConfig, list(argv), "t", lambda c: run_folder(c.run_dir, "x"))
+
+    short = parse("--run-dir", str(run), "--resume")
+    assert short == dataclasses.replace(started, resume=True)
+    assert parse("--run-dir", str(run), "--resume", "--source", "/d:00", "--source", "/d:01@2") == short
+    assert parse("--run-dir", str(run), "--resume", "--steps", "20").steps == 20
+    assert parse("--run-dir", str(run), "--resume", "--source", "/e:00").data.source == ("/e:00",)
+    assert parse("--run-dir", str(run), "--resume", "--lr", "1e-3").lr == 1e-3   # refused later by open_run
+    assert parse("--run-dir", str(tmp_path / "none"), "--resume").lr == TrainDepthConfig().lr
+    (run / RUN_CONFIG).write_text(json.dumps({"batch_size": 2, "model": "ef1"}))
+    with pytest.raises(ConfigError, match=r"config\.json: field 'model'"):
+        parse("--run-dir", str(run), "--resume")
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "fusionmapping.cli", "train-depth", *args]
 
@@ -172,11 +201,15 @@ def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_p
     # without --resume the run folder is protected
     with pytest.raises(ConfigError, match="--resume"):
         main([*common, "--run-dir", str(run)])
-    # a resumed run must not silently change the recipe
-    with pytest.raises(ConfigError, match="cannot resume"):
+    # a resumed run must not silently change the recipe: a differing option is refused by name,
+    # given in full or alone beside the short form
+    with pytest.raises(ConfigError, match=r"cannot resume.*lr: checkpoint 0\.0001 != now 0\.01"):
         main([*common, "--run-dir", str(run), "--resume", "--lr", "0.01"])
-
-    assert main([*common, "--run-dir", str(run), "--resume"]) == 0
+    with pytest.raises(ConfigError, match=r"cannot resume.*model: checkpoint"):
+        main(["--run-dir", str(run), "--resume", "--fusion", "ef2"])
+    # the short form of the module docstring: the run's saved config.json supplies every option,
+    # and an option given with it that equals the saved value is accepted
+    assert main(["--run-dir", str(run), "--resume", "--batch-size", "2", "--no-progress"]) == 0
     resumed = load_checkpoint(ckpt_path)
     assert resumed.step == steps
     # resuming a finished run trains nothing and keeps the checkpoint (and its loss) as it was
@@ -192,8 +225,8 @@ def test_resume_after_kill_9_reaches_the_same_step_and_weights(synth_root, tmp_p
     assert main([*common, "--run-dir", str(straight)]) == 0
     reference = load_checkpoint(straight / "checkpoints" / "last.pt")
     assert reference.step == steps
-    for k, v in reference.model_state.items():
-        assert torch.allclose(v.float(), resumed.model_state[k].float(), atol=1e-5), k
+    for k, v in reference.model_state.items():   # bit-identical: the same batches, the same arithmetic
+        assert torch.equal(v, resumed.model_state[k]), k
 
 
 def test_average_every_keeps_the_mean_of_the_weights_and_resumes_it(synth_root, tmp_path):

@@ -173,6 +173,11 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def run_folder(run_dir: Path | None, default_name: str) -> Path:
+    """A run's folder: ``run_dir``, or ``sessions/<default_name>`` when it is None."""
+    return Path(run_dir) if run_dir is not None else Path("sessions") / default_name
+
+
 def open_run(run_dir: Path | None, default_name: str, *, resume: bool, kind: str, config: Any,
              must_match: tuple[str, ...]) -> tuple[Path, Path, Any]:
     """``(run folder, its checkpoints/last.pt, the checkpoint to resume or None)``.
@@ -183,7 +188,7 @@ def open_run(run_dir: Path | None, default_name: str, *, resume: bool, kind: str
     kind the run writes."""
     from ..checkpoint import load_checkpoint
 
-    run_dir = Path(run_dir) if run_dir is not None else Path("sessions") / default_name
+    run_dir = run_folder(run_dir, default_name)
     ckpt_path = run_dir / "checkpoints" / "last.pt"
     if not resume:
         if ckpt_path.exists():
@@ -195,6 +200,112 @@ def open_run(run_dir: Path | None, default_name: str, *, resume: bool, kind: str
     ckpt = load_checkpoint(ckpt_path, kind=kind)
     check_resumable(ckpt.extra.get("train_config"), config, must_match, ckpt_path)
     return run_dir, ckpt_path, ckpt
+
+
+RUN_CONFIG = "config.json"
+"""File name, in a run folder, of the run's resolved configuration (what ``--resume`` starts from)."""
+
+
+def parse_train_cli(cls: type, argv: list[str], prog: str, default_run_dir: Callable[[Any], Path]) -> Any:
+    """The training config ``cls`` that ``argv`` asks for; with ``--resume``, every option the
+    command line leaves out takes the value of the run's saved :data:`RUN_CONFIG`, so
+    ``--run-dir R --resume`` alone continues the run as it was started.
+
+    Options given with ``--resume`` keep their given value; those among the fields a run must
+    share with the one it continues are then compared with the checkpoint's by
+    :func:`open_run` (:func:`check_resumable`), which refuses a difference naming the field.
+    ``default_run_dir(config)`` is the run folder used when ``--run-dir`` is left out. Repeatable
+    options (tyro's append action, ``--source``) would add to a default rather than replace it:
+    they start empty and take the saved value only when none is given."""
+    flags = (tyro.conf.OmitArgPrefixes,)
+    config = tyro.cli(cls, args=argv, prog=prog, config=flags)
+    if not config.resume:
+        return config
+    run_dir = Path(config.run_dir) if config.run_dir is not None else default_run_dir(config)
+    saved_path = run_dir / RUN_CONFIG
+    if not saved_path.is_file():
+        return config            # open_run says there is nothing to resume, or resumes from the checkpoint alone
+    try:
+        saved = json.loads(saved_path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{saved_path}: cannot read the run's saved configuration ({e}); give every option "
+                          "again or fix the file") from None
+    base = config_from_json(cls, saved, where=saved_path, empty_appended=True)
+    resumed = tyro.cli(cls, args=argv, prog=prog, config=flags, default=base)
+    return _restore_appended(resumed, config_from_json(cls, saved, where=saved_path))
+
+
+def config_from_json(cls: type, data: dict[str, Any], *, where: Path, empty_appended: bool = False) -> Any:
+    """Rebuild the dataclass ``cls`` from its JSON form (:func:`jsonable` of ``asdict``): nested
+    dataclasses, paths, tuples; keys ``cls`` lacks (a run folder's extras) are ignored, fields
+    the JSON lacks keep their defaults. ``empty_appended``: repeatable fields start empty (see
+    :func:`parse_train_cli`). A value of the wrong type is a :class:`ConfigError` naming ``where``."""
+    import typing
+
+    hints = typing.get_type_hints(cls, include_extras=True)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data or not f.init:
+            continue
+        hint = hints[f.name]
+        if empty_appended and _is_appended(hint):
+            kwargs[f.name] = ()
+            continue
+        try:
+            kwargs[f.name] = _from_json(hint, data[f.name], where, empty_appended)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: field {f.name!r}: {e}") from None
+    return cls(**kwargs)
+
+
+def _is_appended(hint: Any) -> bool:
+    import typing
+
+    return typing.get_origin(hint) is Annotated and tyro.conf.UseAppendAction in typing.get_args(hint)[1:]
+
+
+def _from_json(hint: Any, value: Any, where: Path, empty_appended: bool) -> Any:
+    import types
+    import typing
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Annotated:
+        return _from_json(args[0], value, where, empty_appended)
+    if value is None:
+        return None
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        return _from_json(options[0], value, where, empty_appended) if len(options) == 1 else value
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        if not isinstance(value, dict):
+            raise TypeError(f"expected an object for {hint.__name__}, got {value!r}")
+        return config_from_json(hint, value, where=where, empty_appended=empty_appended)
+    if hint is Path:
+        return Path(value)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"expected a list, got {value!r}")
+        elems = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else list(args)
+        return tuple(_from_json(h, v, where, empty_appended) for h, v in zip(elems, value))
+    return value
+
+
+def _restore_appended(config: Any, saved: Any) -> Any:
+    """``config`` with each repeatable field left empty on the command line set to ``saved``'s
+    (recursively through nested dataclasses)."""
+    import typing
+
+    hints = typing.get_type_hints(type(config), include_extras=True)
+    changes = {}
+    for f in dataclasses.fields(config):
+        value, old = getattr(config, f.name), getattr(saved, f.name)
+        if _is_appended(hints[f.name]) and not value and old:
+            changes[f.name] = old
+        elif dataclasses.is_dataclass(value) and dataclasses.is_dataclass(old):
+            restored = _restore_appended(value, old)
+            if restored is not value:
+                changes[f.name] = restored
+    return dataclasses.replace(config, **changes) if changes else config
 
 
 def check_resumable(saved: dict[str, Any] | None, config: Any, keys: tuple[str, ...], path: Path) -> None:
@@ -216,7 +327,8 @@ def check_resumable(saved: dict[str, Any] | None, config: Any, keys: tuple[str, 
             diffs.append(f"{k}: checkpoint {saved[k]!r} != now {now[k]!r}")
     if diffs:
         raise ConfigError(f"{path}: cannot resume with a different configuration (" + "; ".join(diffs)
-                          + "); pass the same options, or use another --run-dir")
+                          + "); --resume continues the run's saved options: drop the differing option (or give "
+                          "the saved value), or use another --run-dir")
 
 
 def _field_defaults(obj: Any) -> dict[str, Any]:

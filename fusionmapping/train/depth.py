@@ -5,6 +5,10 @@ Single process (CPU or one GPU)::
     fusionmapping train-depth --fusion ef2 --steps 20000 --run-dir sessions/train-depth-ef2
     fusionmapping train-depth --run-dir sessions/train-depth-ef2 --resume     # after a crash / kill -9
 
+``--resume`` continues with the options saved in the run's ``config.json``; options given with it
+must equal the saved ones (``--steps`` may grow, and how the run executes may change: ``--device``,
+``--threads``, ``--num-workers``, ``--checkpoint-every``, progress), or the run is refused naming the field.
+
 Several GPUs or machines: the same command under torchrun (DistributedDataParallel; nccl on
 GPUs, gloo on CPU); ``--batch-size`` is per process::
 
@@ -42,7 +46,6 @@ from typing import Callable, Iterator, Literal
 
 import numpy as np
 import torch
-import tyro
 
 from ..data.laser import ground_plane_velo, laser_config_for
 from ..errors import ConfigError, FusionMappingError
@@ -59,7 +62,9 @@ from .common import (
     jsonable,
     open_run,
     open_training_sources,
+    parse_train_cli,
     replicas_in_sync,
+    run_folder,
     seed_everything,
     step_decay_lr,
 )
@@ -236,7 +241,7 @@ def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarr
 def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, report) -> TrainResult:
     say = report if dist.is_main else (lambda _msg: None)
     seed_everything(config.seed)
-    run_dir, ckpt_path, ckpt = open_run(config.run_dir, f"train-depth-{config.model.fusion}", resume=config.resume,
+    run_dir, ckpt_path, ckpt = open_run(config.run_dir, _run_name(config), resume=config.resume,
                                         kind=DEPTH_CHECKPOINT_KIND, config=config, must_match=_RESUME_MUST_MATCH)
     model, optimizer, start = _build_model(config, dist, ckpt)  # first: a wrong checkpoint fails fast
     dataset = _build_dataset(config, dist, sequence, poses, mask_fn, say)
@@ -301,6 +306,11 @@ def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, repor
     barrier(dist)
     return TrainResult(run_dir=run_dir, checkpoint=ckpt_path, start_step=start, final_step=step,
                        losses=losses, ms_per_step=ms, gflops_per_step=gflops)
+
+
+def _run_name(config: TrainDepthConfig) -> str:
+    """The run folder's name under ``sessions/`` when ``--run-dir`` is left out."""
+    return f"train-depth-{config.model.fusion}"
 
 
 def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn,
@@ -470,8 +480,7 @@ def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, opti
 
 
 def main(argv: list[str], prog: str = "fusionmapping train-depth") -> int:
-
-    config = tyro.cli(TrainDepthConfig, args=argv, prog=prog, config=(tyro.conf.OmitArgPrefixes,))
+    config = parse_train_cli(TrainDepthConfig, argv, prog, lambda c: run_folder(c.run_dir, _run_name(c)))
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     result = train(config, report=print)
     if int(os.environ.get("RANK", "0")) == 0:

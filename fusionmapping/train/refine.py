@@ -4,7 +4,7 @@
 
     fusionmapping train-refine --depth-ckpt fusionmapping/weights/depth_ef2.pt --steps 3000 \\
         --run-dir sessions/train-refine-ef2
-    fusionmapping train-refine --run-dir sessions/train-refine-ef2 --depth-ckpt ... --resume
+    fusionmapping train-refine --run-dir sessions/train-refine-ef2 --resume      # the run's saved options
     torchrun --standalone --nproc-per-node 2 -m fusionmapping.cli train-refine ...   # DDP (gloo on CPU)
 
 Data: every training frame is passed once through the frozen depth network (the same stages as
@@ -77,7 +77,9 @@ from .common import (
     jsonable,
     open_run,
     open_training_sources,
+    parse_train_cli,
     replicas_in_sync,
+    run_folder,
     seed_everything,
     step_decay_lr,
 )
@@ -444,7 +446,7 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     depth_net = load_depth_checkpoint(config.depth_ckpt)[0].fold_batchnorm()   # F_est only predicts here
     variant = depth_net.config.fusion
     resolution = [depth_net.config.height, depth_net.config.width]
-    run_dir, ckpt_path, ckpt = open_run(config.run_dir, f"train-refine-{variant}", resume=config.resume,
+    run_dir, ckpt_path, ckpt = open_run(config.run_dir, _run_name(variant), resume=config.resume,
                                         kind=REFINE_CHECKPOINT_KIND, config=config, must_match=_RESUME_MUST_MATCH)
 
     if sequence is None:
@@ -561,10 +563,23 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
     return TrainRefineResult(run_dir, ckpt_path, start, step, losses, identity_loss, trained_loss)
 
 
-def main(argv: list[str], prog: str = "fusionmapping train-refine") -> int:
-    import tyro
+def _run_name(variant: str) -> str:
+    """The run folder's name under ``sessions/`` when ``--run-dir`` is left out (``variant``: the
+    depth checkpoint's fusion variant)."""
+    return f"train-refine-{variant}"
 
-    config = tyro.cli(TrainRefineConfig, args=argv, prog=prog, config=(tyro.conf.OmitArgPrefixes,))
+
+def _default_run_dir(config: TrainRefineConfig) -> Path:
+    """``--run-dir`` when it is left out: named after the variant of ``--depth-ckpt``."""
+    if config.run_dir is not None:
+        return Path(config.run_dir)
+    from ..checkpoint import load_checkpoint
+
+    return run_folder(None, _run_name(str(load_checkpoint(config.depth_ckpt).model_config.get("fusion"))))
+
+
+def main(argv: list[str], prog: str = "fusionmapping train-refine") -> int:
+    config = parse_train_cli(TrainRefineConfig, argv, prog, _default_run_dir)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     result = train_refine(config, report=print)
     if int(os.environ.get("RANK", "0")) == 0:
