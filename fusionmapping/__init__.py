@@ -91,6 +91,10 @@ _EXPORTS: dict[str, str] = {
     "LASER_ONLY": "fusionmapping.checkpoint_paths",
     "default_depth_checkpoint": "fusionmapping.pipeline",
     "default_refine_checkpoint": "fusionmapping.pipeline",
+    "SensorConfig": "fusionmapping.sensor_config",
+    "load_sensor_config": "fusionmapping.sensor_config",
+    "save_sensor_config": "fusionmapping.sensor_config",
+    "with_sensor_config": "fusionmapping.sensor_config",
     "save_bin": "fusionmapping.cloud_io",
     "save_ply": "fusionmapping.cloud_io",
     "DiagnosticsConfig": "fusionmapping.evaluation.diagnostics",
@@ -152,6 +156,7 @@ if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table 
     from .odometry.kiss import OdometryConfig, OdometryResult, load_or_run_odometry
     from .pipeline import Pipeline, PipelineConfig, default_depth_checkpoint, default_refine_checkpoint
     from .result import FrameMetrics, FusionResult, PointErrors
+    from .sensor_config import SensorConfig, load_sensor_config, save_sensor_config, with_sensor_config
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

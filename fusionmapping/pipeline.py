@@ -282,6 +282,16 @@ class Pipeline:
         """The network-free baseline: depth from the 3D-Mask and a ground plane."""
         return cls.from_checkpoints(depth_ckpt=None, refine_ckpt=refine_ckpt, config=config)
 
+    def reconfigured(self, config: PipelineConfig) -> "Pipeline":
+        """The same networks under another ``config`` (the viewer's what-if sensor settings),
+        without loading anything again. The poses found so far are shared when ``config`` makes
+        them the same way (pose source and odometry settings), so odometry is not rerun."""
+        pipe = Pipeline(self.depth_net, self.refine_net, config=config, depth_checkpoint=self.depth_checkpoint,
+                        refine_checkpoint=self.refine_checkpoint)
+        if (config.pose_source, config.odometry) == (self.config.pose_source, self.config.odometry):
+            pipe._poses = self._poses
+        return pipe
+
     @property
     def variant(self) -> str:
         return self.depth_net.config.fusion if self.depth_net is not None else LASER_ONLY

@@ -75,7 +75,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("data", "result"),
     ("models", "odometry"),
     ("evaluation.metrics", "evaluation.diagnostics", "evaluation.figures"),   # one frame's scores, drawing
-    ("pipeline",),
+    ("pipeline", "sensor_config"),
     ("train", "evaluation", "commands"),                                      # commands over many frames
     ("cli", ""),                                                              # "" = fusionmapping/__init__.py
 )

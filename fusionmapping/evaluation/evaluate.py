@@ -97,6 +97,9 @@ class EvalConfig(SequenceFramesArgs):
     """Poses of Map_t: kiss-icp odometry or the sequence's ground truth."""
     stride: int = PSEUDO_LIDAR_STRIDE
     """Pseudo-LiDAR pixel stride (default: the pipeline's and train-refine's)."""
+    sensor_config: Path | None = None
+    """A sensor config file (fm-viewer's What-if tab saves one: laser height, 3D-Mask extents, Map_t
+    scans, stride; see fusionmapping.sensor_config): its fields replace the defaults and --stride."""
     prior_resolution: Literal["image", "network"] = "image"
     """Where a laser-prior network's correction is applied: to the laser-only depth at the image's
     resolution (the pipeline's default) or at the network's (see PipelineConfig.prior_resolution)."""
@@ -257,6 +260,7 @@ def evaluate(cfg: EvalConfig) -> dict:
 def _evaluate(cfg: EvalConfig) -> dict:
     from ..data import open_sequence
     from ..pipeline import Pipeline, PipelineConfig
+    from ..sensor_config import load_sensor_config, with_sensor_config
     from .diagnostics import label_points, point_errors
 
     root, seq_id = resolve_sequence(cfg)
@@ -269,6 +273,10 @@ def _evaluate(cfg: EvalConfig) -> dict:
     pcfg = PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
                           prior_resolution=cfg.prior_resolution, keep_laser_depth=cfg.keep_laser_depth,
                           compute_metrics=False, cloud_eval=cloud_cfg)
+    sensor = load_sensor_config(cfg.sensor_config) if cfg.sensor_config is not None else None
+    pcfg, sensor_notes = with_sensor_config(sensor, pcfg, seq, source=str(cfg.sensor_config))
+    for note in sensor_notes:
+        print(f"note: {note}", file=sys.stderr)
     specs = row_specs(cfg)
     pipes: dict[str, Pipeline] = {}
     results: dict[str, RowResult] = {}
@@ -368,6 +376,7 @@ def _evaluate(cfg: EvalConfig) -> dict:
         "skipped_frames": skips.as_json(),
         "laser_source": cfg.laser_source,
         "pose_source": cfg.pose_source,
+        "sensor_config": None if sensor is None else {"path": str(cfg.sensor_config), **sensor.as_json()},
         "cloud_protocol": asdict(cloud_cfg),
         "depth_protocol": {"min_depth_m": MIN_DEPTH_M, "max_depth_m": MAX_DEPTH_M, "lidar_crop": "none",
                            "dense_crop": "none", "annotated_crop": cfg.depth_gt_crop if gt_dir is not None else None},
@@ -481,6 +490,10 @@ def main(argv: list[str], prog: str = "fusionmapping eval") -> int:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
     if cfg.output is not None:
         check_output_file(cfg.output, need_bytes=1_000_000, what="--output file")
+    if cfg.sensor_config is not None:
+        from ..sensor_config import load_sensor_config
+
+        load_sensor_config(cfg.sensor_config)   # a bad file is refused before any work
     result = evaluate(cfg)
     print(json.dumps(result) if cfg.json else markdown(result), flush=True)   # before --output: never lost
     if cfg.output is not None:

@@ -72,6 +72,9 @@ class FiguresConfig(SequenceFramesArgs):
     """Poses for Map_t: ``odometry`` (kiss-icp) or ``ground-truth``."""
     compute_emd: bool = True
     """Compute EMD for the captions (the slow metric)."""
+    sensor_config: Path | None = None
+    """A sensor config file (fm-viewer's What-if tab saves one: laser height, 3D-Mask extents, Map_t
+    scans, stride; see fusionmapping.sensor_config): its fields replace the defaults and --stride."""
 
 
 def parse_variant(spec: str) -> tuple[str, bool]:
@@ -170,15 +173,20 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
 
     cfg = tyro.cli(FiguresConfig, args=argv, prog=prog)
     from ..pipeline import PipelineConfig
+    from ..sensor_config import load_sensor_config, with_sensor_config
 
     for v in cfg.variants:
         parse_variant(v)
+    sensor = load_sensor_config(cfg.sensor_config) if cfg.sensor_config is not None else None
     seq = open_selected(cfg)
     frames = parse_frames(cfg.frames, len(seq))
     check_output_dir(cfg.out, need_bytes=_estimated_bytes(len(frames), len(cfg.variants), cfg.formats),
                      what="figures folder")
     frames, loaded, skips = _load_frames(seq, frames)
     pcfg = PipelineConfig(stride=cfg.stride, pose_source=cfg.pose_source, compute_emd=cfg.compute_emd)
+    pcfg, sensor_notes = with_sensor_config(sensor, pcfg, seq, source=str(cfg.sensor_config))
+    for note in sensor_notes:
+        print(f"note: {note}", file=sys.stderr)
     results: dict[tuple[int, str], Any] = {}
     t0 = time.perf_counter()
     for v in cfg.variants:
@@ -192,6 +200,7 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
                             formats=cfg.formats)
     manifest = {"sequence": seq.name, "root": str(seq.root), "frames": frames, "variants": list(cfg.variants),
                 "pipeline_seconds": round(t_pipe, 2), "figures": entries, "palette": PALETTE,
+                "sensor_config": None if sensor is None else {"path": str(cfg.sensor_config), **sensor.as_json()},
                 "num_skipped": skips.count, "skipped_frames": skips.as_json(),
                 "metrics": {f"{fi}/{v}": results[(fi, v)].metrics.as_dict() for fi in frames for v in cfg.variants}}
     atomic_write_json(Path(cfg.out) / "figures.json", manifest)
