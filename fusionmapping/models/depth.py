@@ -429,6 +429,9 @@ class FusionDepthNet(nn.Module):
             mask = mask.contiguous(memory_format=torch.channels_last) if mask is not None else None
         feats = self.encoder(x, mask)
         heads = self.decoder(feats, image.shape[-2:], scales)                  # per scale (B, 1 or 2, h, w)
+        # under torch.autocast (training's --precision bf16) the heads come out in bfloat16: the
+        # disparities and depths are computed from them in float32 (a no-op otherwise)
+        heads = [h.float() for h in heads]
         out = DepthOutput(disp=[], depth_m=[])
         if c.prior == "none":
             out.disp = [torch.sigmoid(h) for h in heads]

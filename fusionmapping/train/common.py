@@ -106,6 +106,25 @@ def barrier(dist: Dist) -> None:
         torch.distributed.barrier()
 
 
+# -- precision -------------------------------------------------------------------------------
+
+Precision = Literal["float32", "bf16"]
+"""Arithmetic of the networks' forward passes in training: ``float32``, or ``bf16`` (torch.autocast
+to bfloat16 on the run's device: convolutions and matrix products in bf16, the weights, their
+gradients and the optimiser state stay float32)."""
+
+
+def autocast(device: torch.device, precision: Precision):
+    """The context a network's forward pass runs in for ``precision`` (a no-op for ``float32``).
+
+    Only the networks run under it: the losses take their outputs cast to float32, because
+    bfloat16's 8-bit mantissa cannot hold the geometry (a pixel coordinate near 600 would move in
+    steps of 4 pixels in the photometric warp, a point 40 m away in steps of 0.25 m)."""
+    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"--precision bf16: the GPU {torch.cuda.get_device_name(device)} has no bfloat16 support")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
 # -- data ------------------------------------------------------------------------------------
 
 

@@ -55,6 +55,8 @@ from .augment import AugmentConfig, augment_batch
 from .common import (
     DataConfig,
     Dist,
+    Precision,
+    autocast,
     barrier,
     batch_indices,
     camera_poses,
@@ -114,6 +116,10 @@ class TrainDepthConfig:
     """torch CPU threads per process (None: torch's default)."""
     num_workers: int = 0
     """DataLoader worker processes (0: load in the training process)."""
+    precision: Precision = "float32"
+    """``bf16``: F_est's forward pass under torch.autocast to bfloat16 on the run's device (CUDA or
+    CPU; float32 master weights, the loss in float32: :func:`~fusionmapping.train.common.autocast`).
+    Part of the recipe: a resumed run keeps its precision."""
     channels_last: bool = True
     """Train in NHWC memory format (faster convolutions and pooling on CPUs; same results up to
     float rounding)."""
@@ -159,7 +165,7 @@ class TrainDepthConfig:
 
 # fields a resumed run must share with the run it continues (steps may grow)
 _RESUME_MUST_MATCH = ("model", "data", "loss", "augment", "batch_size", "seed", "lr", "lr_decay_at",
-                      "lr_decay_factor", "weight_decay", "average_every", "freeze_image_stages")
+                      "lr_decay_factor", "weight_decay", "average_every", "freeze_image_stages", "precision")
 
 
 @dataclass
@@ -191,9 +197,12 @@ class _StepBatches(torch.utils.data.Sampler):
 # -- training --------------------------------------------------------------------------------
 
 
-def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig) -> LossTerms:
-    out = model(batch.image if batch.network_image is None else batch.network_image, batch.mask_depth_m,
-                prior_depth_m=batch.prior_depth_m)
+def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig,
+          precision: Precision = "float32") -> LossTerms:
+    """F_est on ``batch`` (under :func:`autocast` for ``precision``), then the loss in float32."""
+    with autocast(batch.image.device, precision):
+        out = model(batch.image if batch.network_image is None else batch.network_image, batch.mask_depth_m,
+                    prior_depth_m=batch.prior_depth_m)
     return self_supervised_loss(out, target=batch.image, sources=batch.sources, K=batch.K,
                                 T_source_target=batch.T_source_target, config=config,
                                 lidar_depth_m=batch.lidar_depth_m, mask_depth_m=batch.mask_depth_m,
@@ -201,21 +210,21 @@ def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig) ->
 
 
 def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: DepthLossConfig,
-                      *, repeats: int = 2) -> tuple[float, float]:
+                      *, repeats: int = 2, precision: Precision = "float32") -> tuple[float, float]:
     """``(ms_per_step, gflops_per_step)`` of forward + loss + backward on ``batch``, measured on a
     copy of the model (so BatchNorm statistics of the real one are untouched)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     probe = copy.deepcopy(model).train()
     with FlopCounterMode(display=False) as counter:
-        _loss(probe, batch, loss_config).total.backward()
+        _loss(probe, batch, loss_config, precision).total.backward()
     times = []
     for _ in range(repeats):
         probe.zero_grad(set_to_none=True)
         if batch.image.is_cuda:
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        _loss(probe, batch, loss_config).total.backward()
+        _loss(probe, batch, loss_config, precision).total.backward()
         if batch.image.is_cuda:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -265,9 +274,10 @@ def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, repor
     ms = gflops = None
     if config.cost_probe and start < config.steps:
         probe_batch = collate_depth([dataset[i] for i in batch_indices(start, dist.rank, **schedule)])
-        ms, gflops = measure_step_cost(model, probe_batch.to(dist.device), config.loss)
+        ms, gflops = measure_step_cost(model, probe_batch.to(dist.device), config.loss, precision=config.precision)
         say(f"training cost: {ms:.0f} ms/step, {gflops:.2f} GFLOPs/step (forward + loss + backward, "
-            f"batch {config.batch_size}, {config.model.height}x{config.model.width}, {dist.device}); "
+            f"batch {config.batch_size}, {config.model.height}x{config.model.width}, {dist.device}, "
+            f"{config.precision}); "
             f"{config.steps - start} steps ~ {ms / 1000.0 * (config.steps - start) / 60:.1f} min")
 
     average = _WeightAverage(model, ckpt) if config.average_every else None
@@ -459,7 +469,7 @@ def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, opti
         for group in optimizer.param_groups:
             group["lr"] = step_decay_lr(config.lr, step, config.steps, decay_at=config.lr_decay_at,
                                         factor=config.lr_decay_factor)
-        terms = _loss(net, batch, config.loss)
+        terms = _loss(net, batch, config.loss, config.precision)
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
         optimizer.step()

@@ -71,6 +71,8 @@ from ..models.refine import (
 )
 from .common import (
     DataConfig,
+    Precision,
+    autocast,
     barrier,
     batch_indices,
     init_distributed,
@@ -160,6 +162,10 @@ class TrainRefineConfig:
     """Seed of the initialisation and of the sample walk."""
     threads: int | None = None
     """torch CPU threads per process."""
+    precision: Precision = "float32"
+    """``bf16``: F_refine's MLPs under torch.autocast to bfloat16 (float32 master weights; the
+    offsets are added to hat PL_t and the loss computed in float32:
+    :func:`~fusionmapping.train.common.autocast`). Part of the recipe: a resumed run keeps it."""
     progress: bool = True
     """Progress bar (rank 0)."""
 
@@ -174,7 +180,7 @@ _RESUME_MUST_MATCH = ("model", "data", "local_map", "frames_per_step", "points_p
                       "max_depth_m", "map_margin_px", "loss_max_dist_m", "fov_margin_deg",
                       "unsupervised_weight", "coverage_weight", "loss", "tangential_weight", "offset_weight",
                       "normal_radius_m", "seed",
-                      "ray_radius_px", "ray_min_height_m", "assign_weight", "assign_points")
+                      "ray_radius_px", "ray_min_height_m", "assign_weight", "assign_points", "precision")
 
 
 @dataclass
@@ -517,8 +523,10 @@ def _train(config: TrainRefineConfig, dist, sequence, poses_velo, report) -> Tra
         picks = [frames[k] for k in batch_indices(step, dist.rank, **schedule)]
         idxs = [torch.from_numpy(_sample(fr, config.points_per_frame, rng)) for fr in picks]
         p = torch.cat([fr.pl_hat[i] for fr, i in zip(picks, idxs)])             # (n, 3) hat PL_t
-        refined = p + net(torch.cat([fr.f_xy[i] for fr, i in zip(picks, idxs)]),
-                          torch.cat([fr.f_z[i] for fr, i in zip(picks, idxs)]))  # (n, 3) tilde PL_t
+        with autocast(dist.device, config.precision):
+            offsets = net(torch.cat([fr.f_xy[i] for fr, i in zip(picks, idxs)]),
+                          torch.cat([fr.f_z[i] for fr, i in zip(picks, idxs)]))  # (n, 3) metres
+        refined = p + offsets.float()                                            # (n, 3) tilde PL_t
         sizes = [len(i) for i in idxs]
         total = sum(frame_loss(r, h, fr.supervised[i], fr, config, rng, idx=i) for r, h, fr, i in
                     zip(torch.split(refined, sizes), torch.split(p, sizes), picks, idxs)) / len(picks)
