@@ -46,6 +46,7 @@ from .gui.model import ModelTab
 from .gui.playback import PlaybackFolder
 from .gui.sequence import SequenceTab
 from .gui.status import StatusArea, status_text
+from .gui.whatif import WhatIfTab, describe_sensor
 from .scene import SceneLayers
 from .state import (
     NO_MODEL,
@@ -73,6 +74,8 @@ class Opened:
     state: ViewerState
     bookmarks: BookmarkStore
     history: MetricsHistory
+    sensor_path: Path | None = None
+    """The sequence's sensor config file (What-if tab: loaded on open when it exists, Save writes it)."""
 
 
 class ViewerApp:
@@ -152,6 +155,7 @@ class ViewerApp:
                                     store_points=cfg.store_points)
         self.model_gui = ModelTab(tabs, gui, self, variants=self.variants, default_variant=self.default_variant,
                                   refine=cfg.refine)
+        self.whatif_gui = WhatIfTab(tabs, gui, self, native_laser=cfg.laser_source == "native")
         self.diagnostics_gui = DiagnosticsTab(tabs, gui, self)
         self.inspect_gui = InspectTab(tabs, gui)
         self.bookmarks_gui = BookmarksTab(tabs, gui, self)
@@ -191,6 +195,9 @@ class ViewerApp:
         state.thresholds = self.diagnostics_gui.thresholds()
         state.lookahead = int(cfg.lookahead)
         state.prefetch_all = len(seq) <= cfg.prefetch_all_max
+        state.compare_sensor = bool(self.whatif_gui.compare.value)
+        sensor_path = cfg.sensor_config or default_sensor_config_path(cfg.sessions_dir, str(seq.name))
+        state.sensor, sensor_note = self._load_sensor(source, sensor_path)
         bm_path = cfg.bookmarks or (cfg.sessions_dir / "bookmarks" / f"{_safe(seq.name)}.json")
         bookmarks = BookmarkStore(bm_path, sequence=str(seq.name), num_frames=len(seq))
         try:
@@ -200,7 +207,7 @@ class ViewerApp:
             self._set_error("bookmarks", f"{e} (bookmarks start empty; the file is replaced on the next change)")
         with self._lock:
             self.opened = Opened(data_root=data_root, sequence_id=sequence_id, source=source, worker=worker,
-                                 state=state, bookmarks=bookmarks, history=MetricsHistory())
+                                 state=state, bookmarks=bookmarks, history=MetricsHistory(), sensor_path=sensor_path)
             self._last_drawn = None
         self._clear_error("sequence")
         self._clear_error("frame")
@@ -212,6 +219,8 @@ class ViewerApp:
         kind = "synthetic" if getattr(seq, "is_synthetic", False) else seq.layout
         self.sequence_gui.status.content = f"**{seq.name}** ({kind}, {len(seq)} frames) under `{data_root}`"
         self.bookmarks_gui.show(bookmarks)
+        self.whatif_gui.show_setting(state.sensor, None)
+        self.whatif_gui.show_file(sensor_note)
         self._changed(frame_changed=True)
         threading.Thread(target=self._prepare_poses, args=(source,), name="fm-odometry", daemon=True).start()
         logger.info("opened %s (%d frames) under %s", seq.name, len(seq), data_root)
@@ -301,6 +310,66 @@ class ViewerApp:
     def set_thresholds(self, th: Thresholds) -> None:
         self.update_state(lambda s: assign(s, thresholds=th))
 
+    # ------------------------------------------------------------------ what-if sensor setting
+
+    def _load_sensor(self, source: FrameSource, path: Path) -> tuple["fm.SensorConfig", str]:
+        """(the setting to start with, a line for the What-if tab): the sequence's sensor config
+        file where there is one, else the sequence's own setting; a bad file is an error in the page."""
+        own = source.sensor_default
+        if not path.is_file():
+            self._clear_error("sensor config")
+            return own, f"sensor config: `{path}` (not saved yet)"
+        try:
+            loaded = fm.load_sensor_config(path).resolved(source.base.config, source.seq)
+        except fm.FusionMappingError as e:
+            self._set_error("sensor config", f"{e} (the sequence's own setting is used)")
+            return own, f"sensor config: `{path}` could not be read"
+        self._clear_error("sensor config")
+        return loaded, f"sensor config: loaded `{path}`"
+
+    def set_sensor(self, sensor: "fm.SensorConfig") -> None:
+        """Compute under the what-if ``sensor`` setting from now on; the setting it replaces is
+        kept as the A/B's previous one. Cached frames of any other setting are dropped, and the
+        metrics plot starts again (its frames were of the old setting)."""
+        with self._lock:
+            op = self.opened
+            if op is None:
+                return
+            st = op.state
+            if sensor == st.sensor:
+                return
+            st.sensor_prev, st.sensor = st.sensor, sensor
+            keep = (st.sensor, st.sensor_prev)
+            op.worker.invalidate(lambda k, v: k.sensor not in keep)
+            op.history.clear()
+            st.touch()
+            prev = st.sensor_prev
+        self.whatif_gui.show_setting(sensor, prev)
+        logger.info("sensor setting: %s (was %s)", describe_sensor(sensor), describe_sensor(prev))
+        self._changed(frame_changed=True)
+
+    def reset_sensor(self) -> None:
+        """Back to the sequence's own setting (the current one becomes the previous)."""
+        op = self.opened
+        if op is not None:
+            self.set_sensor(op.source.sensor_default)
+
+    def save_sensor_config(self) -> Path | None:
+        """Write the current setting to the sequence's sensor config file; returns its path."""
+        with self._lock:
+            op = self.opened
+            if op is None or op.sensor_path is None or op.state.sensor is None:
+                return None
+            path, sensor, name = op.sensor_path, op.state.sensor, str(op.source.seq.name)
+        try:
+            fm.save_sensor_config(path, sensor, sequence=name)
+        except (fm.FusionMappingError, OSError) as e:
+            self._set_error("sensor config", f"could not save the sensor config: {fm.one_line(e)}")
+            return None
+        self._clear_error("sensor config")
+        self.whatif_gui.show_file(f"sensor config: saved to `{path}` (use it with `--sensor-config {path}`)")
+        return path
+
     def retry_failed(self) -> None:
         with self._lock:
             op = self.opened
@@ -329,7 +398,10 @@ class ViewerApp:
             if _lacks_map(result) and op.source.poses_ready:
                 # computed while odometry ran, landed after the app invalidated such frames
                 op.worker.invalidate(lambda k, v: k == key)
-            if isinstance(result, FrameBundle) and result.model is not None:
+            if key.sensor not in (op.state.sensor, op.state.sensor_prev):
+                op.worker.cache.discard(key)   # finished after its setting was left: dropped, never shown
+                return
+            if isinstance(result, FrameBundle) and result.model is not None and key.sensor == op.state.sensor:
                 op.history.record(key, result.model.metrics)
             wanted_now = key in op.state.wanted_keys()[:2]
             st = op.state
@@ -344,6 +416,8 @@ class ViewerApp:
         keys = [st.key(index)]
         if st.ab_mode and st.model_on and st.variant_b != st.variant:
             keys.append(st.key(index, variant=st.variant_b))
+        if st.comparing_sensor:
+            keys.append(st.key(index, sensor=st.sensor_prev))
         return all(op.worker.ready(k) for k in keys)
 
     # ------------------------------------------------------------------ threads
@@ -391,12 +465,15 @@ class ViewerApp:
             key = st.key()
             key_b = (st.key(variant=st.variant_b)
                      if st.ab_mode and st.model_on and st.variant_b != st.variant else None)
+            key_prev = st.key(sensor=st.sensor_prev) if st.comparing_sensor else None
             version = st.version
         bundle = op.worker.get(key)
         bundle_b = op.worker.get(key_b) if key_b is not None else None
+        bundle_prev = op.worker.get(key_prev) if key_prev is not None else None
         if bundle is None:
             return False
-        sig = (version, key, id(bundle), key_b, id(bundle_b), self.images_gui.which.value, self.metrics_gui.plot_metric.value)
+        sig = (version, key, id(bundle), key_b, id(bundle_b), key_prev, id(bundle_prev), self.images_gui.which.value,
+               self.metrics_gui.plot_metric.value)
         if sig == self._last_drawn:
             return False
         with self._draw_lock:
@@ -413,10 +490,12 @@ class ViewerApp:
                 self._clear_error("frame")
                 self._set_model_error(bundle)
                 b_ok = bundle_b if isinstance(bundle_b, FrameBundle) else None
+                prev_ok = bundle_prev if isinstance(bundle_prev, FrameBundle) else None
                 with self.server.atomic():
                     self.scene.draw(bundle, b_ok, st, op.source.poses_world_velo,
-                                    max_error_m=op.source.config.max_error_m)
+                                    max_error_m=op.source.config.max_error_m, bundle_prev=prev_ok)
                     self._update_panels(op, bundle, b_ok)
+                    self.whatif_gui.show(bundle, prev_ok, st)
                 self.server.flush()
             self.last_draw_ms = (time.perf_counter() - t0) * 1e3
             self._last_drawn = sig
@@ -542,9 +621,10 @@ class ViewerApp:
             self.bookmarks_gui.record_md.content = "_choose a variant first: a session records the model's results_"
             return
         frames = sorted({k.index for k in op.worker.cache.keys()
-                         if k.variant == st.variant and k.refine == st.refine} | {st.playback.frame})
+                         if k.variant == st.variant and k.refine == st.refine and k.sensor == st.sensor}
+                        | {st.playback.frame})
         job = RecordJob(models=self.models, opened=op, frames=frames, variant=st.variant, refine=st.refine,
-                        sessions_dir=self.config.sessions_dir)
+                        sessions_dir=self.config.sessions_dir, sensor=st.sensor)
         self._recording = threading.Thread(target=job.run, args=(self.bookmarks_gui, self._set_error),
                                            name="fm-record", daemon=True)
         self._recording.start()
@@ -601,6 +681,12 @@ def _lacks_map(value: Any) -> bool:
 
 def _model_failed(value: Any) -> bool:
     return isinstance(value, FrameBundle) and value.model_error is not None
+
+
+def default_sensor_config_path(sessions_dir: Path, sequence: str) -> Path:
+    """Where a sequence's sensor config file lives unless ``--sensor-config`` says:
+    ``<sessions_dir>/sensors/<sequence>.json`` (beside the bookmarks; never inside a data root)."""
+    return Path(sessions_dir) / "sensors" / f"{_safe(sequence)}.json"
 
 
 def _safe(name: str) -> str:

@@ -46,6 +46,9 @@ class AppConfig:
     keep_laser_depth: bool = True
     """Fused variants: the 3D-Mask's pixels show the laser's depth (``fusionmapping.PipelineConfig.
     keep_laser_depth``); ``--no-keep-laser-depth`` shows what F_est itself predicts there."""
+    sensor_config: Path | None = None
+    """The sequence's sensor config file (What-if tab: loaded on open when it exists, Save writes it;
+    ``fusionmapping.SensorConfig``); default ``sessions/sensors/<sequence>.json`` under the working folder."""
     bookmarks: Path | None = None
     """Bookmarks file; default ``sessions/bookmarks/<sequence>.json`` under the working folder."""
     sessions_dir: Path = Path("sessions")

@@ -29,7 +29,18 @@ from . import panels as P
 from .state import NO_MODEL, FrameKey
 
 if TYPE_CHECKING:
-    from fusionmapping import Calibration, Frame, FusionResult, LaserScan, LocalMap, Mask3D, Pipeline, PointErrors, Sequence
+    from fusionmapping import (
+        Calibration,
+        Frame,
+        FusionResult,
+        LaserScan,
+        LocalMap,
+        Mask3D,
+        Pipeline,
+        PointErrors,
+        SensorConfig,
+        Sequence,
+    )
 
 logger = logging.getLogger(__name__)
 
@@ -225,6 +236,10 @@ class FrameSource:
     laser scan, the 3D-Mask, the odometry poses and Map_t are made exactly as the model
     pipelines make them. Map_t is built once per frame and handed to every variant's
     ``process`` (A/B mode does not build it twice), and odometry runs once per sequence.
+
+    A key's what-if sensor setting (``FrameKey.sensor``) reaches every stage through
+    ``fusionmapping.SensorConfig.apply``: the laser plane, the 3D-Mask, Map_t's scan count and
+    the stride; Map_t is kept per (frame, scan count), the one setting it depends on.
     """
 
     def __init__(self, sequence: "Sequence", *, config: SourceConfig | None = None, models: "ModelRunner | None" = None,
@@ -239,9 +254,12 @@ class FrameSource:
         self.pose_note: str | None = None
         self._poses_ready = threading.Event()
         self._poses_lock = threading.Lock()
-        self._maps: dict[int, tuple["LocalMap | None", list[str]]] = {}
+        self._maps: dict[tuple[int, int], tuple["LocalMap | None", list[str]]] = {}
         self._maps_lock = threading.Lock()
         self._diag_config = self.base.config.diagnostics
+        self.sensor_default: "SensorConfig" = fm.SensorConfig().resolved(self.base.config, sequence)
+        """The sequence's own sensor setting (every field set): what the What-if tab resets to."""
+        self._bases: dict["SensorConfig", "Pipeline"] = {}
 
     # -- poses
     @property
@@ -280,18 +298,34 @@ class FrameSource:
                 self._maps.clear()
             self._poses_ready.set()
 
-    def local_map(self, index: int) -> tuple["LocalMap | None", list[str], bool]:
+    def base_for(self, sensor: "SensorConfig | None") -> "Pipeline":
+        """The network-free pipeline under a what-if sensor setting (None: the sequence's own);
+        it shares the poses of :attr:`base`."""
+        if sensor is None or sensor == self.sensor_default:
+            return self.base
+        with self._maps_lock:
+            pipe = self._bases.get(sensor)
+            if pipe is None:
+                pipe = self.base.reconfigured(sensor.apply(self.base.config, self.seq))
+                self._bases[sensor] = pipe
+                while len(self._bases) > 4:
+                    self._bases.pop(next(iter(self._bases)))
+            return pipe
+
+    def local_map(self, index: int, sensor: "SensorConfig | None" = None) -> tuple["LocalMap | None", list[str], bool]:
         """(Map_t or None, notes, pending): pending while odometry has not finished."""
         if not self._poses_ready.is_set():
             return None, ["Map_t pending: LiDAR odometry is still running"], True
+        base = self.base_for(sensor)
+        mkey = (index, base.config.local_map.num_scans)
         with self._maps_lock:
-            hit = self._maps.get(index)
+            hit = self._maps.get(mkey)
         if hit is None:
             notes: list[str] = []
-            lm = self.base.local_map(self.seq, index, notes)
+            lm = base.local_map(self.seq, index, notes)
             hit = (lm, notes)
             with self._maps_lock:
-                self._maps[index] = hit
+                self._maps[mkey] = hit
                 while len(self._maps) > 8:  # A and B of the few frames in flight share one map
                     self._maps.pop(next(iter(self._maps)))
         return hit[0], list(hit[1]), False
@@ -300,7 +334,7 @@ class FrameSource:
     def compute(self, key: FrameKey) -> FrameBundle:
         t0 = time.perf_counter()
         frame = self.seq[key.index]
-        local_map, map_notes, pending = self.local_map(key.index)
+        local_map, map_notes, pending = self.local_map(key.index, key.sensor)
         result = None
         model_error = None
         if key.variant != NO_MODEL:
@@ -309,7 +343,7 @@ class FrameSource:
             else:
                 try:
                     result = self.models.process(self.seq, key.index, key.variant, key.refine,
-                                                 frame=frame, local_map=local_map)
+                                                 frame=frame, local_map=local_map, sensor=key.sensor)
                 except Exception as e:  # noqa: BLE001 - shown in the page; no-model layers still drawn
                     if not isinstance(e, fm.FusionMappingError):
                         logger.exception("pipeline failed on frame %d (%s)", key.index, key.variant)
@@ -318,8 +352,9 @@ class FrameSource:
             laser, mask = result.laser, result.mask
         else:
             notes: list[str] = []
-            laser = self.base.laser_scan(frame, self.seq, notes)
-            mask = fm.build_mask(laser, frame.calib, self.base.config.mask)
+            base = self.base_for(key.sensor)
+            laser = base.laser_scan(frame, self.seq, notes)
+            mask = fm.build_mask(laser, frame.calib, base.config.mask)
             map_notes += notes
         scene = self._scene_frame(frame, laser, mask, local_map)
         scene.notes += map_notes
@@ -423,6 +458,8 @@ class ModelRunner:
 
     A pipeline that fails to build (missing or broken checkpoint) is remembered, so every frame
     reports the same clear error without reloading the file; :meth:`forget_errors` retries.
+    Under a what-if sensor setting the same networks run reconfigured
+    (``Pipeline.reconfigured``: nothing is loaded again).
     """
 
     def __init__(self, factory: "Callable[[str, bool], Pipeline]", variants: list[str]):
@@ -432,6 +469,7 @@ class ModelRunner:
         self._errors: dict[tuple[str, bool], BaseException] = {}
         self._locks: dict[tuple[str, bool], threading.Lock] = {}
         self._lock = threading.Lock()
+        self._sensed: dict[tuple[str, bool, "SensorConfig"], "Pipeline"] = {}
 
     def pipeline(self, variant: str, refine: bool) -> "Pipeline":
         k = (variant, bool(refine))
@@ -448,9 +486,25 @@ class ModelRunner:
                 self._locks[k] = threading.Lock()
             return self._pipelines[k]
 
-    def process(self, seq: "Sequence", index: int, variant: str, refine: bool, **kwargs: Any) -> "FusionResult":
+    def sensed_pipeline(self, variant: str, refine: bool, sensor: "SensorConfig | None", seq: "Sequence") -> "Pipeline":
+        """:meth:`pipeline` under the what-if ``sensor`` setting on ``seq`` (None: as built)."""
         pipe = self.pipeline(variant, refine)
-        with self._locks[(variant, bool(refine))]:
+        if sensor is None:
+            return pipe
+        k = (variant, bool(refine), sensor)
+        with self._lock:
+            hit = self._sensed.get(k)
+            if hit is None:
+                hit = pipe.reconfigured(sensor.apply(pipe.config, seq))
+                self._sensed[k] = hit
+                while len(self._sensed) > 8:
+                    self._sensed.pop(next(iter(self._sensed)))
+            return hit
+
+    def process(self, seq: "Sequence", index: int, variant: str, refine: bool, *,
+                sensor: "SensorConfig | None" = None, **kwargs: Any) -> "FusionResult":
+        pipe = self.sensed_pipeline(variant, refine, sensor, seq)
+        with self._locks[(variant, bool(refine))]:     # the networks are shared by every setting
             return pipe.process(seq, index, **kwargs)
 
     def forget_errors(self) -> None:

@@ -67,6 +67,10 @@ class RecordConfig(fm.SequenceFramesArgs):
     stride F_refine is trained at)."""
     compute_emd: bool = True
     """Compute EMD per frame (the slowest metric)."""
+    sensor_config: Path | None = None
+    """A sensor config file (the viewer's What-if tab saves one: laser height, 3D-Mask extents, Map_t
+    scans, stride; see fusionmapping.sensor_config): its fields replace the defaults and --stride.
+    Its values are kept in run.json (a resumed session uses those, not the file as it is then)."""
     sessions_dir: Path = Path("sessions")
     """Where session folders and the `latest` link go."""
     name: str | None = None
@@ -116,8 +120,9 @@ def default_variant(cfg: RecordConfig) -> str | None:
     return "ef2" if fm.checkpoint_path("depth", "ef2", cfg.checkpoints_dir).is_file() else "laser-only"
 
 
-def build_pipeline(cfg: RecordConfig):
-    """(Pipeline, depth checkpoint or None, refine checkpoint or None) for a record config.
+def build_pipeline(cfg: RecordConfig, seq: "Sequence | None" = None, sensor: "fm.SensorConfig | None" = None):
+    """(Pipeline, depth checkpoint or None, refine checkpoint or None) for a record config, under
+    the what-if ``sensor`` setting on ``seq`` when given (``--sensor-config``).
 
     Checkpoints: ``--depth-checkpoint`` / ``--refine-checkpoint`` if given, else
     ``depth_<variant>.pt`` / ``refine_<variant>.pt`` in ``--checkpoints-dir`` (default: the shipped
@@ -138,6 +143,10 @@ def build_pipeline(cfg: RecordConfig):
     pcfg = fm.PipelineConfig(laser_source=cfg.laser_source, pose_source=cfg.pose_source, stride=cfg.stride,
                                compute_emd=cfg.compute_emd,
                                expected_variant=None if variant in (None, "laser-only") else variant)
+    if sensor is not None and seq is not None:
+        pcfg, notes = fm.with_sensor_config(sensor, pcfg, seq, source=str(cfg.sensor_config or "the session's sensor config"))
+        for note in notes:
+            print(f"note: {note}", file=sys.stderr)
     refine: Path | None = Path(cfg.refine_checkpoint) if cfg.refine_checkpoint else None
     if refine is None and cfg.refine is not False and variant is not None:
         refine = fm.checkpoint_path("refine", variant, depth.parent if cfg.depth_checkpoint else cfg.checkpoints_dir)
@@ -206,13 +215,14 @@ def main(argv: list[str] | None = None, prog: str = "fm-viewer record") -> int:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s", stream=sys.stderr)
     if cfg.resume is not None:
         return resume(cfg.resume, progress=cfg.progress)
+    sensor = fm.load_sensor_config(cfg.sensor_config) if cfg.sensor_config is not None else None
     seq = fm.open_selected(cfg)
     indices = parse_range(cfg.frames, len(seq), cfg.every)
     fm.check_output_dir(cfg.sessions_dir, need_bytes=len(indices) * BYTES_PER_FRAME_ESTIMATE,
                           what="sessions folder")
     skips = fm.FrameSkips("record", seq.name)
     todo = _readable(seq, indices, skips)
-    pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
+    pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg, seq, sensor)
     variant = pipe.variant + ("+refine" if refine_ckpt is not None else "")
     name = cfg.name or f"{seq.name}_{variant}"
     poses, pose_source, pose_note = pipe.poses_world_velo(seq)
@@ -225,6 +235,7 @@ def main(argv: list[str] | None = None, prog: str = "fm-viewer record") -> int:
         "sequence": {"name": seq.name, "root": str(seq.root), "layout": seq.layout, "num_frames": len(seq),
                      "synthetic": bool(seq.is_synthetic)},
         "frames_requested": indices,
+        "sensor_config": None if sensor is None else {"path": str(cfg.sensor_config), **sensor.as_json()},
         "pipeline": {"variant": variant, "config": _jsonable_config(pipe.config),
                      "depth_checkpoint": _file_info(depth_ckpt), "refine_checkpoint": _file_info(refine_ckpt),
                      "pose_source": pose_source},
@@ -337,7 +348,10 @@ def resume(session_dir: Path, *, progress: bool = True) -> int:
                           what="session folder")
     skips = fm.FrameSkips("record --resume", seq.name)
     todo = _readable(seq, missing, skips) if missing else []
-    pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg)
+    stored = run.get("sensor_config")
+    sensor = (fm.SensorConfig.from_json({k: v for k, v in stored.items() if k != "path"}, session_dir / RUN_NAME)
+              if stored else None)
+    pipe, depth_ckpt, refine_ckpt = build_pipeline(cfg, seq, sensor)
     _check_same_checkpoint((run.get("pipeline") or {}).get("depth_checkpoint"), depth_ckpt)
     _check_same_checkpoint((run.get("pipeline") or {}).get("refine_checkpoint"), refine_ckpt)
     poses, _, pose_note = pipe.poses_world_velo(seq)

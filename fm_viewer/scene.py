@@ -40,6 +40,7 @@ FIXED_RGB: dict[str, tuple[int, int, int]] = {
     "long_tail": (255, 0, 255),     # highlight colours stay clear of the green-yellow-red error scale
     "misaligned": (255, 255, 255),
     "pl_b": (255, 140, 0),
+    "pl_prev": (175, 95, 255),      # the What-if A/B: the previous sensor setting's cloud, violet
     "map": (230, 60, 60),           # ... reference (Map_t) in red
     "trajectory": (240, 240, 240),
 }
@@ -47,7 +48,7 @@ NEUTRAL_RGB: dict[str, tuple[int, int, int]] = {"lidar": (85, 85, 85), "map": (1
 """Reference clouds in the error colour mode: grey, so that red means a large error only."""
 SIZE_FACTOR: dict[str, float] = {
     "lidar": 0.7, "laser": 2.5, "pl_hat": 1.0, "pl_tilde": 1.0, "long_tail": 1.6, "misaligned": 1.6,
-    "pl_b": 1.0, "map": 0.6,
+    "pl_b": 1.0, "pl_prev": 1.0, "map": 0.6,
 }
 HEIGHT_RANGE_M = (-2.5, 2.5)
 """Colour scale of the height mode (Velodyne z; KITTI ground is at -1.73 m)."""
@@ -156,7 +157,7 @@ class SceneLayers:
                                             thickness=2.0, thickness_units="screen", color=(255, 255, 255),
                                             visible=False, cast_shadow=False, receive_shadow=False)
         self.clouds: dict[str, Any] = {}
-        for name in ("map", "lidar", "pl_b", "pl_hat", "pl_tilde", "laser", "long_tail", "misaligned"):
+        for name in ("map", "lidar", "pl_b", "pl_prev", "pl_hat", "pl_tilde", "laser", "long_tail", "misaligned"):
             self.clouds[name] = sc.add_point_cloud(
                 f"/world/ego/{name}", _EMPTY_PTS, FIXED_RGB[name], point_size=0.05, precision=precision,
                 point_shape="circle" if name in ("laser", "long_tail", "misaligned") else "square",
@@ -214,8 +215,10 @@ class SceneLayers:
 
     # -- the frame
     def draw(self, bundle: FrameBundle, bundle_b: FrameBundle | None, state: ViewerState,
-             poses_world_velo: np.ndarray | None, *, max_error_m: float = 2.0) -> DrawStats:
-        """Update every layer for ``bundle`` (call inside ``server.atomic()``)."""
+             poses_world_velo: np.ndarray | None, *, max_error_m: float = 2.0,
+             bundle_prev: FrameBundle | None = None) -> DrawStats:
+        """Update every layer for ``bundle`` (call inside ``server.atomic()``); ``bundle_b`` is
+        variant B's (A/B), ``bundle_prev`` the previous sensor setting's (What-if A/B)."""
         self.stats = DrawStats()
         sf = bundle.scene
         idx = sf.index
@@ -326,6 +329,13 @@ class SceneLayers:
             self._set_cloud("pl_b", pts, np.asarray(FIXED_RGB["pl_b"], np.uint8), ps * SIZE_FACTOR["pl_b"], cloud_b)
         else:
             self._hide("pl_b")
+        mp = bundle_prev.model if bundle_prev is not None else None
+        cloud_prev = self.primary_cloud(mp, state) if mp is not None else None
+        if vis["pl_prev"] and cloud_prev is not None:
+            self._set_cloud("pl_prev", cloud_prev.points_velo[:cap], np.asarray(FIXED_RGB["pl_prev"], np.uint8),
+                            ps * SIZE_FACTOR["pl_prev"], cloud_prev)
+        else:
+            self._hide("pl_prev")
 
         # Pick marker follows the frame: it is only meaningful on the frame it was made on.
         pick = state.pick

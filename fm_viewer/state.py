@@ -36,11 +36,13 @@ COLOR_MODES: tuple[str, ...] = ("fixed", "height", "range", "error")
 
 
 class FrameKey(NamedTuple):
-    """What one cached computation is: a frame through one variant, refined or not."""
+    """What one cached computation is: a frame through one variant, refined or not, under one
+    what-if sensor setting (``fusionmapping.SensorConfig``; None: the sequence's own)."""
 
     index: int
     variant: str
     refine: bool
+    sensor: "fm.SensorConfig | None" = None
 
 
 # --------------------------------------------------------------------------- layers
@@ -66,6 +68,7 @@ LAYERS: tuple[LayerSpec, ...] = (
     LayerSpec("long_tail", "Long-tail points (magenta)", True, needs_model=True),
     LayerSpec("misaligned", "Misaligned points (white)", True, needs_model=True),
     LayerSpec("pl_b", "B variant cloud (orange, A/B)", True, needs_model=True),
+    LayerSpec("pl_prev", "Previous sensor setting's cloud (violet, What-if)", True, needs_model=True),
     LayerSpec("map", "Map_t (local map)", True),
     LayerSpec("trajectory", "Trajectory", True),
 )
@@ -474,6 +477,12 @@ class ViewerState:
     """After the look-ahead, keep computing the rest of the sequence (short sequences: the
     whole of it ends up cached and plays smoothly however slow the model is)."""
     pick: PickResult | None = None
+    sensor: "fm.SensorConfig | None" = None
+    """The what-if sensor setting frames are computed under (What-if tab; None: the sequence's own)."""
+    sensor_prev: "fm.SensorConfig | None" = None
+    """The setting before the last change: the What-if A/B shows it beside ``sensor``."""
+    compare_sensor: bool = True
+    """What-if A/B: compute and show the previous setting's result beside the new one."""
     version: int = 0
 
     def touch(self) -> int:
@@ -484,8 +493,17 @@ class ViewerState:
     def model_on(self) -> bool:
         return self.variant != NO_MODEL
 
-    def key(self, index: int | None = None, *, variant: str | None = None) -> FrameKey:
-        return FrameKey(self.playback.frame if index is None else int(index), variant or self.variant, bool(self.refine))
+    def key(self, index: int | None = None, *, variant: str | None = None,
+            sensor: "fm.SensorConfig | None" = None) -> FrameKey:
+        """The cache key of frame ``index`` (default: the current one) under ``variant`` and
+        ``sensor`` (defaults: the state's)."""
+        return FrameKey(self.playback.frame if index is None else int(index), variant or self.variant,
+                        bool(self.refine), self.sensor if sensor is None else sensor)
+
+    @property
+    def comparing_sensor(self) -> bool:
+        """The What-if A/B is on and has a previous setting to show."""
+        return self.compare_sensor and self.sensor_prev is not None and self.sensor_prev != self.sensor
 
     def wanted_keys(self) -> list[FrameKey]:
         """What the worker should compute, most urgent first: the current frame (A, then B),
@@ -497,11 +515,18 @@ class ViewerState:
             rest += list(range(self.playback.num_frames))  # without loop: the frames before the current one
             frames += [i for i in dict.fromkeys(rest) if i not in seen]
         variants = [self.variant] + ([self.variant_b] if self.ab_mode and self.variant_b != self.variant else [])
-        return [FrameKey(i, v, bool(self.refine)) for i in frames for v in variants]
+        out = []
+        for i in frames:
+            out += [self.key(i, variant=v) for v in variants]
+            if self.comparing_sensor:
+                out.append(self.key(i, sensor=self.sensor_prev))
+        return out
 
     def layer_visible(self, name: str) -> bool:
         if name == "pl_b":
             return self.layers.get(name, False) and self.ab_mode and self.model_on
+        if name == "pl_prev":
+            return self.layers.get(name, False) and self.comparing_sensor and self.model_on
         if name == "pl_tilde" and not self.refine:
             return False
         return bool(self.layers.get(name, False))

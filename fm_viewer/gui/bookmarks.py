@@ -86,6 +86,8 @@ class RecordJob:
     variant: str
     refine: bool
     sessions_dir: Path
+    sensor: Any = None
+    """The what-if sensor setting (``fusionmapping.SensorConfig``) the frames are computed under."""
 
     def run(self, tab: BookmarksTab, set_error: Callable[[str, str], None]) -> None:
         """Record, saying how it goes in ``tab``; a failure goes to ``set_error("record", ...)``."""
@@ -95,13 +97,15 @@ class RecordJob:
         try:
             out = session.new_session_dir(self.sessions_dir, f"{op.source.seq.name}_{self.variant}")
             tab.record_md.content = f"recording {len(self.frames)} frames to `{out}` …"
-            results = (self.models.process(op.source.seq, i, self.variant, self.refine) for i in self.frames)
+            results = (self.models.process(op.source.seq, i, self.variant, self.refine, sensor=self.sensor)
+                       for i in self.frames)
             summary = session.record_session(
                 results, out, total=len(self.frames), poses_world_velo=op.source.poses_world_velo,
                 bookmarks={b.frame: b.note for b in op.bookmarks.items},
                 run_info={"command": "fm-viewer (Record control)", "sequence": str(op.source.seq.name),
                           "data_root": str(op.data_root), "variant": self.variant, "refine": self.refine,
-                          "frames": self.frames})
+                          "frames": self.frames,
+                          "sensor_config": self.sensor.as_json() if self.sensor is not None else None})
             tab.record_md.content = (f"recorded {summary.num_frames} frames to `{summary.session_dir}` "
                                      f"({summary.mb_per_frame:.2f} MB/frame); "
                                      f"replay: `fm-viewer replay {summary.session_dir}`")
