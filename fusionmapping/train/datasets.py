@@ -19,6 +19,9 @@ number, so a folder with gaps in its frame numbers has no sample across a gap):
   photometric loss (Monodepth2 leaves static frames out of training; here a static target still
   serves the LiDAR term when there is one, and is left out otherwise).
 
+From a pack (:mod:`fusionmapping.train.pack`) the image, the 3D-Mask and the sparse LiDAR depth are
+read as packed instead of built; the prior, the poses and the neighbour rule are the same code.
+
 Augmentation happens on whole batches (:mod:`fusionmapping.train.augment`). :class:`MixedDepthDataset`
 concatenates the datasets of several training sources (:mod:`fusionmapping.train.sources`).
 """
@@ -34,12 +37,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..data.laser import GroundPlane
+from ..data.laser import GroundPlane, laser_config_for
 from ..data.laser_prior import laser_only_depth
 from ..data.types import Calibration, Frame, Sequence, describe_gaps, sequence_neighbours
 from ..errors import DataError
 from ..geometry import invert_T, project, transform_points
 from ..models.inputs import resize_image, to_unit_float
+from .pack import PackSequence, mask_settings
 
 logger = logging.getLogger(__name__)
 
@@ -141,7 +145,8 @@ class DepthDataset(torch.utils.data.Dataset):
     """Self-supervision samples over one sequence (see the module docstring).
 
     Args:
-        sequence: frames to read.
+        sequence: frames to read, or a :class:`~fusionmapping.train.pack.PackSequence` (the samples
+            ``fusionmapping pack`` built from a sequence with this code, at this resolution).
         poses_world_cam2: (N, 4, 4) camera-2-to-world poses, one per frame.
         height, width: network resolution.
         mask_fn: builds the 3D-Mask at network resolution; default :class:`LaserMask`.
@@ -187,10 +192,15 @@ class DepthDataset(torch.utils.data.Dataset):
         self.poses_world_cam2 = poses
         self.height, self.width = int(height), int(width)
         if mask_fn is None:
-            from ..data.laser import laser_config_for
-
             mask_fn = LaserMask(laser_config=laser_config_for(sequence))
         self.mask_fn = mask_fn
+        self.pack = sequence if isinstance(sequence, PackSequence) else None
+        if self.pack is not None:   # a pack serves its own resolution and the 3D-Mask it was packed with
+            if with_mask and not isinstance(mask_fn, LaserMask):
+                raise ValueError("a pack holds the 3D-Mask of the laser it was packed with; a custom mask_fn cannot apply")
+            self.pack.check_compatible(height=self.height, width=self.width, mask=mask_settings(
+                mask_fn.source, mask_fn.laser_config or laser_config_for(sequence), mask_fn.mask_config)
+                if with_mask else None)
         self.with_mask = with_mask
         self.with_lidar = with_lidar
         if prior_ground is not None and not with_mask:
@@ -243,24 +253,36 @@ class DepthDataset(torch.utils.data.Dataset):
         if cached is not None and (cached.is_target or not is_target):
             self._cache.move_to_end(index)
             return cached
-        frame = self.sequence[index]
-        calib = frame.calib.scaled(self.width, self.height)
-        out = _FrameTensors(image=resize_image(frame.image, self.height, self.width),
-                            K=torch.from_numpy(calib.K.astype(np.float32)))
+        image, calib, mask, lidar = self._read(index, is_target)
+        out = _FrameTensors(image=image, K=torch.from_numpy(calib.K.astype(np.float32)))
         if is_target:
             out.is_target = True
             if self.with_mask:
-                out.mask = torch.from_numpy(self.mask_fn(frame, calib)).reshape(1, self.height, self.width)
+                out.mask = torch.from_numpy(mask).reshape(1, self.height, self.width)
             if self.prior_ground is not None:
                 out.prior = torch.from_numpy(laser_only_depth(out.mask[0].numpy(), calib, self.prior_ground))[None]
             if self.with_lidar:
-                out.lidar = torch.from_numpy(sparse_lidar_depth(frame.points_velo, calib))[None]
+                out.lidar = torch.from_numpy(lidar)[None]
         if self.cache_frames > 0:
             self._cache[index] = out
             self._cache.move_to_end(index)
             while len(self._cache) > self.cache_frames:
                 self._cache.popitem(last=False)
         return out
+
+    def _read(self, index: int, is_target: bool) -> tuple[Tensor, Calibration, np.ndarray | None, np.ndarray | None]:
+        """``((3, H, W) uint8 image, calibration at H x W, (H, W) float32 3D-Mask or None, (H, W)
+        float32 sparse LiDAR depth or None)`` of frame ``index``; mask and LiDAR depth only for a
+        target that needs them. From a pack, the arrays ``fusionmapping pack`` built with this same code."""
+        want_mask, want_lidar = is_target and self.with_mask, is_target and self.with_lidar
+        if self.pack is not None:
+            s = self.pack.read(index, mask=want_mask, lidar=want_lidar)
+            return torch.from_numpy(s.image).permute(2, 0, 1).contiguous(), s.calib, s.mask_depth_m, s.lidar_depth_m
+        frame = self.sequence[index]
+        calib = frame.calib.scaled(self.width, self.height)
+        return (resize_image(frame.image, self.height, self.width), calib,
+                self.mask_fn(frame, calib) if want_mask else None,
+                sparse_lidar_depth(frame.points_velo, calib) if want_lidar else None)
 
     def __getitem__(self, i: int) -> DepthBatch:
         t = int(self.targets[i])

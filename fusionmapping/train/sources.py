@@ -14,6 +14,8 @@ comments), e.g. the paper's KITTI odometry setup::
 
 A source that is one file or folder rather than a sequence under a data root is written with its
 kind first: ``KIND:PATH[:A:B][@W]``, KIND one of :data:`PATH_KINDS` (``bag:run1.mcap:0:500``).
+``pack:DIR`` is a packed sample store (``fusionmapping pack``, :mod:`fusionmapping.train.pack`): its
+frame range counts frames of the sequence it was packed from, as that source's range would.
 
 Frames that are for evaluation only (:mod:`fusionmapping.data.splits`) never reach training: a
 source whose explicit range covers one is refused, a source without a range leaves them out.
@@ -127,6 +129,10 @@ def open_spec_sequence(spec: SourceSpec) -> Sequence:
 
     if spec.kind == "kitti":
         return open_sequence(spec.root, spec.sequence)
+    if spec.kind == "pack":   # a packed sample store (fusionmapping pack): train-depth reads its samples
+        from .pack import open_pack
+
+        return open_pack(spec.root)
     raise ConfigError(f"source {spec}: {spec.kind} sources are not readable by this version")
 
 
@@ -145,6 +151,8 @@ def development_frames(spec: SourceSpec) -> tuple[Sequence, np.ndarray, dict[str
         frames = np.asarray(parse_frames(spec.frames, n, option="--source"), dtype=np.int64)
     except ConfigError as e:
         raise ConfigError(f"source {spec}: {e}") from None
+    if spec.kind == "pack":   # the frames the packing source's range covered
+        frames = sequence.restrict(frames, explicit=spec.frames is not None)
     eval_only, why = evaluation_only(sequence)
     left_out: dict[str, int] = {}
     if eval_only[frames].any():
@@ -170,7 +178,9 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     from .common import camera_poses
 
     sequence, frames, left_out = development_frames(spec)
-    return TrainingSource(spec=spec, sequence=sequence, poses_world_cam2=camera_poses(sequence, poses),
+    # a pack stores the poses of its source (kiss-icp's and the ground truth), computed when packing
+    poses_world_cam2 = sequence.camera_poses(poses) if spec.kind == "pack" else camera_poses(sequence, poses)
+    return TrainingSource(spec=spec, sequence=sequence, poses_world_cam2=poses_world_cam2,
                           frames=frames, left_out=left_out)
 
 
