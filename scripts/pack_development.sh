@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Packs the shipped recipe's training sources (the four real KITTI development drives of
+# fusionmapping/configs/kitti_development.txt plus the synthetic sequence scripts/train_weights.sh
+# trains on) at one network resolution, one pack per source (fusionmapping pack), and writes
+# $PACKS/sources.txt, the list train-depth reads them from (--sources-file, with FM_PACKS=$PACKS):
+#
+#   bash scripts/pack_development.sh                     # 192x640 into $FM_CACHE_DIR/packs-192x640
+#   PACKS=/tmp/packs HEIGHT=96 WIDTH=320 bash scripts/pack_development.sh
+#
+# The ImageNet MobileNetV2 weights the recipe starts from (--pretrained) are copied beside the packs
+# (mobilenetv2_imagenet.pt), so the folder is all scripts/train_gpu.sh needs on a machine without the
+# data, the package registry or kiss-icp. Packs that exist are resumed (or kept when complete).
+# Data: $FM_KITTI_REAL and $FM_KITTI_MORE as in scripts/train_weights.sh; the synthetic sequence is
+# generated into $WORK (train_weights.sh's work folder) when it is not there yet.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-.venv/bin/python}
+FM=("$PY" -m fusionmapping.cli)
+CACHE=${FM_CACHE_DIR:-$HOME/.cache/fusionmapping}
+WORK=${WORK:-$CACHE/train-weights-real}
+HEIGHT=${HEIGHT:-192}
+WIDTH=${WIDTH:-640}
+PACKS=${PACKS:-$CACHE/packs-${HEIGHT}x${WIDTH}}
+QUALITY=${JPEG_QUALITY:-92}
+export FM_KITTI_REAL=${FM_KITTI_REAL:-$(cd .. && pwd)/shared/kitti-real}
+export FM_KITTI_MORE=${FM_KITTI_MORE:-$CACHE/kitti-more}
+DRIVES=fusionmapping/configs/kitti_development.txt
+mkdir -p "$PACKS"
+[ -d "$WORK/urban_s1/sequences/00" ] || "${FM[@]}" synth --scene urban --frames 200 --seed 1 --out "$WORK/urban_s1"
+
+pack() {  # $1 = source spec, $2 = pack name
+  "${FM[@]}" pack --source "$1" --height "$HEIGHT" --width "$WIDTH" --jpeg-quality "$QUALITY" \
+      --out "$PACKS/$2" --no-progress | tail -n 1
+}
+list="# written by scripts/pack_development.sh: the shipped recipe's sources packed at ${HEIGHT}x${WIDTH} (FM_PACKS=this folder)"
+while read -r line; do
+  src=$(eval echo "${line%%#*}"); [ -n "$src" ] || continue
+  root=${src%:*}; name="$(basename "$root")-${src##*:}"
+  pack "$src" "$name"
+  list+=$'\n'"pack:\$FM_PACKS/$name"
+done < "$DRIVES"
+pack "$WORK/urban_s1:00" synth-urban_s1
+list+=$'\n'"pack:\$FM_PACKS/synth-urban_s1@0.5"      # the weight train_weights.sh gives it
+printf '%s\n' "$list" > "$PACKS/sources.txt"
+"$PY" -c "from fusionmapping.models.pretrained import mobilenetv2_imagenet_weights as w; import shutil, sys; shutil.copyfile(w(), sys.argv[1])" \
+  "$PACKS/mobilenetv2_imagenet.pt"
+du -sb "$PACKS" | awk '{printf "%s: %.2f MiB in all\n", $2, $1 / 1048576}'
