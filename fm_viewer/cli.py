@@ -3,6 +3,7 @@
     fm-viewer                                   # the bundled synthetic sequence, shipped weights
     fm-viewer --sequence 05 --data-root ROOT    # KITTI odometry (ROOT defaults to $KITTI_ROOT)
     fm-viewer --data-root .../raw --sequence 2011_09_26_drive_0001_sync     # KITTI raw
+    fm-viewer --bag run1.mcap [--laser-topic /scan ...]                      # a ROS 1 / ROS 2 bag or MCAP
     fm-viewer record --sequence 05 ...          # see fm_viewer.record
     fm-viewer replay [SESSION]                  # see fm_viewer.replay
 """
@@ -71,6 +72,8 @@ def serve(argv: list[str], prog: str = "fm-viewer") -> int:
     logging.basicConfig(level=getattr(logging, cfg.log_level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     root, seq_id = resolve_sequence(cfg)   # missing -> clear error, non-zero exit, no server
+    # a bag is opened here, with its topic / calibration flags (and indexed on first use)
+    bag = fm.open_sequence(root, seq_id, bag=cfg.bag_options()) if fm.is_bag_path(root) else None
 
     from .app import ViewerApp
 
@@ -79,7 +82,7 @@ def serve(argv: list[str], prog: str = "fm-viewer") -> int:
         print(f"fm-viewer: port {cfg.port} is busy; using {app.port}", flush=True)
     for note in app.notices.values():
         print(f"fm-viewer: note: {note}", flush=True)
-    ok = app.open(root, seq_id)
+    ok = app.open(root, seq_id, sequence=bag)
     if not ok:
         print(f"fm-viewer: error: {app.errors.get('sequence')} (shown in the page; the server keeps serving)",
               file=sys.stderr, flush=True)

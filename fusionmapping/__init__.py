@@ -55,6 +55,9 @@ _EXPORTS: dict[str, str] = {
     "available_sequences": "fusionmapping.data",
     "describe": "fusionmapping.data",
     "readable_frames": "fusionmapping.data",
+    "BagOptions": "fusionmapping.data.bag_index",
+    "is_bag_path": "fusionmapping.data.bag_index",
+    "open_bag": "fusionmapping.data.bag",
     "SequenceArgs": "fusionmapping.data.selection",
     "SequenceFramesArgs": "fusionmapping.data.selection",
     "resolve_sequence": "fusionmapping.data.selection",
@@ -114,6 +117,8 @@ if TYPE_CHECKING:  # the same names, imported for type checkers (the lazy table 
     from .checkpoint_paths import FUSION_VARIANTS, LASER_ONLY, VARIANTS, WEIGHTS_DIR, checkpoint_path
     from .cloud_io import save_bin, save_ply
     from .data import FrameSkips, available_sequences, describe, open_sequence, readable_frames
+    from .data.bag import open_bag
+    from .data.bag_index import BagOptions, is_bag_path
     from .data.laser import (
         KITTI_GROUND_SLOPE_VELO,
         KITTI_GROUND_Z_VELO_M,

@@ -73,6 +73,14 @@ def _human(info: dict) -> str:
     ]
     if info.get("ground_truth"):
         lines.append(f"  ground truth {', '.join(info['ground_truth'])}")
+    if "bag_topics" in info:   # a bag: its topics, frames and what needs a 3D LiDAR
+        t, fr, g = info["bag_topics"], info["bag_frames"], info["ground"]
+        lines.append("  topics      " + ", ".join(f"{k} {v}" for k, v in t.items() if v)
+                     + ("" if t["lidar"] else "  (no 3D LiDAR: no Map_t, LiDAR metrics or kiss-icp)"))
+        lines.append(f"  tf frames   base {fr['base']}, LiDAR/velo {fr['velo']}, camera {fr['camera']}; "
+                     f"ground z={g['z_velo_m']:+.3f} m ({g['source']})")
+        lines.append(f"  sync        within {info['sync_tolerance_s']:g} s; frames without a scan: "
+                     + (", ".join(f"{k} {v}" for k, v in info["unsynchronised_frames"].items()) or "none"))
     if "frame" in info:
         fr = info["frame"]
         lines.append(

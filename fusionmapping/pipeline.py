@@ -9,8 +9,9 @@ One object for the viewer, the recorder, the figures and the evaluation::
 :meth:`Pipeline.process` reads as the table of contents of the paper's Fig. 2:
 
 1. load the frame;
-2. 2D laser scan L_t (the frame's native planar scan when ``laser_source="native"`` and it
-   has one, else sliced out of the Velodyne scan);
+2. 2D laser scan L_t (a real planar laser's scan where the frame has one, a bag's LaserScan;
+   the synthetic native scan when ``laser_source="native"``; else sliced out of the Velodyne
+   scan: :func:`~fusionmapping.data.laser.own_laser_scan`);
 3. 3D-Mask at image resolution (returned) and at network resolution (fed to F_est);
 4. F_est at network resolution, disparity upsampled bilinearly to the image size; a network
    with the laser prior gets the laser-only depth at network resolution, and its correction,
@@ -58,7 +59,7 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint_paths import LASER_ONLY, WEIGHTS_DIR, checkpoint_path
-from .data.laser import GroundPlane, LaserConfig, extract_laser_scan, ground_plane_velo, laser_config_for
+from .data.laser import GroundPlane, LaserConfig, extract_laser_scan, ground_plane_velo, laser_config_for, own_laser_scan
 from .data.laser_prior import laser_only_depth
 from .data.localmap import LocalMapConfig, build_local_map
 from .data.mask import MaskConfig, build_mask
@@ -309,9 +310,10 @@ class Pipeline:
         return laser_config_for(sequence)
 
     def laser_scan(self, frame: Frame, sequence: Sequence, notes: list[str]) -> LaserScan:
+        own = own_laser_scan(frame, self.config.laser_source)
+        if own is not None:
+            return own
         if self.config.laser_source == "native":
-            if frame.gt_laser is not None:
-                return frame.gt_laser
             notes.append("native laser scan asked for but the frame has none: extracted from the Velodyne scan")
         scan = extract_laser_scan(frame.points_velo, self.laser_config(sequence))
         if scan.num_hits == 0:

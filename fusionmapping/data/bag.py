@@ -175,6 +175,7 @@ class BagSequence(Sequence):
     def cache_identity(self) -> dict:
         """What a run's cache (kiss-icp) is keyed by: the bag's files, topics and tolerance."""
         return {"bag": str(self.root), "index": self.index.key, "tolerance_s": self.options.sync_tolerance_s,
+                "kitti_lidar": self.kitti_lidar,
                 "files": [f"{f.name}:{f.stat().st_size}:{f.stat().st_mtime_ns}" for f in bag_files(self.root)]}
 
     def frame_name(self, index: int) -> str:

@@ -8,6 +8,10 @@ Order of the checks (the first that matches wins):
 3. KITTI raw: ``<root>/<date>/<id>/`` or ``<root>/<id>/`` with ``velodyne_points/``, where
    ``<id>`` is the drive folder name (``2011_09_26_drive_0001_sync``).
 
+Before all of them: a data root that is a bag (a ROS 1 ``.bag``, an ``.mcap`` or ``.db3`` file,
+a ROS 2 bag folder with ``metadata.yaml``) is that one sequence, named by its stem
+(:mod:`fusionmapping.data.bag`; its topics and calibration come from ``bag=BagOptions(...)``).
+
 The id is validated first and every folder and file is checked, by its name, to lie inside the
 resolved data root: ``../../etc`` and absolute paths are refused, while symlinks the user put
 in the data root (``sequences/05 -> /mnt/disk2/05``, frames linked to another disk) are followed.
@@ -23,11 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
+from .bag_index import BagOptions, bag_name, is_bag_path
 from .kitti import KittiSequence, validate_sequence_id
 from .kitti_object import KittiObjectSequence, find_object_dir, object_ids
 from .kitti_odometry import KittiOdometrySequence, find_odometry_dir, odometry_ids
 from .kitti_raw import KittiRawSequence, find_raw_dirs, raw_ids
-from .types import describe_gaps
+from .types import Sequence, describe_gaps
 
 
 def resolve_data_root(data_root: str | Path) -> Path:
@@ -41,18 +46,31 @@ def resolve_data_root(data_root: str | Path) -> Path:
 
 def available_sequences(data_root: str | Path) -> list[str]:
     """Every sequence id that :func:`open_sequence` could be asked for under ``data_root``."""
+    if is_bag_path(Path(data_root).expanduser()):
+        return [bag_name(Path(data_root).expanduser())]
     root = resolve_data_root(data_root)
     return sorted(set(odometry_ids(root)) | set(object_ids(root)) | set(raw_ids(root)))
 
 
-def open_sequence(data_root: str | Path, sequence: str) -> KittiSequence:
-    """Open sequence ``sequence`` under ``data_root``, detecting the KITTI layout.
+def open_sequence(data_root: str | Path, sequence: str | None = None, *,
+                  bag: BagOptions | None = None) -> Sequence:
+    """Open sequence ``sequence`` under ``data_root``, detecting the KITTI layout; a data root
+    that is a bag opens that bag (``sequence`` is then its name or None; ``bag`` its options).
 
     Raises :class:`~fusionmapping.errors.DataError` (naming the file) for a missing root, an
     invalid or unknown id, and any missing, truncated or inconsistent file found while listing.
     Only file listings, calibration, timestamps and poses are read here; images and scans are
     read per frame.
     """
+    path = Path(data_root).expanduser()
+    if is_bag_path(path):
+        from .bag import open_bag
+
+        if sequence not in (None, bag_name(path)):
+            raise DataError(path, f"is a bag: its one sequence is {bag_name(path)!r}, not {sequence!r}")
+        return open_bag(path, bag)
+    if path.is_file():
+        raise DataError(path, "data root is a file but not a bag (.bag, .mcap, .db3, or a ROS 2 bag folder)")
     root = resolve_data_root(data_root)
     sequence = validate_sequence_id(str(sequence))
 
@@ -122,6 +140,8 @@ def describe(seq: KittiSequence) -> dict:
     if poses is not None:
         steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
         out["path_length_m"] = float(steps.sum())
+    if seq.layout == "ros_bag":   # topics, frames, ground, synchronisation
+        out.update(seq.describe(), has_lidar=seq.has_lidar, has_laser=seq.has_laser)
     if seq.is_synthetic:
         out["synth"] = seq.synth_meta
         out["ground_truth"] = list(getattr(seq, "ground_truth", ()))

@@ -267,11 +267,15 @@ def laser_config_for(sequence, **overrides) -> LaserConfig:
     ``synth.json``; the extracted scan then uses the same plane and bins as the simulated planar
     laser, and their flat ground has no slope. Real KITTI uses the defaults (HDL-64 1.73 m above
     the road, the road's slope ahead, laser 1.2 m up).
-    ``overrides`` replace single fields.
+    A bag (:class:`~fusionmapping.data.bag.BagSequence`) states its ground plane from tf
+    (``platform_laser``). ``overrides`` replace single fields.
     """
     from dataclasses import replace
 
     cfg = LaserConfig()
+    platform = getattr(sequence, "platform_laser", None)
+    if platform:
+        cfg = replace(cfg, **platform)
     meta = getattr(sequence, "synth_meta", None) or {}
     if meta:
         fields = {}
@@ -286,6 +290,18 @@ def laser_config_for(sequence, **overrides) -> LaserConfig:
             fields["fov_deg"] = float(meta["laser_fov_deg"])
         cfg = replace(cfg, **fields)
     return replace(cfg, **overrides) if overrides else cfg
+
+
+def own_laser_scan(frame, source: str) -> LaserScan | None:
+    """The frame's own planar scan when it is L_t, else None (slice the 3D scan instead).
+
+    The one rule: a real planar laser's scan (``source="scanner"``, a bag's LaserScan topic) is
+    always L_t; the synthetic scanner's (``"native"``) only when ``source`` (``laser_source``)
+    asks for ``native``, since F_est is trained on scans sliced from the 3D scan."""
+    own = getattr(frame, "gt_laser", None)
+    if own is not None and (own.source == "scanner" or source == "native"):
+        return own
+    return None
 
 
 def ground_plane_velo(config: LaserConfig, scan: LaserScan | None = None) -> GroundPlane:

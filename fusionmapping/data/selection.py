@@ -7,7 +7,10 @@ and resolves it with :func:`resolve_sequence` / :func:`open_selected`:
 * neither flag: the bundled synthetic sequence (generated once into the cache);
 * ``--sequence ID`` alone: under ``$KITTI_ROOT``;
 * ``--data-root ROOT`` alone: the one sequence under ROOT (an error lists them when there are several);
-* both: that sequence.
+* both: that sequence;
+* a bag (``--bag FILE``, ``--source bag:FILE[:A:B]`` or ``--data-root FILE``): that bag, read
+  with the topic / calibration flags (:meth:`SequenceArgs.bag_options`); ``:A:B`` sets
+  ``--frames`` where the command has it and it is not given.
 
 Frames (:func:`parse_frames`) are written ``A:B`` (end exclusive; A or B may be left out, negative
 values count from the end), ``A:B:S`` (every S-th) or single indices, and any of these separated by
@@ -24,6 +27,7 @@ from typing import TYPE_CHECKING
 from ..errors import ConfigError, DataError, bad_frame_spec, frame_out_of_range, no_frame_selected
 
 if TYPE_CHECKING:
+    from .bag_index import BagOptions
     from .types import Sequence
 
 FRAME_SYNTAX = ("A:B (end exclusive; A or B may be left out), A:B:S (every S-th) or single indices, "
@@ -42,6 +46,56 @@ class SequenceArgs:
     sequence: str | None = None
     """Sequence id: 05, 2011_09_26_drive_0001_sync, object. May be left out when the data root holds
     exactly one sequence."""
+    bag: Path | None = None
+    """A ROS 1 .bag, a ROS 2 bag folder or an .mcap file to open (the same as --data-root FILE)."""
+    source: str | None = None
+    """bag:FILE[:A:B]: a bag and optionally frames A:B of it (the training sources' syntax)."""
+    image_topic: str | None = None
+    """Bags: the camera topic (sensor_msgs/Image or CompressedImage); default: the only one."""
+    camera_info_topic: str | None = None
+    """Bags: the camera's CameraInfo topic; default: <image ns>/camera_info, else the only one."""
+    laser_topic: str | None = None
+    """Bags: the planar laser (LaserScan), L_t; default: the only one; none: slice the 3D scan."""
+    lidar_topic: str | None = None
+    """Bags: the 3D LiDAR (PointCloud2) for Map_t, LiDAR metrics, kiss-icp; default: the only one; none: leave it out."""
+    base_frame: str | None = None
+    """Bags: the base frame in tf; default: base_link, else base_footprint, else base."""
+    bag_calib: Path | None = None
+    """Bags: a YAML calibration file (K, image size, T_base_camera/laser/lidar, ground) replacing camera_info / tf."""
+    sync_tolerance_s: float = 0.05
+    """Bags: a LaserScan / PointCloud2 belongs to a camera frame within this many seconds of its stamp."""
+    kitti_lidar: bool = False
+    """Bags: the LiDAR is KITTI's HDL-64 as KITTI ships it (kiss-icp applies KITTI's correction)."""
+
+    def __post_init__(self) -> None:
+        """``--source bag:FILE[:A:B]`` and ``--bag FILE`` become ``--data-root FILE`` (and ``--frames A:B``)."""
+        if self.source is not None:
+            parts = str(self.source).split(":")
+            if parts[0] != "bag" or len(parts) not in (2, 4) or not parts[1]:
+                raise ConfigError(f"--source {self.source!r}: expected bag:FILE[:A:B] (a ROS 1 .bag, a ROS 2 bag "
+                                  "folder or an .mcap file, optionally frames A:B)")
+            if self.bag is not None and Path(parts[1]) != Path(self.bag):
+                raise ConfigError(f"--source {self.source} and --bag {self.bag} name different bags")
+            self.bag = Path(os.path.expandvars(parts[1])).expanduser()
+            if len(parts) == 4:
+                if not hasattr(self, "frames"):
+                    raise ConfigError(f"--source {self.source}: this command runs on a whole sequence; "
+                                      f"drop :{parts[2]}:{parts[3]}")
+                if getattr(self, "frames") is None:
+                    self.frames = f"{parts[2]}:{parts[3]}"
+        if self.bag is not None:
+            if self.data_root is not None and Path(self.data_root) != Path(self.bag):
+                raise ConfigError(f"--bag {self.bag} and --data-root {self.data_root}: give one of them")
+            self.data_root = Path(self.bag)
+
+    def bag_options(self) -> "BagOptions":
+        """The bag flags as :class:`~fusionmapping.data.bag_index.BagOptions` (unused for KITTI folders)."""
+        from .bag_index import BagOptions
+
+        return BagOptions(image_topic=self.image_topic, camera_info_topic=self.camera_info_topic,
+                          laser_topic=self.laser_topic, lidar_topic=self.lidar_topic, base_frame=self.base_frame,
+                          calib_file=self.bag_calib, sync_tolerance_s=self.sync_tolerance_s,
+                          kitti_lidar=self.kitti_lidar)
 
 
 @dataclass
@@ -85,6 +139,13 @@ def resolve_sequence(args: SequenceArgs, *, hint: str = "") -> tuple[Path, str]:
         default_root, default_id = default_sequence()
         return Path(default_root), str(default_id)
     root = Path(root).expanduser()
+    from .bag_index import bag_name, is_bag_path
+
+    if is_bag_path(root):   # a bag is one sequence, named by its stem
+        return root, args.sequence or bag_name(root)
+    if root.is_file() or (args.bag is not None and not root.exists()):
+        raise DataError(root, "not a bag: expected a ROS 1 .bag, an .mcap or .db3 file, or a ROS 2 bag folder "
+                              "(with metadata.yaml)" + ("" if root.exists() else " (not found)"))
     check_data_root(root, args.sequence, hint)
     if args.sequence is not None:
         return root, args.sequence
@@ -95,10 +156,11 @@ def resolve_sequence(args: SequenceArgs, *, hint: str = "") -> tuple[Path, str]:
 
 
 def open_selected(args: SequenceArgs, *, hint: str = "") -> "Sequence":
-    """The sequence ``args`` name, opened (:func:`resolve_sequence`, then ``open_sequence``)."""
+    """The sequence ``args`` name, opened (:func:`resolve_sequence`, then ``open_sequence``; a bag
+    with the bag flags)."""
     from .detect import open_sequence
 
-    return open_sequence(*resolve_sequence(args, hint=hint))
+    return open_sequence(*resolve_sequence(args, hint=hint), bag=args.bag_options())
 
 
 def _index(text: str, default: int) -> int:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import DataError
 
-Layout = Literal["kitti_odometry", "kitti_raw", "kitti_object"]
+Layout = Literal["kitti_odometry", "kitti_raw", "kitti_object", "ros_bag"]
 
 
 def ground_truth_poses(sequence: "Sequence", hint: str = "") -> np.ndarray:
@@ -140,8 +140,9 @@ class LaserScan:
     """(M, 3) float32 hit points (only valid bins) in the Velodyne frame; z = laser plane."""
     plane_z_velo_m: float
     """Height of the laser plane in the Velodyne frame (metres; negative: below the sensor)."""
-    source: Literal["extracted", "native"] = "extracted"
-    """``extracted`` from the 3D scan, or ``native`` from a planar scanner (synthetic GT)."""
+    source: Literal["extracted", "native", "scanner"] = "extracted"
+    """``extracted`` from the 3D scan, ``native`` from the synthetic planar scanner (ground truth),
+    or ``scanner`` from a real planar laser (a bag's LaserScan topic)."""
 
     @property
     def valid(self) -> np.ndarray:
@@ -175,7 +176,8 @@ class Frame:
     gt_depth_m: np.ndarray | None = None
     """(H, W) float32 dense ground-truth z-depth for image_2 (synthetic only; 0 = no surface)."""
     gt_laser: LaserScan | None = None
-    """The native planar 2D laser scan (synthetic only)."""
+    """The frame's own planar 2D laser scan: the synthetic scanner's (``source="native"``) or a
+    bag's LaserScan (``source="scanner"``, always L_t: :func:`~fusionmapping.data.laser.own_laser_scan`)."""
     gt_surface_id: np.ndarray | None = None
     """(H, W) int32 id of the surface each pixel sees (synthetic only; -1 = sky)."""
     extras: dict = field(default_factory=dict)

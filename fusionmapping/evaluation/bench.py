@@ -341,7 +341,7 @@ def main(argv: list[str], prog: str = "fusionmapping bench") -> int:
     if cmd.repeats < 1:
         raise ConfigError(f"--repeats must be >= 1, got {cmd.repeats}")
     root, seq_id = resolve_sequence(cmd)
-    seq = open_sequence(root, seq_id)
+    seq = open_sequence(root, seq_id, bag=cmd.bag_options())
     index = len(seq) // 2 if cmd.frame is None else cmd.frame
     if not 0 <= index < len(seq):
         raise frame_out_of_range("--frame", index, len(seq))

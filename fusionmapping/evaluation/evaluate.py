@@ -264,7 +264,10 @@ def _evaluate(cfg: EvalConfig) -> dict:
     from .diagnostics import label_points, point_errors
 
     root, seq_id = resolve_sequence(cfg)
-    seq = open_sequence(root, seq_id)
+    seq = open_sequence(root, seq_id, bag=cfg.bag_options())
+    if not getattr(seq, "has_lidar", True):   # a bag with a camera and a planar laser only
+        raise DataError(seq.data_dir, f"sequence {seq.name!r} has no 3D LiDAR (PointCloud2) topic: the table scores "
+                                      "against the projected LiDAR and Map_t (fm-viewer shows the rest)")
     frames = parse_frames(cfg.frames, len(seq))
     gt_dir = annotated_depth_dir(cfg.depth_gt_root, seq.name) if cfg.depth_gt_root is not None else None
     gt_missing: list[dict] = []         # frames read without an annotated-depth file

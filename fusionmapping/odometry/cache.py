@@ -39,7 +39,8 @@ def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
     runs of consecutive frames (registered separately).
     """
     files = getattr(sequence, "scan_files", None)
-    if not files:
+    identity = getattr(sequence, "cache_identity", None)   # a bag: its files, topics and sync tolerance
+    if not files and not identity:
         return None
     import kiss_icp
 
@@ -50,7 +51,7 @@ def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
         "kiss_icp": kiss_version,
         "layout": sequence.layout,
         "name": sequence.name,
-        "scan_dir": str(Path(files[0]).resolve().parent),
+        "scan_dir": str(Path(files[0]).resolve().parent) if files else identity,
         "num_frames": len(sequence),
         "synthetic": bool(sequence.is_synthetic),
         "config": {k: v for k, v in asdict(config.resolved(sequence)).items() if k != "preset"},
@@ -60,7 +61,7 @@ def cache_key(sequence: Sequence, config: OdometryConfig) -> str | None:
     if len(runs) > 1:   # gaps in the frame numbers: kiss-icp runs per run (keys without gaps unchanged)
         head["runs"] = runs
     h.update(json.dumps(head, sort_keys=True).encode())
-    for f in files:
+    for f in files or ():
         st = Path(f).stat()
         h.update(f"{Path(f).name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
     return h.hexdigest()

@@ -67,7 +67,8 @@ class OdometryConfig:
     """kiss-icp ``adaptive_threshold.min_motion_th``."""
     kitti_correction: Literal["auto", "on", "off"] = "auto"
     """KITTI HDL-64 vertical-angle correction (``_correct_kitti_scan``, as kiss-icp's KITTI
-    loaders do); ``auto`` = on for real KITTI layouts, off for synthetic sequences."""
+    loaders do); ``auto`` = on for real KITTI layouts and bags opened with ``--kitti-lidar``, off
+    for synthetic sequences and other bags."""
     z_min_m: float | None = None
     """Drop points below this height (LiDAR frame) before registration. ``None``: the preset's
     (synthetic: 0.25 m above the ground plane), else keep everything (``-inf`` keeps all)."""
@@ -178,6 +179,11 @@ def _check_runnable(sequence: Sequence) -> list[tuple[int, int]]:
     or a one-line DataError when there is no pair of consecutive scans to register."""
     n = len(sequence)
     where = getattr(sequence, "data_dir", None) or sequence.root
+    if not getattr(sequence, "has_lidar", True):   # a bag with a camera and a planar laser only
+        tf = getattr(sequence, "poses_source", None)
+        raise DataError(where, f"sequence {sequence.name!r} has no 3D LiDAR (PointCloud2) topic: kiss-icp needs "
+                               "one" + (f"; its poses come from {tf} (--pose-source ground-truth / --poses gt)"
+                                        if tf else ", and tf has no map/odom poses either"))
     if n < 2:
         raise DataError(where, f"sequence {sequence.name!r} has {n} frame(s): LiDAR odometry needs "
                                "at least 2 consecutive scans")
@@ -198,8 +204,9 @@ def _check_runnable(sequence: Sequence) -> list[tuple[int, int]]:
 
 
 def _use_kitti_correction(sequence: Sequence, config: OdometryConfig) -> bool:
-    if config.kitti_correction == "auto":
-        return sequence.layout in ("kitti_odometry", "kitti_raw") and not sequence.is_synthetic
+    if config.kitti_correction == "auto":   # KITTI folders, and bags that say their LiDAR is KITTI's (--kitti-lidar)
+        return ((sequence.layout in ("kitti_odometry", "kitti_raw") and not sequence.is_synthetic)
+                or bool(getattr(sequence, "kitti_lidar", False)))
     return config.kitti_correction == "on"
 
 
