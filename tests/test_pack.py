@@ -251,3 +251,40 @@ def test_train_refine_refuses_a_pack_in_one_line(packs, capsys):
                    "--run-dir", str(packs["png"].parent / "refine-run")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "train-depth" in err and str(packs["png"]) in err, err
+
+
+@pytest.mark.slow
+def test_two_processes_training_from_packs_see_the_batches_of_one_process_with_twice_the_batch(packs, tmp_path):
+    """torchrun, 2 CPU processes (gloo), batch 1 each, against 1 process with batch 2: at every step
+    rank 0's sample and rank 1's are, byte for byte, the single process's first and second."""
+    import os
+    import subprocess
+    import sys
+
+    recorder = str(Path(__file__).with_name("_record_batches.py"))
+    common = ["--poses", "gt", "--height", str(H), "--width", str(W), "--width-mult", "0.25", "--threads", "1",
+              "--no-progress", "--no-cost-probe", "--fusion", "ef2", "--steps", "3", "--device", "cpu",
+              "--lidar-weight", "1", "--prior", "laser",
+              "--source", f"pack:{packs['jpeg']}:0:5@2", "--source", f"pack:{packs['png']}"]  # two weighted packs
+    logs = {}
+    for name, launch, batch in (("ddp", [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                                         "--nproc-per-node", "2", recorder], 1),
+                                ("one", [sys.executable, recorder], 2)):
+        logs[name] = tmp_path / name
+        logs[name].mkdir()
+        env = dict(os.environ, OMP_NUM_THREADS="1", FM_BATCH_LOG=str(logs[name]),
+                   PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]))
+        proc = subprocess.run([*launch, *common, "--batch-size", str(batch), "--run-dir", str(tmp_path / f"run-{name}")],
+                              capture_output=True, text=True, timeout=240, cwd=tmp_path, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads((tmp_path / "run-ddp" / "run.json").read_text())
+    assert info["world_size"] == 2 and info["final_step"] == 3 and info["ddp_replicas_in_sync"] is True
+
+    def steps(path: Path) -> list[list[str]]:
+        return [json.loads(line) for line in path.read_text().splitlines()]
+
+    one, rank0, rank1 = (steps(logs["one"] / "rank0.jsonl"), steps(logs["ddp"] / "rank0.jsonl"),
+                         steps(logs["ddp"] / "rank1.jsonl"))
+    assert len(one) == len(rank0) == len(rank1) == 3
+    assert [a + b for a, b in zip(rank0, rank1)] == one
+    assert len({d for batch in one for d in batch}) > 1     # the steps draw different samples
