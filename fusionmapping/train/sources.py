@@ -133,6 +133,13 @@ def open_spec_sequence(spec: SourceSpec) -> Sequence:
         from .pack import open_pack
 
         return open_pack(spec.root)
+    if spec.kind == "bag":    # a ROS 1 / ROS 2 bag or MCAP file, topics auto-detected (fusionmapping.data.bag)
+        from ..data.bag_index import is_bag_path
+
+        if not is_bag_path(spec.root):
+            raise DataError(spec.root, f"source {spec}: not a bag (a ROS 1 .bag, an .mcap or .db3 file, or a ROS 2 "
+                                       "bag folder with metadata.yaml)" + ("" if spec.root.exists() else ": not found"))
+        return open_sequence(spec.root)
     raise ConfigError(f"source {spec}: {spec.kind} sources are not readable by this version")
 
 
