@@ -324,7 +324,7 @@ def test_dataset_samples_match_the_scene(synth_root):
 
     seq = open_sequence(synth_root, "00")
     P = camera_poses(seq, "gt")
-    ds = DepthDataset(seq, P, height=64, width=192, with_lidar=True, cache_frames=2)
+    ds = DepthDataset(seq, P, height=64, width=192, with_lidar=True, cache_bytes=2**20)
     assert len(ds) == len(seq) - 2  # every frame with both neighbours
     s = ds[0]  # target frame 1, sources 0 and 2
     assert int(s.index) == 1

@@ -29,7 +29,6 @@ concatenates the datasets of several training sources (:mod:`fusionmapping.train
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 from dataclasses import dataclass, fields
 from typing import Callable, Literal
 
@@ -43,11 +42,15 @@ from ..data.types import Calibration, Frame, Sequence, describe_gaps, sequence_n
 from ..errors import DataError
 from ..geometry import invert_T, project, transform_points
 from ..models.inputs import resize_image, to_unit_float
+from .byte_cache import ByteLRU
 from .pack import PackSequence, mask_settings
 
 logger = logging.getLogger(__name__)
 
 LaserSource = Literal["extracted", "native"]
+DEFAULT_CACHE_BYTES = 64 * 2**20
+"""Frame cache of a :class:`DepthDataset` (bytes per process): ~35 targets with their sources at
+192 x 640, full within the first steps of a run, so memory is flat from then on."""
 MaskFn = Callable[[Frame, Calibration], np.ndarray]
 """(frame, calibration at network resolution) -> (H, W) float32 3D-Mask depth in metres."""
 
@@ -164,16 +167,18 @@ class DepthDataset(torch.utils.data.Dataset):
         min_motion_m: a target is ``photometric`` when the camera moved at least this far (metres)
             towards each source; targets below it are kept for the LiDAR term only, or left out
             when there is none.
-        cache_frames: keep the resized images and masks of this many recently used frames in
-            memory (each frame serves as target and as source; 0 disables the cache). A 192 x 640
-            frame costs about 0.9 MB.
+        cache_bytes: keep the tensors of recently used frames in memory up to this many bytes
+            (each frame serves as target and as source; 0 disables the cache): a bound on memory
+            whatever the resolution or the number of frames (:mod:`fusionmapping.train.byte_cache`;
+            one cache per process, so per DataLoader worker). A 192 x 640 target frame costs
+            1.8 MB, a source frame 0.37 MB.
     """
 
     def __init__(self, sequence: Sequence, poses_world_cam2: np.ndarray, *, height: int, width: int,
                  mask_fn: MaskFn | None = None, source_offsets: tuple[int, ...] = (-1, 1),
                  with_mask: bool = True, with_lidar: bool = False, prior_ground: GroundPlane | None = None,
                  limit: int | None = None, frames: np.ndarray | None = None, min_motion_m: float = 0.0,
-                 cache_frames: int = 512):
+                 cache_bytes: int = DEFAULT_CACHE_BYTES):
         poses = np.asarray(poses_world_cam2, dtype=np.float64)
         n = len(sequence)
         if poses.shape != (len(sequence), 4, 4):
@@ -242,16 +247,14 @@ class DepthDataset(torch.utils.data.Dataset):
         self.targets = targets
         self.sources = sources   # (n, S) int64 index of each frame's sources (-1: not in the folder)
         self.moving = moving
-        self._cache: OrderedDict[int, _FrameTensors] = OrderedDict()
-        self.cache_frames = int(cache_frames)
+        self.cache: ByteLRU[_FrameTensors] = ByteLRU(cache_bytes, _FrameTensors.nbytes)
 
     def __len__(self) -> int:
         return len(self.targets)
 
     def _frame_tensors(self, index: int, *, is_target: bool) -> "_FrameTensors":
-        cached = self._cache.get(index)
+        cached = self.cache.get(index)
         if cached is not None and (cached.is_target or not is_target):
-            self._cache.move_to_end(index)
             return cached
         image, calib, mask, lidar = self._read(index, is_target)
         out = _FrameTensors(image=image, K=torch.from_numpy(calib.K.astype(np.float32)))
@@ -263,11 +266,7 @@ class DepthDataset(torch.utils.data.Dataset):
                 out.prior = torch.from_numpy(laser_only_depth(out.mask[0].numpy(), calib, self.prior_ground))[None]
             if self.with_lidar:
                 out.lidar = torch.from_numpy(lidar)[None]
-        if self.cache_frames > 0:
-            self._cache[index] = out
-            self._cache.move_to_end(index)
-            while len(self._cache) > self.cache_frames:
-                self._cache.popitem(last=False)
+        self.cache.put(index, out)
         return out
 
     def _read(self, index: int, is_target: bool) -> tuple[Tensor, Calibration, np.ndarray | None, np.ndarray | None]:
@@ -315,3 +314,8 @@ class _FrameTensors:
     lidar: Tensor | None = None
     prior: Tensor | None = None
     is_target: bool = False
+
+    def nbytes(self) -> int:
+        """Bytes of the tensors held."""
+        return sum(t.element_size() * t.numel() for t in (self.image, self.K, self.mask, self.lidar, self.prior)
+                   if t is not None)

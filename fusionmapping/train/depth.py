@@ -209,6 +209,17 @@ def _loss(model: torch.nn.Module, batch: DepthBatch, config: DepthLossConfig,
                                 prior_depth_m=batch.prior_depth_m, photometric_samples=batch.photometric)
 
 
+def optimizer_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: DepthBatch,
+                   config: TrainDepthConfig) -> LossTerms:
+    """One training step on a ready batch (on the model's device): F_est's forward pass (under
+    :func:`autocast` for ``config.precision``), the loss, backward, the optimiser's step."""
+    terms = _loss(net, batch, config.loss, config.precision)
+    optimizer.zero_grad(set_to_none=True)
+    terms.total.backward()
+    optimizer.step()
+    return terms
+
+
 def measure_step_cost(model: FusionDepthNet, batch: DepthBatch, loss_config: DepthLossConfig,
                       *, repeats: int = 2, precision: Precision = "float32") -> tuple[float, float]:
     """``(ms_per_step, gflops_per_step)`` of forward + loss + backward on ``batch``, measured on a
@@ -321,6 +332,20 @@ def _train(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn, repor
 def _run_name(config: TrainDepthConfig) -> str:
     """The run folder's name under ``sessions/`` when ``--run-dir`` is left out."""
     return f"train-depth-{config.model.fusion}"
+
+
+def build_model(config: TrainDepthConfig, device: torch.device | str = "cpu") -> tuple[FusionDepthNet, torch.optim.Optimizer]:
+    """A fresh ``(model, optimizer)`` as ``train-depth`` starts one for ``config`` on ``device``."""
+    model, optimizer, _ = _build_model(config, Dist(rank=0, world_size=1, local_rank=0, device=torch.device(device)),
+                                       None)
+    return model, optimizer
+
+
+def build_dataset(config: TrainDepthConfig, report: Callable[[str], None] = logger.info) -> DepthDataset | MixedDepthDataset:
+    """The samples ``train-depth`` trains on for ``config`` in one process (the same function the
+    command uses, so a benchmark of the data path times what training reads)."""
+    return _build_dataset(config, Dist(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")),
+                          None, None, None, report)
 
 
 def _build_dataset(config: TrainDepthConfig, dist: Dist, sequence, poses, mask_fn,
@@ -469,10 +494,7 @@ def _run_steps(config: TrainDepthConfig, dist: Dist, model: FusionDepthNet, opti
         for group in optimizer.param_groups:
             group["lr"] = step_decay_lr(config.lr, step, config.steps, decay_at=config.lr_decay_at,
                                         factor=config.lr_decay_factor)
-        terms = _loss(net, batch, config.loss, config.precision)
-        optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
-        optimizer.step()
+        terms = optimizer_step(net, optimizer, batch, config)
         step += 1
         loss = float(terms.total.detach())
         if not math.isfinite(loss):
