@@ -149,3 +149,41 @@ def test_commands_refuse_a_bad_sensor_config_in_one_line(tmp_path, command, extr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and str(bad) in lines[0] and "'mask_above_m'" in lines[0], out.stderr
     assert not (tmp_path / "sessions").exists() and not (tmp_path / "figures").exists()   # refused before any work
+
+
+def test_the_file_reaches_the_eval_table_and_the_recording(tmp_path):
+    """eval with a file scores under the file's setting (its own table, not the default's);
+    record keeps the file's values in run.json and runs the pipeline with them."""
+    from _session_data import small_sequence
+
+    from fm_viewer.record import main as record_main
+    from fusionmapping.evaluation.evaluate import EvalConfig, evaluate
+
+    root, seq = small_sequence()
+    path = save_sensor_config(tmp_path / "robot.json", SensorConfig(laser_height_m=0.5, mask_above_m=1.6, stride=8))
+    common = dict(data_root=root, sequence=seq, frames="1:2", rows=("laser-only",), pose_source="ground-truth",
+                  no_emd=True, progress=False)
+    plain = evaluate(EvalConfig(**common))
+    robot = evaluate(EvalConfig(**common, sensor_config=path))
+    assert plain["sensor_config"] is None and robot["sensor_config"]["stride"] == 8
+    m_plain, m_robot = plain["rows"][0]["metrics_2d"], robot["rows"][0]["metrics_2d"]
+    assert m_plain != m_robot
+    direct = Pipeline.laser_only(load_sensor_config(path).apply(PipelineConfig(pose_source="ground-truth",
+                                                                               compute_emd=False), _open(root, seq)))
+    assert direct.config.stride == 8 and direct.config.mask.above_m == 1.6
+
+    sessions = tmp_path / "sessions"
+    rc = record_main(["--data-root", str(root), "--sequence", seq, "--frames", "1:2", "--variant", "laser-only",
+                      "--refine", "False", "--pose-source", "ground-truth", "--no-compute-emd", "--sessions-dir",
+                      str(sessions), "--no-progress", "--sensor-config", str(path)], prog="fm-viewer record")
+    assert rc == 0
+    run = json.loads(((sessions / "latest").resolve() / "run.json").read_text())
+    assert run["sensor_config"]["laser_height_m"] == 0.5 and run["sensor_config"]["path"] == str(path)
+    pc = run["pipeline"]["config"]
+    assert pc["stride"] == 8 and pc["mask"]["above_m"] == 1.6 and pc["laser"]["laser_height_m"] == 0.5
+
+
+def _open(root, seq):
+    from fusionmapping.data import open_sequence
+
+    return open_sequence(root, seq)

@@ -252,3 +252,59 @@ def test_two_browsers_and_one_closing_mid_playback(app, browser, page):
     _log("slider caught up")
     _shot(page, "after_close")
     _log("done")
+
+
+def _panel_image(page, label: str):
+    """The <img> of the GUI image labelled ``label`` (viser puts the label just above it)."""
+    return page.get_by_text(label).first.locator("xpath=..").locator("img").first
+
+
+def _element_shot(page, locator, name: str) -> np.ndarray:
+    ARTIFACTS.mkdir(exist_ok=True)
+    locator.scroll_into_view_if_needed()
+    page.mouse.move(5, 5)                 # off the image: a hovered image shows viser's zoom button
+    page.wait_for_timeout(300)
+    png = locator.screenshot(path=str(ARTIFACTS / f"viewer_{name}.png"))
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
+
+
+def test_a_what_if_slider_moves_the_mask(app, page):
+    """The What-if tab's 3D-Mask upper extent, moved with the keyboard in the page: the frame is
+    recomputed under the new setting and the page's mask panel changes, with the previous setting's
+    panel shown beside it (the A/B)."""
+    op = app.opened
+    st = op.state
+    assert app.wait_drawn(st.key(), 30)
+    old_key = st.key()
+    old = op.worker.cache.peek(old_key)
+    upper_before = np.array(app.scene.lines["mask_upper"].points)
+    panel = _panel_image(page, "Image + 3D-Mask (L_l blue")
+    panel_before = _element_shot(page, panel, "whatif_panel_before")
+    page.get_by_role("tab", name="What-if").click()
+    thumb = (page.get_by_text("3D-Mask above L_u (m)").first.locator("xpath=ancestor::*[.//*[@role='slider']][1]")
+             .locator("[role=slider]").first)
+    assert thumb.get_attribute("aria-valuenow") == "0.8"
+    thumb.focus()
+    for _ in range(8):                                   # 0.8 -> 1.2 m in steps of 0.05
+        page.keyboard.press("ArrowRight")
+    assert _wait(lambda: st.sensor.mask_above_m == pytest.approx(1.2), 30), st.sensor
+    new_key = st.key()
+    assert new_key.sensor != old_key.sensor and st.sensor_prev is not None
+    assert app.wait_drawn(new_key, 120), app.errors
+    _log("recomputed under the new setting")
+    new = op.worker.cache.peek(new_key)
+    assert new.key == new_key and new.scene.mask_coverage > old.scene.mask_coverage
+    upper_after = np.array(app.scene.lines["mask_upper"].points)
+    assert upper_after[..., 2].max() == pytest.approx(upper_before[..., 2].max() + 0.4, abs=1e-3)
+    # the page: the 2D mask panel changed, and the A/B shows the previous setting's beside the new
+    _settle(page, 1.0)
+    panel_after = _element_shot(page, panel, "whatif_panel_after")
+    assert _differs(panel_before, panel_after, 0.01), "the mask panel did not change in the page"
+    new_img = _element_shot(page, _panel_image(page, "New: image + 3D-Mask"), "whatif_ab_new")
+    assert _wait(lambda: st.sensor_prev is not None and op.worker.ready(st.key(sensor=st.sensor_prev)), 60)
+    _settle(page, 1.0)
+    prev_img = _element_shot(page, _panel_image(page, "Previous: image + 3D-Mask"), "whatif_ab_previous")
+    h, w = min(new_img.shape[0], prev_img.shape[0]), min(new_img.shape[1], prev_img.shape[1])   # layout rounding
+    assert _differs(new_img[:h, :w], prev_img[:h, :w], 0.01), "the A/B shows the same mask twice"
+    assert page.get_by_text("| previous | new |").count() == 0       # rendered as a table, not as text
+    assert page.get_by_text("3D-Mask pixels (%)").first.is_visible()
