@@ -324,7 +324,7 @@ def test_dataset_samples_match_the_scene(synth_root):
 
     seq = open_sequence(synth_root, "00")
     P = camera_poses(seq, "gt")
-    ds = DepthDataset(seq, P, height=64, width=192, with_lidar=True, cache_bytes=2**20)
+    ds = DepthDataset(seq, P, height=64, width=192, with_lidar=True, cache_bytes=2**20)   # ~6 of its 0.15 MB targets
     assert len(ds) == len(seq) - 2  # every frame with both neighbours
     s = ds[0]  # target frame 1, sources 0 and 2
     assert int(s.index) == 1
@@ -362,7 +362,7 @@ def test_dataset_samples_match_the_scene(synth_root):
     # the cache is bounded
     for i in range(len(ds)):
         ds[i]
-    assert len(ds._cache) <= 2
+    assert 0 < ds.cache.nbytes <= ds.cache.max_bytes == 2**20
     batch = collate_depth([ds[0], ds[1]])
     assert batch.image.shape == (2, 3, 64, 192) and batch.T_source_target.shape == (2, 2, 4, 4)
     assert batch.lidar_depth_m.shape == (2, 1, 64, 192) and batch.index.tolist() == [1, 2]
