@@ -44,6 +44,13 @@ def frame_id(msg) -> str:
     return str(getattr(getattr(msg, "header", None), "frame_id", "") or "").lstrip("/")
 
 
+def _as_bytes(data) -> np.ndarray:
+    """(n,) uint8 view of a message's byte array (rosbags gives numpy arrays; bytes also work)."""
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        return np.frombuffer(data, dtype=np.uint8)
+    return np.ascontiguousarray(data, dtype=np.uint8).reshape(-1)
+
+
 def _field(msg, *names):
     """The first of ``names`` the message has (ROS 1 ``K`` / ROS 2 ``k``)."""
     for n in names:
@@ -59,7 +66,7 @@ def decode_image(msg, msgtype: str) -> np.ndarray:
     import cv2
 
     if msgtype == "sensor_msgs/msg/CompressedImage":
-        buf = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+        buf = _as_bytes(msg.data)
         if buf.size == 0:
             raise ValueError("compressed image with no data")
         img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
@@ -73,7 +80,7 @@ def decode_image(msg, msgtype: str) -> np.ndarray:
     ch = _RAW_CHANNELS[enc]
     wide = enc in ("mono16", "16UC1")
     bpp = ch * (2 if wide else 1)
-    data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    data = _as_bytes(msg.data)
     if h <= 0 or w <= 0 or step < w * bpp or data.size < (h - 1) * step + w * bpp:
         raise ValueError(f"image {w}x{h} {enc} with step {step} needs {h * step} bytes, has {data.size}")
     rows = np.lib.stride_tricks.as_strided(data, shape=(h, w * bpp), strides=(step, 1))
@@ -118,7 +125,7 @@ def decode_cloud(msg) -> np.ndarray:
         offsets.append(int(f.offset))
     step = int(msg.point_step)
     n = int(msg.width) * int(msg.height)
-    data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    data = _as_bytes(msg.data)
     row_step = int(msg.row_step) or int(msg.width) * step
     if step <= 0 or max(offsets) >= step or data.size < (int(msg.height) - 1) * row_step + int(msg.width) * step:
         raise ValueError(f"PointCloud2 of {n} points with point_step {step} and row_step {row_step} "

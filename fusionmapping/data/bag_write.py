@@ -1,9 +1,13 @@
-"""Writers of small ROS bags for the bag-reader tests, through rosbags (ROS 1, ROS 2 sqlite3 / MCAP, bare MCAP).
+"""Writing a sequence into a ROS bag through rosbags (ROS 1, ROS 2 sqlite3 / MCAP, a lone MCAP).
 
-:class:`BagContent` is what a recording holds (camera frames, clouds, scans, camera_info, tf);
-:func:`write_bag` writes it in one of :data:`FORMATS`; :func:`sequence_content` fills it from an
-opened :class:`fusionmapping.Sequence` (a real KITTI drive, or a synthetic one with its native
-planar scan), with tf_static built from the sequence's calibration.
+What the bag reader's tests and ``fusionmapping bench``'s bag rows read back: :class:`BagContent`
+is what a recording holds (camera frames, clouds, scans, camera_info, tf); :func:`write_bag`
+writes it in one of :data:`FORMATS`; :func:`sequence_content` fills it from an opened
+:class:`~fusionmapping.data.types.Sequence` (a real KITTI drive, or a synthetic one with its
+native planar scan as a LaserScan), with tf_static built from the sequence's calibration:
+``base_link -> velodyne`` (:data:`T_BASE_VELO`), ``-> camera_optical``, ``-> laser`` and
+``-> base_footprint`` (the platform's ground plane). Images are raw ``rgb8`` (or PNG
+``CompressedImage``), clouds ``x, y, z, intensity`` float32, stamps 10 Hz from :data:`T0_NS`.
 """
 
 from __future__ import annotations
@@ -212,24 +216,31 @@ T_BASE_VELO = np.array([[1.0, 0.0, 0.0, 0.81], [0.0, 1.0, 0.0, -0.32], [0.0, 0.0
 
 def sequence_content(seq, frames, *, lidar: bool = True, scan: bool = False, compressed: bool = False,
                      ground_z_m: float, ground_slope: tuple[float, float] = (0.0, 0.0),
-                     dt_ns: int = 100_000_000) -> BagContent:
+                     dt_ns: int = 100_000_000, T_base_velo: np.ndarray = T_BASE_VELO,
+                     odom: bool = False) -> BagContent:
     """A recording of ``frames`` of an opened sequence: images, camera_info (K, P2), PointCloud2
     (``lidar``) and the native planar scan as a LaserScan (``scan``), at 10 Hz, with tf_static
-    base_link -> velodyne / camera_optical / laser / base_footprint from the calibration."""
+    base_link -> velodyne / camera_optical / laser / base_footprint from the calibration
+    (``ground_z_m`` and ``ground_slope``: the ground plane in the sequence's LiDAR frame), and with
+    ``odom`` the sequence's poses as tf ``odom -> base_link``."""
     c = BagContent(cloud_topic="/velodyne_points" if lidar else None, scan_topic="/scan" if scan else None,
                    compressed=compressed)
     calib = seq.calib
     c.K = calib.K
     c.P = calib.P2 if calib.P2 is not None else np.c_[calib.K, np.zeros(3)]
     c.image_size = calib.image_size
-    T_base_cam = T_BASE_VELO @ calib.T_velo_cam2
-    c.tf_static = [("base_link", "velodyne", T_BASE_VELO), ("base_link", "camera_optical", T_base_cam),
-                   ("base_link", "base_footprint", T_BASE_VELO @ ground_frame(ground_z_m, ground_slope))]
+    T_base_cam = T_base_velo @ calib.T_velo_cam2
+    c.tf_static = [("base_link", "velodyne", T_base_velo), ("base_link", "camera_optical", T_base_cam),
+                   ("base_link", "base_footprint", T_base_velo @ ground_frame(ground_z_m, ground_slope))]
+    poses = seq.poses_world_velo if odom else None
+    T_velo_base = np.linalg.inv(T_base_velo)
     plane_z = None
     for j, i in enumerate(frames):
         f = seq[i]
         t = T0_NS + j * dt_ns
         c.images.append((t, f.image))
+        if poses is not None:
+            c.tf.append((t, "odom", "base_link", poses[i] @ T_velo_base))
         if lidar:
             c.clouds.append((t, f.points_velo))
         if scan:
@@ -239,5 +250,5 @@ def sequence_content(seq, frames, *, lidar: bool = True, scan: bool = False, com
     if scan:
         T_velo_laser = np.eye(4)
         T_velo_laser[2, 3] = plane_z
-        c.tf_static.append(("base_link", "laser", T_BASE_VELO @ T_velo_laser))
+        c.tf_static.append(("base_link", "laser", T_base_velo @ T_velo_laser))
     return c

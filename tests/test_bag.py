@@ -1,0 +1,313 @@
+"""The bag reader (fusionmapping.data.bag) on bags the tests write themselves (fusionmapping.data.bag_write).
+
+Synthetic sequences (small, a few frames) written as ROS 1 bags, ROS 2 bags (sqlite3 and MCAP
+storage) and lone MCAP files read back to the same frames; a synthetic indoor sequence with its
+native planar scan as a LaserScan and no 3D LiDAR gives L_t and the 3D-Mask of the native path;
+bad bags (several candidate topics, no camera_info, a frame without a scan, truncated) are one
+line naming the bag and the topic.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusionmapping import cli
+from fusionmapping.data import open_sequence, readable_frames
+from fusionmapping.data.bag import match_nearest
+from fusionmapping.data.bag_index import BagOptions
+from fusionmapping.data.bag_write import FORMATS, BagContent, sequence_content, write_bag
+from fusionmapping.data.laser import laser_config_for
+from fusionmapping.data.mask import build_mask
+from fusionmapping.errors import DataError
+
+SUFFIX = {"ros1": ".bag", "ros2-sqlite3": "", "ros2-mcap": "", "mcap": ".mcap"}
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("FM_CACHE_DIR", str(tmp_path / "cache"))
+
+
+def _synth(synth_sequence, scene: str, frames: int):
+    root, sid = synth_sequence(scene, frames)
+    return open_sequence(root, sid)
+
+
+def _ground(seq) -> float:
+    return -float(seq.synth_meta["lidar_height_m"])
+
+
+def _run(args: list[str], capsys) -> tuple[int, str, str]:
+    rc = cli.main(args)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+# ---- formats --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_every_format_reads_back_the_frames(fmt, synth_sequence, tmp_path):
+    seq = _synth(synth_sequence, "urban", 3)
+    path = write_bag(tmp_path / f"run{SUFFIX[fmt]}", sequence_content(seq, range(3), ground_z_m=_ground(seq)), fmt)
+    bag = open_sequence(path)
+    assert bag.layout == "ros_bag" and len(bag) == 3 and bag.has_lidar and not bag.has_laser
+    np.testing.assert_array_equal(bag.calib.K, seq.calib.K)
+    assert bag.calib.image_size == seq.calib.image_size
+    np.testing.assert_allclose(bag.calib.T_cam2_velo, seq.calib.T_cam2_velo, atol=1e-9)
+    for i in range(3):
+        f, g = bag[i], seq[i]
+        np.testing.assert_array_equal(f.image, g.image)
+        np.testing.assert_array_equal(f.points_velo, g.points_velo)
+        assert f.timestamp_s == pytest.approx(0.1 * i, abs=1e-9)
+    cfg = laser_config_for(bag)
+    assert cfg.ground_z_velo_m == pytest.approx(_ground(seq), abs=1e-12) and cfg.ground_slope_velo == pytest.approx((0, 0))
+
+
+def test_compressed_images_and_the_cached_index(synth_sequence, tmp_path, monkeypatch):
+    seq = _synth(synth_sequence, "urban", 3)
+    content = sequence_content(seq, range(3), ground_z_m=_ground(seq), compressed=True)
+    path = write_bag(tmp_path / "c.mcap", content, "mcap")
+    np.testing.assert_array_equal(open_sequence(path)[1].image, seq[1].image)   # PNG: lossless
+
+    import fusionmapping.data.bag_index as bag_index
+
+    def no_indexing(*a, **k):
+        raise AssertionError("indexed again although the cache is valid")
+
+    monkeypatch.setattr(bag_index, "build_index", no_indexing)
+    assert len(open_sequence(path)) == 3                       # from the cache
+    os.utime(path, ns=(1, 1))                                  # the bag changed: its index is rebuilt
+    with pytest.raises(AssertionError, match="indexed again"):
+        open_sequence(path)
+
+
+# ---- the real 2D laser path, no 3D LiDAR -----------------------------------------------------
+
+
+@pytest.fixture
+def indoor_bag(synth_sequence, tmp_path):
+    seq = _synth(synth_sequence, "indoor", 4)
+    content = sequence_content(seq, range(4), lidar=False, scan=True, odom=True, ground_z_m=_ground(seq),
+                               T_base_velo=np.eye(4))
+    return seq, write_bag(tmp_path / "indoor", content, "ros2-sqlite3")
+
+
+def test_laserscan_is_l_t_mounted_where_tf_says(indoor_bag):
+    from fusionmapping.pipeline import Pipeline, PipelineConfig
+
+    seq, path = indoor_bag
+    bag = open_sequence(path)
+    assert bag.has_laser and not bag.has_lidar
+    f, g = bag[2], seq[2]
+    assert f.points_velo.shape == (0, 4)
+    scan = f.gt_laser
+    assert scan.source == "scanner" and scan.num_hits == g.gt_laser.num_hits
+    assert scan.plane_z_velo_m == pytest.approx(g.gt_laser.plane_z_velo_m, abs=1e-9)
+    # LaserScan stores angle_min / angle_increment as float32: the last of 1440 beams drifts by ~4e-5 rad
+    np.testing.assert_allclose(scan.angles_rad, g.gt_laser.angles_rad, atol=1e-4)
+    np.testing.assert_allclose(scan.points_velo, g.gt_laser.points_velo, atol=2e-3)
+    # the pipeline takes it as L_t under the default laser_source ("extracted"), so the 3D-Mask is
+    # the one of the native path
+    res = Pipeline.laser_only(PipelineConfig(compute_metrics=False)).process(bag, 2)
+    assert res.laser is f.gt_laser or res.laser.source == "scanner"
+    native = build_mask(g.gt_laser, seq.calib).depth_m
+    assert (res.mask.depth_m > 0).sum() > 0.05 * native.size
+    agree = ((res.mask.depth_m > 0) == (native > 0)).mean()
+    assert agree > 0.995
+    assert any("odometry" in n and "no 3D LiDAR" in n for n in res.notes)   # no Map_t, said in one note
+
+
+def test_tf_odometry_gives_the_poses(indoor_bag):
+    seq, path = indoor_bag
+    bag = open_sequence(path)
+    assert bag.poses_source == "tf odom -> base_link"
+    np.testing.assert_allclose(bag.poses_world_velo, seq.poses_world_velo, atol=1e-9)
+
+
+def test_commands_without_a_lidar_say_so_in_one_line(indoor_bag, capsys):
+    _, path = indoor_bag
+    rc, out, err = _run(["info", "--bag", str(path), "--json"], capsys)
+    assert rc == 0 and json.loads(out)["bag_topics"]["laser"] == "/scan" and json.loads(out)["has_lidar"] is False
+    for args in (["odometry", "--bag", str(path)], ["eval", "--source", f"bag:{path}", "--no-progress"]):
+        rc, out, err = _run(args, capsys)
+        lines = [ln for ln in err.strip().splitlines() if ln.startswith("error")]
+        assert rc == 2 and len(lines) == 1 and "no 3D LiDAR" in lines[0] and str(path) in lines[0], err
+        assert "Traceback" not in err
+
+
+# ---- synchronisation ------------------------------------------------------------------------
+
+
+def test_match_nearest_tolerance():
+    k, dt = match_nearest(np.array([0, 100, 200]), np.array([210, 95, -3]), 6)
+    assert k.tolist() == [2, 1, -1] and dt.tolist() == [3, 5, 10]
+
+
+def test_a_frame_without_a_scan_is_unreadable(synth_sequence, tmp_path, capsys):
+    seq = _synth(synth_sequence, "indoor", 4)
+    c = sequence_content(seq, range(4), lidar=False, scan=True, ground_z_m=_ground(seq), T_base_velo=np.eye(4))
+    c.scans = [s for j, s in enumerate(c.scans) if j != 1]                        # frame 1: no scan at all
+    c.scans[1] = (c.scans[1][0] + 80_000_000, *c.scans[1][1:])                     # frame 2: 80 ms late
+    path = write_bag(tmp_path / "gaps.bag", c, "ros1")
+    bag = open_sequence(path)
+    ok, skipped = readable_frames(bag)
+    assert ok == [0, 3] and [i for i, _ in skipped] == [1, 2]
+    assert all("/scan" in why and str(path) in why for _, why in skipped)
+    assert "0.080 s away" in skipped[1][1]
+    with pytest.raises(DataError, match="frame 1 is unreadable"):
+        bag[1]
+    assert len(readable_frames(open_sequence(path, bag=BagOptions(sync_tolerance_s=0.09)))[0]) == 3
+
+
+# ---- bad bags: one line naming the bag and the topic ------------------------------------------
+
+
+def _error_line(args, capsys) -> str:
+    rc, _, err = _run(args, capsys)
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert rc == 2 and "Traceback" not in err and lines, err
+    return lines[-1]
+
+
+def test_several_candidate_topics(synth_sequence, tmp_path, capsys):
+    seq = _synth(synth_sequence, "urban", 2)
+    c = sequence_content(seq, range(2), ground_z_m=_ground(seq))
+    c.extra = [("/camera2/image_raw", "image"), ("/ouster/points", "cloud")]
+    path = write_bag(tmp_path / "many.mcap", c, "mcap")
+    line = _error_line(["info", "--bag", str(path)], capsys)
+    assert str(path) in line and "/camera/image_raw" in line and "/camera2/image_raw" in line and "--image-topic" in line
+    line = _error_line(["info", "--bag", str(path), "--image-topic", "/camera/image_raw"], capsys)
+    assert "/ouster/points" in line and "/velodyne_points" in line and "--lidar-topic" in line
+    rc, out, _ = _run(["info", "--bag", str(path), "--image-topic", "/camera/image_raw",
+                       "--lidar-topic", "/velodyne_points", "--json"], capsys)
+    assert rc == 0 and json.loads(out)["bag_topics"]["lidar"] == "/velodyne_points"
+    line = _error_line(["info", "--bag", str(path), "--image-topic", "/nope"], capsys)
+    assert "/nope" in line and "no such topic" in line
+
+
+def test_missing_camera_info(synth_sequence, tmp_path, capsys):
+    seq = _synth(synth_sequence, "urban", 2)
+    c = sequence_content(seq, range(2), ground_z_m=_ground(seq))
+    c.camera_info_topic = None
+    path = write_bag(tmp_path / "noinfo.bag", c, "ros1")
+    line = _error_line(["info", "--bag", str(path)], capsys)
+    assert str(path) in line and "/camera/image_raw" in line and "intrinsics" in line and "--bag-calib" in line
+
+
+def test_calibration_file_replaces_camera_info_and_tf(synth_sequence, tmp_path):
+    seq = _synth(synth_sequence, "urban", 2)
+    c = sequence_content(seq, range(2), ground_z_m=_ground(seq))
+    c.camera_info_topic, c.tf_static = None, []
+    path = write_bag(tmp_path / "bare.bag", c, "ros1")
+    calib = tmp_path / "calib.yaml"
+    T_base_cam = np.linalg.inv(seq.calib.T_cam2_velo)
+    calib.write_text(json.dumps({"base_frame": "base_link",
+                                 "camera": {"K": seq.calib.K.reshape(-1).tolist(), "image_size": list(seq.calib.image_size)},
+                                 "T_base_camera": T_base_cam.reshape(-1).tolist(), "T_base_lidar": np.eye(4).reshape(-1).tolist(),
+                                 "ground_z_base_m": _ground(seq)}))
+    bag = open_sequence(path, bag=BagOptions(calib_file=calib))
+    np.testing.assert_allclose(bag.calib.T_cam2_velo, seq.calib.T_cam2_velo, atol=1e-12)
+    np.testing.assert_array_equal(bag[1].image, seq[1].image)
+    assert laser_config_for(bag).ground_z_velo_m == pytest.approx(_ground(seq))
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "mcap"])
+def test_truncated_bag(fmt, synth_sequence, tmp_path, capsys):
+    seq = _synth(synth_sequence, "urban", 3)
+    path = write_bag(tmp_path / f"cut{SUFFIX[fmt]}", sequence_content(seq, range(3), ground_z_m=_ground(seq)), fmt)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    line = _error_line(["info", "--bag", str(path)], capsys)
+    assert str(path) in line and ("truncated" in line or "not a readable bag" in line)
+
+
+def test_not_a_bag(tmp_path, capsys):
+    p = tmp_path / "notes.txt"
+    p.write_text("hello")
+    line = _error_line(["info", "--bag", str(p)], capsys)
+    assert str(p) in line and "not a bag" in line
+
+
+# ---- the source syntax and training -----------------------------------------------------------
+
+
+def test_source_syntax_sets_frames(synth_sequence, tmp_path):
+    from fusionmapping.data.selection import SequenceArgs, SequenceFramesArgs, resolve_sequence
+    from fusionmapping.errors import ConfigError
+    from fusionmapping.train.sources import open_spec_sequence, parse_source
+
+    seq = _synth(synth_sequence, "urban", 3)
+    path = write_bag(tmp_path / "s.bag", sequence_content(seq, range(3), ground_z_m=_ground(seq)), "ros1")
+    args = SequenceFramesArgs(source=f"bag:{path}:1:3")
+    assert args.frames == "1:3" and resolve_sequence(args) == (path, "s")
+    with pytest.raises(ConfigError, match="whole sequence"):
+        SequenceArgs(source=f"bag:{path}:1:3")
+    assert len(open_spec_sequence(parse_source(f"bag:{path}:0:2"))) == 3
+
+
+# ---- decoding -------------------------------------------------------------------------------
+
+
+def test_laserscan_validity_as_ros_defines_it():
+    from types import SimpleNamespace
+
+    from fusionmapping.data.bag_msgs import decode_scan
+
+    msg = SimpleNamespace(ranges=np.array([1.0, np.nan, np.inf, -np.inf, 0.01, 50.0, 2.0], np.float32),
+                          angle_min=-0.3, angle_increment=0.1, range_min=0.05, range_max=30.0)
+    s = decode_scan(msg)
+    assert np.isfinite(s.ranges_m).tolist() == [True, False, False, False, False, False, True]
+    np.testing.assert_allclose(s.angles_rad, -0.3 + 0.1 * np.arange(7))
+
+
+def test_image_encodings_and_padded_rows():
+    from types import SimpleNamespace
+
+    from fusionmapping.data.bag_msgs import decode_image
+
+    rgb = np.random.default_rng(0).integers(0, 255, (3, 4, 3), dtype=np.uint8)
+    pad = lambda a, step: np.concatenate([np.r_[row.reshape(-1), np.zeros(step - row.size, np.uint8)] for row in a])  # noqa: E731
+    bgr = SimpleNamespace(encoding="bgr8", height=3, width=4, step=16, is_bigendian=0, data=pad(rgb[..., ::-1], 16))
+    np.testing.assert_array_equal(decode_image(bgr, "sensor_msgs/msg/Image"), rgb)
+    mono = SimpleNamespace(encoding="mono8", height=3, width=4, step=4, is_bigendian=0, data=rgb[..., 0].reshape(-1))
+    np.testing.assert_array_equal(decode_image(mono, "sensor_msgs/msg/Image"), np.repeat(rgb[..., :1], 3, axis=2))
+    bad = SimpleNamespace(encoding="yuv422", height=3, width=4, step=8, is_bigendian=0, data=np.zeros(24, np.uint8))
+    with pytest.raises(ValueError, match="yuv422"):
+        decode_image(bad, "sensor_msgs/msg/Image")
+
+
+# ---- the target: a 1,000-frame bag opens in <= 5 s and <= 0.5 GB once indexed ----------------
+
+
+@pytest.mark.slow
+def test_thousand_frame_bag_opens_fast(tmp_path):
+    rng = np.random.default_rng(0)
+    c = BagContent(scan_topic="/scan", K=np.array([[50.0, 0, 32], [0, 50, 12], [0, 0, 1]]), image_size=(64, 24))
+    c.P = np.c_[c.K, np.zeros(3)]
+    T = np.eye(4)
+    c.tf_static = [("base_link", "velodyne", T), ("base_link", "laser", T),
+                   ("base_link", "camera_optical", np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]]))]
+    for i in range(1000):
+        t = 1_000_000_000 + i * 100_000_000
+        c.images.append((t, rng.integers(0, 255, (24, 64, 3), dtype=np.uint8)))
+        c.clouds.append((t + 1_000_000, rng.normal(size=(200, 4)).astype(np.float32)))
+        c.scans.append((t - 2_000_000, np.linspace(-np.pi, np.pi, 360, endpoint=False), np.full(360, 3.0, np.float32)))
+        c.tf.append((t, "odom", "base_link", np.eye(4)))
+    path = write_bag(tmp_path / "long.mcap", c, "mcap")
+    code = ("import resource, sys, time; from pathlib import Path; t0 = time.perf_counter();"
+            "from fusionmapping.data import open_sequence; seq = open_sequence(Path(sys.argv[1])); f = seq[999];"
+            "print(len(seq), time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)")
+    env = {**os.environ, "FM_CACHE_DIR": str(tmp_path / "cache")}
+    first = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, check=True)
+    again = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, check=True)
+    n, seconds, gb = again.stdout.split()
+    assert int(n) == 1000 and int(first.stdout.split()[0]) == 1000
+    assert float(seconds) <= 5.0, f"opening a 1000-frame bag (indexed) took {seconds} s"
+    assert float(gb) <= 0.5, f"{gb} GB peak memory"
