@@ -16,6 +16,7 @@ from __future__ import annotations
 import threading
 from typing import Any, Callable
 
+import numpy as np
 import viser
 
 import fusionmapping as fm
@@ -24,6 +25,7 @@ from .. import panels as P
 from ..frames import FrameBundle
 from ..state import ViewerState, assign
 from . import Controller
+from .images import no_model_panel
 
 COMMIT_AFTER_S = 0.35
 """A setting is committed this long after the last slider move."""
@@ -193,17 +195,27 @@ class WhatIfTab:
         self.table.content = delta_markdown(bundle, prev) + ("" if prev is not None else
                                                              "\n\n_previous setting: computing…_")
         sf = bundle.scene
+        h, w = sf.overlay.shape[:2]
         P.set_gui_jpeg(self.new_mask, sf.overlay, sf.overlay_jpeg)
-        waiting = P.placeholder(sf.overlay.shape[1], sf.overlay.shape[0], "previous setting: computing")
-        no_model = P.placeholder(sf.overlay.shape[1], sf.overlay.shape[0], "no model: choose a variant")
         if prev is not None:
             P.set_gui_jpeg(self.prev_mask, prev.scene.overlay, prev.scene.overlay_jpeg)
         else:
-            self.prev_mask.image = waiting
+            P.set_gui_jpeg(self.prev_mask, *_computing_panel(h, w))
         for handle, b in ((self.new_depth, bundle), (self.prev_depth, prev)):
             if b is None:
-                handle.image = waiting
+                P.set_gui_jpeg(handle, *_computing_panel(h, w))
             elif b.model is None:
-                handle.image = no_model
+                P.set_gui_jpeg(handle, *no_model_panel(h, w))
             else:
                 P.set_gui_jpeg(handle, b.model.depth_panel, b.model.depth_jpeg)
+
+
+_COMPUTING: dict[tuple[int, int], tuple[np.ndarray, bytes]] = {}
+
+
+def _computing_panel(height: int, width: int) -> tuple[np.ndarray, bytes]:
+    """(image, JPEG) placeholder of the previous setting's panel while it computes, memoised per size."""
+    if (height, width) not in _COMPUTING:
+        img = P.placeholder(width, height, "previous setting: computing")
+        _COMPUTING[(height, width)] = (img, P.encode_jpeg(img))
+    return _COMPUTING[(height, width)]
