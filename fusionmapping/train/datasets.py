@@ -120,7 +120,8 @@ class LaserMask:
     """The default mask function: 2D laser scan of the frame -> 3D-Mask at network resolution.
 
     ``source="extracted"`` slices the Velodyne scan at the laser plane (works for KITTI and
-    synthetic data alike); ``"native"`` uses the frame's own planar scan (synthetic only).
+    synthetic data alike); ``"native"`` uses the frame's own planar scan (synthetic only). A real
+    planar laser's scan (a bag's LaserScan) is L_t under either (:func:`~fusionmapping.data.laser.own_laser_scan`).
     """
 
     def __init__(self, *, source: LaserSource = "extracted", laser_config=None, mask_config=None):
@@ -131,15 +132,14 @@ class LaserMask:
         self.mask_config = mask_config if mask_config is not None else MaskConfig()
 
     def __call__(self, frame: Frame, calib: Calibration) -> np.ndarray:
-        from ..data.laser import LaserConfig, extract_laser_scan
+        from ..data.laser import LaserConfig, extract_laser_scan, own_laser_scan
         from ..data.mask import build_mask
 
-        if self.source == "native":
-            if frame.gt_laser is None:
-                raise DataError(None, f"frame {frame.index} of sequence {frame.sequence!r} has no native "
-                                      "planar laser scan (only synthetic sequences do); use --laser extracted")
-            scan = frame.gt_laser
-        else:
+        scan = own_laser_scan(frame, self.source)
+        if scan is None and self.source == "native":
+            raise DataError(None, f"frame {frame.index} of sequence {frame.sequence!r} has no native "
+                                  "planar laser scan (only synthetic sequences do); use --laser extracted")
+        if scan is None:
             scan = extract_laser_scan(frame.points_velo, self.laser_config or LaserConfig())
         return build_mask(scan, calib, self.mask_config).depth_m.astype(np.float32)
 
