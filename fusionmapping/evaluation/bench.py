@@ -63,7 +63,7 @@ class Stage:
 STAGES: list[Stage] = []
 """The registered stages, in table order."""
 
-STAGE_MODULES: list[str] = ["fusionmapping.evaluation.bench_pipeline"]
+STAGE_MODULES: list[str] = ["fusionmapping.evaluation.bench_pipeline", "fusionmapping.evaluation.bench_bag"]
 """Modules imported by ``fusionmapping bench`` before it runs; each adds rows through a
 ``bench_stages() -> list[dict]`` function or its own :func:`register_stage` calls."""
 
