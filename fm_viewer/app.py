@@ -329,8 +329,10 @@ class ViewerApp:
 
     def set_sensor(self, sensor: "fm.SensorConfig") -> None:
         """Compute under the what-if ``sensor`` setting from now on; the setting it replaces is
-        kept as the A/B's previous one. Cached frames of any other setting are dropped, and the
-        metrics plot starts again (its frames were of the old setting)."""
+        kept as the A/B's previous one, if its frame was computed (one passed on the way and
+        never shown, e.g. a step of several key presses, is not worth comparing against: the
+        previous one stays). Cached frames of any other setting are dropped, and the metrics
+        plot starts again (its frames were of the old setting)."""
         with self._lock:
             op = self.opened
             if op is None:
@@ -338,7 +340,9 @@ class ViewerApp:
             st = op.state
             if sensor == st.sensor:
                 return
-            st.sensor_prev, st.sensor = st.sensor, sensor
+            if st.sensor_prev is None or op.worker.ready(st.key()):
+                st.sensor_prev = st.sensor
+            st.sensor = sensor
             keep = (st.sensor, st.sensor_prev)
             op.worker.invalidate(lambda k, v: k.sensor not in keep)
             op.history.clear()

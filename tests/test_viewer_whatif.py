@@ -111,9 +111,15 @@ def test_a_changed_setting_never_serves_a_stale_frame(app):
     assert low.key.sensor == lower and app.drawn_key.sensor == lower
     assert np.nanmax(low.scene.laser_velo[:, 2]) == pytest.approx(
         np.nanmax(old.scene.laser_velo[:, 2]) - (own.laser_height_m - 0.6), abs=1e-4)   # the plane moved down
+    # a setting passed on the way (never computed) does not become the previous one
+    passing, final = replace(own, stride=5), replace(own, stride=6)
+    app.set_sensor(passing)
+    app.set_sensor(final)
+    assert st.sensor == final and st.sensor_prev == lower
     # the metrics plot holds the current setting's frames only
+    final_bundle = _drawn_bundle(app, st.key())
     assert _wait(lambda: op.history.get(st.key()) is not None, 10)
-    assert op.history.get(st.key()) == low.model.metrics != new.model.metrics
+    assert op.history.get(st.key()) == final_bundle.model.metrics != low.model.metrics
 
 
 def test_sliders_commit_once_still_and_the_setting_saves_and_reopens(app):
