@@ -288,3 +288,12 @@ def test_two_processes_training_from_packs_see_the_batches_of_one_process_with_t
     assert len(one) == len(rank0) == len(rank1) == 3
     assert [a + b for a, b in zip(rank0, rank1)] == one
     assert len({d for batch in one for d in batch}) > 1     # the steps draw different samples
+
+
+@pytest.mark.parametrize("source, says", [("pack:{pack}", "packs a sequence"), ("{root}:00@2", "no sampling weight"),
+                                          ("{root}:00:0:99", "out of range")])
+def test_the_pack_command_refuses_in_one_line(synth_root, packs, tmp_path, capsys, source, says):
+    rc = cli.main(["pack", "--source", source.format(pack=packs["png"], root=synth_root), "--height", "64", "--width",
+                   "192", "--out", str(tmp_path / "p"), "--no-progress", "--no-odometry"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and says in err, err

@@ -73,16 +73,27 @@ def read_annotated_depth(path: Path, image_size: tuple[int, int]) -> np.ndarray:
     W, H = image_size
     if raw.shape != (H, W):
         raise DataError(path, f"annotated depth is {raw.shape[1]}x{raw.shape[0]} pixels but the image is {W}x{H}")
+    return depth_from_png_values(raw)
+
+
+def depth_from_png_values(raw: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 KITTI depth PNG values -> float32 metres (value / 256; 0 = none)."""
     return raw.astype(np.float32) / np.float32(ANNOTATED_DEPTH_SCALE)
 
 
+def depth_to_png_values(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) metres (0 or non-finite = none) -> the uint16 values KITTI stores: ``round(depth * 256)``,
+    clipped to the PNG's range (256 m)."""
+    d = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.round(d * ANNOTATED_DEPTH_SCALE), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
 def write_annotated_depth(path: Path, depth_m: np.ndarray) -> None:
-    """Write ``depth_m`` (H, W metres, 0 or non-finite = none) as KITTI does: uint16 of
-    ``round(depth * 256)``, clipped to the PNG's range (256 m). For tests and converters."""
+    """Write ``depth_m`` (H, W metres, 0 or non-finite = none) as KITTI does
+    (:func:`depth_to_png_values`). For tests and converters."""
     import cv2
 
-    d = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    v = np.clip(np.round(d * ANNOTATED_DEPTH_SCALE), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+    v = depth_to_png_values(depth_m)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), v):
         raise DataError(path, "could not write the annotated-depth PNG")

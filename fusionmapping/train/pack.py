@@ -15,7 +15,8 @@ image decodes. A pack folder (format :data:`PACK_FORMAT`)::
                                           quality, or PNG), resized from the source with the training resize
                          i.mask.npy       (H, W) float32 3D-Mask depth, metres, 0 = unmasked (deflated)
                          i.depth.png      (H, W) uint16 sparse LiDAR depth, metres * 256 as KITTI stores
-                                          depth (0 = no point; at most 65535 / 256 = 255.996 m)
+                                          depth (:mod:`fusionmapping.data.kitti_depth`; 0 = no point,
+                                          at most 65535 / 256 = 255.996 m)
 
 A :class:`PackSequence` stands for the source sequence in training: the same length, frame numbers,
 layout and name (so the evaluation-only rules and the neighbour rule, :meth:`Sequence.neighbours`,
@@ -46,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from ..data.kitti_depth import depth_from_png_values
 from ..data.types import Calibration, Frame, Sequence
 from ..errors import ConfigError, DataError
 
@@ -55,8 +57,6 @@ PACK_FORMAT = 1
 """Version of the pack layout this code writes and reads (``pack.json``'s ``format_version``)."""
 MANIFEST = "pack.json"
 INDEX = "index.npz"
-DEPTH_SCALE = 256.0
-"""Sparse LiDAR depth PNG value per metre (KITTI's ``data_depth_annotated`` convention)."""
 POSE_KINDS = ("odometry", "gt")
 
 
@@ -316,7 +316,7 @@ class PackSequence(Sequence):
                 d = cv2.imdecode(np.frombuffer(z.read(names[2]), np.uint8), cv2.IMREAD_UNCHANGED)
                 if d is None or d.shape != (H, W) or d.dtype != np.uint16:
                     raise ValueError(f"{names[2]} does not decode to a {W}x{H} uint16 image")
-                out.lidar_depth_m = d.astype(np.float32) / np.float32(DEPTH_SCALE)
+                out.lidar_depth_m = depth_from_png_values(d)
         except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
             raise DataError(self.root / self.manifest["shards"][k]["file"],
                             f"frame {index}: {e}; the shard is damaged: pack the source again") from None

@@ -35,11 +35,11 @@ from typing import Any, Callable, Literal
 
 import numpy as np
 
+from ..data.kitti_depth import ANNOTATED_DEPTH_SCALE, depth_to_png_values
 from ..errors import ConfigError, DataError
 from ..io import atomic_write, atomic_write_json, check_output_dir
 from .datasets import LaserSource
 from .pack import (
-    DEPTH_SCALE,
     INDEX,
     MANIFEST,
     PACK_FORMAT,
@@ -166,12 +166,6 @@ def _encode(image_rgb: np.ndarray, fmt: str, quality: int) -> tuple[bytes, np.nd
     return buf.tobytes(), decoded
 
 
-def quantize_depth(depth_m: np.ndarray) -> np.ndarray:
-    """(H, W) float32 metres -> uint16 metres * 256 (KITTI's depth PNGs), rounded, clipped at 65535."""
-    q = np.round(np.asarray(depth_m, dtype=np.float32) * np.float32(DEPTH_SCALE))
-    return np.minimum(q, 65535).astype(np.uint16)
-
-
 def _member(name: str, deflate: bool) -> zipfile.ZipInfo:
     info = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
     info.compress_type = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
@@ -235,7 +229,7 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
         "height": config.height, "width": config.width, "image_format": config.image_format,
         "jpeg_quality": config.jpeg_quality if config.image_format == "jpeg" else None,
         "mask": mask_settings(config.laser, laser_config, mask_fn.mask_config),
-        "depth_png_scale": DEPTH_SCALE, "shard_frames": config.shard_frames, "fingerprint": fingerprint,
+        "depth_png_scale": ANNOTATED_DEPTH_SCALE, "shard_frames": config.shard_frames, "fingerprint": fingerprint,
         "frames": [int(i) for i in frames], "num_frames": n, "poses": sorted(poses),
         "left_out": left_out, "unreadable": unreadable, "complete": False,
         "shards": [{"file": shard_name(k), "frames": [int(i) for i in fs], "bytes": None, "sha256": None}
@@ -286,8 +280,10 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
                 mask = np.ascontiguousarray(mask_fn(frame, calib), dtype=np.float32)
                 buf = io.BytesIO()
                 np.save(buf, mask, allow_pickle=False)
-                ok, depth_png = cv2.imencode(".png", quantize_depth(sparse_lidar_depth(frame.points_velo, calib)),
+                ok, depth_png = cv2.imencode(".png", depth_to_png_values(sparse_lidar_depth(frame.points_velo, calib)),
                                              [cv2.IMWRITE_PNG_COMPRESSION, 9])
+                if not ok:
+                    raise DataError(out / shard["file"], f"frame {i}: OpenCV could not encode the sparse depth PNG")
                 names = member_names(i, config.image_format)
                 z.writestr(_member(names[0], False), encoded)
                 z.writestr(_member(names[1], True), buf.getvalue())
