@@ -155,7 +155,7 @@ class ViewerApp:
                                     store_points=cfg.store_points)
         self.model_gui = ModelTab(tabs, gui, self, variants=self.variants, default_variant=self.default_variant,
                                   refine=cfg.refine)
-        self.whatif_gui = WhatIfTab(tabs, gui, self, native_laser=cfg.laser_source == "native")
+        self.whatif_gui = WhatIfTab(tabs, gui, self)
         self.diagnostics_gui = DiagnosticsTab(tabs, gui, self)
         self.inspect_gui = InspectTab(tabs, gui)
         self.bookmarks_gui = BookmarksTab(tabs, gui, self)

@@ -97,6 +97,7 @@ def test_a_changed_setting_never_serves_a_stale_frame(app):
     table = app.whatif_gui.table.content
     assert "| previous | new | Δ |" in table and "3D-Mask pixels" in table
     assert app.whatif_gui.prev_mask.visible and app.whatif_gui.new_depth.visible
+    assert not app.whatif_gui.laser_note.visible        # a sliced scan: the laser height moves it
 
     # a third setting: the first (neither current nor previous) is dropped from the cache
     lower = replace(own, laser_height_m=0.6)

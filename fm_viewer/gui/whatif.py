@@ -40,6 +40,9 @@ SLIDERS: dict[str, tuple[str, float, float, float, str]] = {
 }
 """Sensor config field -> (label, min, max, step, hint) of its slider."""
 
+OWN_SCAN_SOURCES = ("native", "scanner")
+"""``LaserScan.source`` of a scan the frame brings (not sliced out of the 3D scan at the laser height)."""
+
 DELTA_ROWS: tuple[tuple[str, str, int], ...] = (
     ("mask_px", "3D-Mask pixels (%)", 2), ("points", "hat PL_t points", 0), ("abs_rel", "AbsRel", 3),
     ("rmse", "RMSE (m)", 2), ("delta1", "δ<1.25", 3), ("efs_hat", "EFS hat (m²)", 3), ("emd_hat", "EMD hat (m)", 3),
@@ -113,16 +116,15 @@ class _Debounce:
 
 
 class WhatIfTab:
-    def __init__(self, tabs: Any, gui: Any, app: Controller, *, native_laser: bool = False) -> None:
+    def __init__(self, tabs: Any, gui: Any, app: Controller) -> None:
         self._app = app
         self._syncing = False
         self._commit = _Debounce(COMMIT_AFTER_S, self._commit_now)
         with tabs.add_tab("What-if", viser.Icon.ADJUSTMENTS):
             self.intro = gui.add_markdown(
                 "A new platform's sensors: a change recomputes the current frame; A/B shows the previous "
-                "setting beside it." + ("\n\n_The laser is the native planar scan: its height is where the "
-                                       "scanner put it (the laser height slider moves sliced scans only)._"
-                                       if native_laser else ""))
+                "setting beside it.")
+            self.laser_note = gui.add_markdown("", visible=False)
             self.sliders: dict[str, Any] = {}
             for name, (label, lo, hi, step, hint) in SLIDERS.items():
                 h = gui.add_slider(label, min=lo, max=hi, step=step, initial_value=lo, hint=hint)
@@ -186,6 +188,12 @@ class WhatIfTab:
     # -- the A/B
     def show(self, bundle: FrameBundle, prev: FrameBundle | None, state: ViewerState) -> None:
         """The A/B of the current frame: new against previous (``prev``, None while it computes)."""
+        own_scan = bundle.scene.laser_source in OWN_SCAN_SOURCES
+        self.laser_note.visible = own_scan
+        if own_scan:
+            self.laser_note.content = (f"_L_t is the frame's own planar scan ({bundle.scene.laser_source}): the laser "
+                                       "height does not move it; where the platform states no ground height it "
+                                       "sets the ground the laser-only depth assumes (scan plane − height)._")
         on = state.comparing_sensor
         for h in (self.new_mask, self.prev_mask, self.new_depth, self.prev_depth):
             h.visible = on
