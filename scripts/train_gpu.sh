@@ -37,6 +37,7 @@ DEVICE=${DEVICE:-auto}
 BUDGET_S=${BUDGET_S:-390}
 PROBE_STEPS=${PROBE_STEPS:-40}
 MAX_STEPS=${MAX_STEPS:-20000}
+AVERAGE_EVERY=${AVERAGE_EVERY:-}      # empty: the recipe's --average-every (the mean from its first snapshot on)
 RECIPE=scripts/recipe
 [ -f "$FM_PACKS/sources.txt" ] || { echo "no development pack at $FM_PACKS/sources.txt: run scripts/pack_development.sh (or set PACKS)" >&2; exit 2; }
 args() { sed 's/#.*//' "$RECIPE/$1" | xargs; }    # a recipe file's flags
@@ -70,7 +71,8 @@ fi
 run="$OUT/depth-$FUSION"
 resume=(); [ -f "$run/checkpoints/last.pt" ] && resume=(--resume)      # an interrupted run continues
 t_train=$(date +%s)
-train "$STEPS" "$run" --checkpoint-every 500 "${resume[@]}" 2>&1 | tee -a "$OUT/train-depth-$FUSION.log"
+avg=(); [ -n "$AVERAGE_EVERY" ] && avg=(--average-every "$AVERAGE_EVERY")
+train "$STEPS" "$run" --checkpoint-every 500 "${avg[@]}" "${resume[@]}" 2>&1 | tee -a "$OUT/train-depth-$FUSION.log"
 t_done=$(date +%s)
 # shellcheck disable=SC2046
 "$PY" scripts/export_weights.py "$OUT" "$OUT/export" - $(args export.args) 2> >(grep -v '^skip:' >&2)
