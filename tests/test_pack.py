@@ -212,6 +212,15 @@ def _damage(kind: str, pack_dir: Path, source: Path) -> Path:
         shard = pack_dir / "shard-00000.zip"
         shard.write_bytes(shard.read_bytes()[:-100])
         return shard
+    if kind == "damaged shard":             # same size, a byte of every member's data flipped
+        import zipfile
+
+        for shard in pack_dir.glob("shard-*.zip"):
+            data = bytearray(shard.read_bytes())
+            for info in zipfile.ZipFile(shard).infolist():
+                data[info.header_offset + 30 + len(info.filename.encode()) + info.compress_size // 2] ^= 0xFF
+            shard.write_bytes(bytes(data))
+        return pack_dir / "shard-00000.zip"
     image = source / "sequences" / "00" / "image_2" / "000002.png"
     data = bytearray(image.read_bytes())
     data[-20] ^= 0xFF                       # same size, other content
@@ -219,7 +228,7 @@ def _damage(kind: str, pack_dir: Path, source: Path) -> Path:
     return image
 
 
-@pytest.mark.parametrize("kind", ["version", "resolution", "truncated shard", "changed source"])
+@pytest.mark.parametrize("kind", ["version", "resolution", "truncated shard", "damaged shard", "changed source"])
 def test_a_bad_pack_is_one_line_naming_the_file(synth_root, packs, tmp_path, capsys, kind):
     source = tmp_path / "src"
     shutil.copytree(synth_root, source)
@@ -228,6 +237,9 @@ def test_a_bad_pack_is_one_line_naming_the_file(synth_root, packs, tmp_path, cap
     extra = ("--width", "256") if kind == "resolution" else ()
     rc, err = _train_depth_cli(capsys, pack_dir, *extra)
     assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    if kind == "damaged shard":              # whichever shard the first batch reads from
+        assert f"{pack_dir}/shard-0000" in err and "damaged" in err, err
+        return
     assert str(named) in err, err
     assert {"version": "format version", "resolution": "64x192", "truncated shard": "truncated",
             "changed source": "changed since it was packed"}[kind] in err
