@@ -58,6 +58,21 @@ _PLAN_KEYS = ("format_version", "source", "source_root", "sequence", "layout", "
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)   # fixed member times: the same frames give the same shard bytes
 
 
+def _sparse_png_params() -> list[int]:
+    """OpenCV's PNG options for a sparse depth image: no row filter (a filter predicting from the
+    left or above turns each isolated point into two residuals; 11 % smaller on KITTI at 192 x 640),
+    deflate level 9. Any PNG reader decodes it the same."""
+    import cv2
+
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 9]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):          # OpenCV >= 4.11
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    return params
+
+
+_SPARSE_PNG = _sparse_png_params()
+
+
 @dataclass(frozen=True)
 class PackConfig:
     """Pack one training source at one network resolution (a compact, versioned sample store)."""
@@ -281,7 +296,7 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
                 buf = io.BytesIO()
                 np.save(buf, mask, allow_pickle=False)
                 ok, depth_png = cv2.imencode(".png", depth_to_png_values(sparse_lidar_depth(frame.points_velo, calib)),
-                                             [cv2.IMWRITE_PNG_COMPRESSION, 9])
+                                             _SPARSE_PNG)
                 if not ok:
                     raise DataError(out / shard["file"], f"frame {i}: OpenCV could not encode the sparse depth PNG")
                 names = member_names(i, config.image_format)
