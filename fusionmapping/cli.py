@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("fusionmapping.data.synth_cli", "Generate a synthetic sequence in KITTI odometry layout."),
     "odometry": ("fusionmapping.odometry.cli", "Run kiss-icp LiDAR odometry over a sequence (cached)."),
     "bench": ("fusionmapping.evaluation.bench", "Per-stage timings, printed as a table (or --json)."),
+    "bench-data": ("fusionmapping.train.bench_data", "The training data path against the model: samples/s, step time."),
     "pack": ("fusionmapping.train.pack_write", "Pack a training source at one network resolution (a sample store)."),
     "train-depth": ("fusionmapping.train.depth", "Train the depth network F_est (self-supervised)."),
     "train-refine": ("fusionmapping.train.refine", "Train the refinement network F_refine."),

@@ -494,6 +494,23 @@ class KittiSequence(Sequence):
             raise DataError(path, f"image is {size[0]}x{size[1]} but the sequence's images are "
                                   f"{calib.width}x{calib.height}")
 
+    def check_frame_files(self, index: int) -> None:
+        """:meth:`check_frame` judged from one ``stat`` per file, opening none: the scan's size
+        (missing, empty, not a multiple of 16 bytes) and the image's presence and size (missing,
+        empty). A truncated or corrupt image passes here and fails when it is read."""
+        problem = scan_problem(self._open(self.scan_files[index]))
+        if problem is not None:
+            raise problem
+        path = self._open(self.image_files[index])
+        try:
+            size = os.stat(path).st_size
+        except FileNotFoundError:
+            raise DataError(path, "image not found") from None
+        except OSError as e:
+            raise DataError(path, f"cannot read: {e.strerror or e}") from None
+        if size == 0:
+            raise DataError(path, "empty image file (0 bytes)")
+
     def _frame_extras(self, index: int) -> dict:
         """Subclass hook: extra Frame fields (ground truth of synthetic sequences)."""
         return {}

@@ -8,6 +8,11 @@ left with no readable frame at all is refused (:meth:`FrameSkips.require_some`).
 
 >>> ok, skipped = readable_frames(seq)              # cheap: stat + image headers, no decoding
 >>> ok, skipped = readable_frames(seq, decode=True)  # reads every frame (catches damaged pixels)
+>>> ok, skipped = readable_frames(seq, files_only=True)  # a stat per file: a training source opening
+
+Training opens its sources with ``files_only`` (a list of 20k frames must not read 20k images to
+open); an image found damaged when a sample reads it costs that sample, with one warning line
+(:class:`~fusionmapping.train.datasets.DepthDataset`).
 """
 
 from __future__ import annotations
@@ -23,16 +28,19 @@ from .types import Sequence
 log = logging.getLogger(__name__)
 
 
-def frame_problem(sequence: Sequence, index: int, *, decode: bool = False) -> str | None:
+def frame_problem(sequence: Sequence, index: int, *, decode: bool = False, files_only: bool = False) -> str | None:
     """One line saying why frame ``index`` cannot be read (the DataError's message, which names
     the file), or None when it can.
 
     ``decode=False`` checks without decoding (:meth:`Sequence.check_frame`: scan size, image
-    signature / header / IEND chunk / size); ``decode=True`` reads the whole frame.
+    signature / header / IEND chunk / size); ``decode=True`` reads the whole frame;
+    ``files_only=True`` opens no file (:meth:`Sequence.check_frame_files`: a ``stat`` per file).
     """
     try:
         if decode:
             sequence.load_frame(index)
+        elif files_only:
+            sequence.check_frame_files(index)
         else:
             sequence.check_frame(index)
     except DataError as e:
@@ -41,8 +49,9 @@ def frame_problem(sequence: Sequence, index: int, *, decode: bool = False) -> st
 
 
 def readable_frames(sequence: Sequence, indices: Iterable[int] | None = None, *,
-                    decode: bool = False) -> tuple[list[int], list[tuple[int, str]]]:
-    """Split ``indices`` (default: every frame) into the readable ones and the skipped ones.
+                    decode: bool = False, files_only: bool = False) -> tuple[list[int], list[tuple[int, str]]]:
+    """Split ``indices`` (default: every frame) into the readable ones and the skipped ones
+    (judged as :func:`frame_problem` does for ``decode`` / ``files_only``).
 
     Returns ``(ok, skipped)``: ``ok`` the readable frame indices in the given order; ``skipped``
     ``(index, reason)`` pairs, the reason one line naming the file and what is wrong with it.
@@ -51,7 +60,7 @@ def readable_frames(sequence: Sequence, indices: Iterable[int] | None = None, *,
     ok: list[int] = []
     skipped: list[tuple[int, str]] = []
     for i in (range(len(sequence)) if indices is None else indices):
-        problem = frame_problem(sequence, int(i), decode=decode)
+        problem = frame_problem(sequence, int(i), decode=decode, files_only=files_only)
         if problem is None:
             ok.append(int(i))
         else:

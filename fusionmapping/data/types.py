@@ -261,6 +261,13 @@ class Sequence(abc.ABC):
         fallback reads the frame."""
         self.load_frame(index)
 
+    def check_frame_files(self, index: int) -> None:
+        """The part of :meth:`check_frame` that opens no file (what a training source of tens of
+        thousands of frames checks when it opens; what only reading can show is found when the
+        frame is read). Readers with files on disk override this; this fallback is
+        :meth:`check_frame`."""
+        self.check_frame(index)
+
     def __getitem__(self, index: int) -> Frame:
         n = len(self)
         if not -n <= index < n:

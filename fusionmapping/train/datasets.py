@@ -38,6 +38,7 @@ from torch import Tensor
 
 from ..data.laser import GroundPlane, laser_config_for
 from ..data.laser_prior import laser_only_depth
+from ..data.readable import FrameSkips
 from ..data.types import Calibration, Frame, Sequence, describe_gaps, sequence_neighbours
 from ..errors import DataError
 from ..geometry import invert_T, project, transform_points
@@ -248,6 +249,8 @@ class DepthDataset(torch.utils.data.Dataset):
         self.sources = sources   # (n, S) int64 index of each frame's sources (-1: not in the folder)
         self.moving = moving
         self.cache: ByteLRU[_FrameTensors] = ByteLRU(cache_bytes, _FrameTensors.nbytes)
+        self.skips = FrameSkips("train", sequence.name)
+        """Frames found unreadable when a sample read them (this process), one warning line each."""
 
     def __len__(self) -> int:
         return len(self.targets)
@@ -256,7 +259,13 @@ class DepthDataset(torch.utils.data.Dataset):
         cached = self.cache.get(index)
         if cached is not None and (cached.is_target or not is_target):
             return cached
-        image, calib, mask, lidar = self._read(index, is_target)
+        try:
+            image, calib, mask, lidar = self._read(index, is_target)
+        except DataError as e:
+            if self.pack is not None:     # a damaged pack is refused as a whole (it names its file)
+                raise
+            self.skips.add(index, e)
+            raise _Unreadable(index) from None
         out = _FrameTensors(image=image, K=torch.from_numpy(calib.K.astype(np.float32)))
         if is_target:
             out.is_target = True
@@ -284,6 +293,25 @@ class DepthDataset(torch.utils.data.Dataset):
                 sparse_lidar_depth(frame.points_velo, calib) if want_lidar else None)
 
     def __getitem__(self, i: int) -> DepthBatch:
+        """Sample ``i``. A sample one of whose frames cannot be read (an image damaged inside: the
+        source opened with a ``stat`` per file, :func:`~fusionmapping.train.sources.development_frames`)
+        is replaced by the next sample whose frames all read, the frame skipped with one warning
+        line (:attr:`skips`): the replacement depends only on which frames are unreadable, so a
+        resumed run still sees the batches of an uninterrupted one."""
+        bad = set(self.skips.indices)
+        for k in range(len(self)):
+            j = (i + k) % len(self)
+            t = int(self.targets[j])
+            if t in bad or any(int(s) in bad for s in self.sources[t]):
+                continue
+            try:
+                return self._sample(j)
+            except _Unreadable as e:
+                bad.add(e.index)
+        raise DataError(getattr(self.sequence, "root", None), f"sequence {self.sequence.name!r}: no readable training "
+                                                              f"sample left ({self.skips.summary()})")
+
+    def _sample(self, i: int) -> DepthBatch:
         t = int(self.targets[i])
         target = self._frame_tensors(t, is_target=True)
         src = [int(j) for j in self.sources[t]]
@@ -304,6 +332,14 @@ class MixedDepthDataset(torch.utils.data.ConcatDataset):
         super().__init__(datasets)
         self.parts = datasets
         self.probabilities = probabilities
+
+
+class _Unreadable(Exception):
+    """Frame ``index`` could not be read (already recorded in :attr:`DepthDataset.skips`)."""
+
+    def __init__(self, index: int):
+        super().__init__(index)
+        self.index = index
 
 
 @dataclass

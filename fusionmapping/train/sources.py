@@ -19,7 +19,9 @@ frame range counts frames of the sequence it was packed from, as that source's r
 
 Frames that are for evaluation only (:mod:`fusionmapping.data.splits`) never reach training: a
 source whose explicit range covers one is refused, a source without a range leaves them out.
-Unreadable frames (:mod:`fusionmapping.data.readable`) are left out with one warning line each.
+Unreadable frames (:mod:`fusionmapping.data.readable`) are left out with one warning line each: those a
+``stat`` shows (a missing, empty or truncated scan, a missing or empty image) when the source opens,
+an image damaged inside when a sample reads it.
 """
 
 from __future__ import annotations
@@ -143,11 +145,14 @@ def open_spec_sequence(spec: SourceSpec) -> Sequence:
     raise ConfigError(f"source {spec}: {spec.kind} sources are not readable by this version")
 
 
-def development_frames(spec: SourceSpec) -> tuple[Sequence, np.ndarray, dict[str, int]]:
+def development_frames(spec: SourceSpec, *, files_only: bool = False) -> tuple[Sequence, np.ndarray, dict[str, int]]:
     """Open a source's sequence and choose the frames training (or a study of development frames)
     may use: ``(sequence, (n,) int64 frame indices, why frames of the range were left out -> how
     many)``. Evaluation-only frames refuse an explicit range and are left out of an open one;
-    unreadable frames are left out with one warning line each."""
+    unreadable frames are left out with one warning line each. ``files_only``: judge readability
+    from one ``stat`` per file, opening none (:meth:`Sequence.check_frame_files`; training opens its
+    sources so, so that a list of 20k frames opens without reading 20k images: a damaged image
+    then costs its sample when it is read, :class:`~fusionmapping.train.datasets.DepthDataset`)."""
     from ..data.readable import FrameSkips, readable_frames
     from ..data.selection import parse_frames
     from ..data.splits import evaluation_only
@@ -169,7 +174,7 @@ def development_frames(spec: SourceSpec) -> tuple[Sequence, np.ndarray, dict[str
                               f"({why}); choose a range of development frames")
         left_out[why] = int(len(hit))
         frames = frames[~eval_only[frames]]
-    ok, unreadable = readable_frames(sequence, frames)
+    ok, unreadable = readable_frames(sequence, frames, files_only=files_only)
     if unreadable:
         FrameSkips("train", sequence.name).extend(unreadable)  # one warning line each
         left_out["unreadable"] = len(unreadable)
@@ -184,7 +189,7 @@ def open_source(spec: SourceSpec, poses: Literal["odometry", "gt"]) -> TrainingS
     (:func:`development_frames`)."""
     from .common import camera_poses
 
-    sequence, frames, left_out = development_frames(spec)
+    sequence, frames, left_out = development_frames(spec, files_only=True)
     # a pack stores the poses of its source (kiss-icp's and the ground truth), computed when packing
     poses_world_cam2 = sequence.camera_poses(poses) if spec.kind == "pack" else camera_poses(sequence, poses)
     return TrainingSource(spec=spec, sequence=sequence, poses_world_cam2=poses_world_cam2,
