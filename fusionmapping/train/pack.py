@@ -112,7 +112,14 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     if version != PACK_FORMAT:
         raise DataError(path, f"pack format version {version}, this version reads version {PACK_FORMAT}: "
                               f"pack the source again (fusionmapping pack --source {manifest.get('source', 'SPEC')} ...)")
+    missing = [k for k in _MANIFEST_FIELDS if k not in manifest]
+    if missing:
+        raise DataError(path, f"the pack manifest lacks {', '.join(missing)}: pack the source again")
     return manifest
+
+
+_MANIFEST_FIELDS = ("source", "source_root", "sequence", "layout", "is_continuous", "height", "width", "image_format",
+                    "mask", "frames", "shards", "complete")
 
 
 class PackSequence(Sequence):
