@@ -309,3 +309,18 @@ def test_the_pack_command_refuses_in_one_line(synth_root, packs, tmp_path, capsy
                    "192", "--out", str(tmp_path / "p"), "--no-progress", "--no-odometry"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and says in err, err
+
+
+def test_dataloader_workers_read_a_pack_as_the_main_process_does(synth_root, packs):
+    """Each worker process opens its own shard handles (a zip file offset shared across a fork would
+    mix reads): two workers give the batches one process gives."""
+    from fusionmapping.train.datasets import collate_depth
+
+    _, packed = _datasets(synth_root, packs["jpeg"])
+    packed[0]                                         # the main process has shards open before the fork
+
+    def batches(workers: int) -> list:
+        loader = torch.utils.data.DataLoader(packed, batch_size=2, num_workers=workers, collate_fn=collate_depth)
+        return [(b.index.tolist(), b.image.sum().item(), b.lidar_depth_m.sum().item()) for b in loader]
+
+    assert batches(2) == batches(0)
