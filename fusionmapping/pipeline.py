@@ -70,7 +70,7 @@ from .evaluation.diagnostics import DiagnosticsConfig, band_score, crop_map_to_v
 from .evaluation.metrics import METRIC_NAMES, CloudEvalConfig, cloud_metrics, depth_metrics, project_lidar_depth
 from .geometry import backproject_pixels, transform_points
 from .knn import KnnIndex
-from .odometry.kiss import OdometryConfig, load_or_run_odometry
+from .odometry.kiss import OdometryConfig, load_or_run_odometry, recorded_poses
 from .result import FrameMetrics, FusionResult
 
 logger = logging.getLogger(__name__)
@@ -111,7 +111,8 @@ class PipelineConfig:
     refine: bool = True
     """Run F_refine when a refine checkpoint is loaded."""
     pose_source: Literal["odometry", "ground-truth"] = "odometry"
-    """Poses for Map_t: kiss-icp LiDAR odometry (the paper's LO module) or the sequence's GT."""
+    """Poses for Map_t: kiss-icp LiDAR odometry (the paper's LO module; a bag's own tf odometry
+    where it has one, :func:`~fusionmapping.odometry.kiss.recorded_poses`) or the sequence's GT."""
     odometry: OdometryConfig = OdometryConfig()
     """kiss-icp settings (results are cached on disk per sequence and config)."""
     local_map: LocalMapConfig = LocalMapConfig()
@@ -381,8 +382,12 @@ class Pipeline:
                 note = "no ground-truth poses for this sequence" + (f" ({why})" if why else "") + ": no Map_t"
         else:
             try:
-                poses = load_or_run_odometry(sequence, self.config.odometry).poses_world_velo
-                source = "kiss-icp"
+                own = recorded_poses(sequence)   # a bag's tf odometry comes before kiss-icp (odometry_poses)
+                if own is not None:
+                    poses, source = own
+                else:
+                    poses = load_or_run_odometry(sequence, self.config.odometry).poses_world_velo
+                    source = "kiss-icp"
             except (DataError, OSError) as e:   # unreadable or unsuitable data: no Map_t, a note
                 note = f"LiDAR odometry failed ({type(e).__name__}: {e}): no Map_t"
                 logger.warning(note)
@@ -390,6 +395,10 @@ class Pipeline:
         return self._poses[key]
 
     def local_map(self, sequence: Sequence, index: int, notes: list[str]) -> LocalMap | None:
+        if not getattr(sequence, "has_lidar", True):   # a bag with a camera and a planar laser only
+            notes.append("no 3D LiDAR (PointCloud2) in this sequence: no Map_t, so no per-point errors, "
+                         "labels or 3D metrics")
+            return None
         poses, source, note = self.poses_world_velo(sequence)
         if poses is None:
             notes.append(note or "no poses: no Map_t")

@@ -121,7 +121,7 @@ def test_laserscan_is_l_t_mounted_where_tf_says(indoor_bag):
     assert (res.mask.depth_m > 0).sum() > 0.05 * native.size
     agree = ((res.mask.depth_m > 0) == (native > 0)).mean()
     assert agree > 0.995
-    assert any("odometry" in n and "no 3D LiDAR" in n for n in res.notes)   # no Map_t, said in one note
+    assert sum("no 3D LiDAR" in n for n in res.notes) == 1   # no Map_t, said in one note
 
 
 def test_tf_odometry_gives_the_poses(indoor_bag):
@@ -129,6 +129,16 @@ def test_tf_odometry_gives_the_poses(indoor_bag):
     bag = open_sequence(path)
     assert bag.poses_source == "tf odom -> base_link"
     np.testing.assert_allclose(bag.poses_world_velo, seq.poses_world_velo, atol=1e-9)
+
+
+def test_tf_poses_come_before_kiss_icp(synth_sequence, tmp_path):
+    from fusionmapping.pipeline import Pipeline
+
+    seq = _synth(synth_sequence, "urban", 3)
+    path = write_bag(tmp_path / "odom.bag", sequence_content(seq, range(3), odom=True, ground_z_m=_ground(seq)), "ros1")
+    poses, source, note = Pipeline.laser_only().poses_world_velo(open_sequence(path))
+    assert source == "tf odom -> base_link" and note is None
+    np.testing.assert_allclose(poses, seq.poses_world_velo[:3], atol=1e-9)
 
 
 def test_commands_without_a_lidar_say_so_in_one_line(indoor_bag, capsys):

@@ -53,7 +53,12 @@ def bag_path(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def app(bag_path, tmp_path_factory):
-    os.environ.setdefault("FM_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FM_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        yield from _app(bag_path, tmp_path_factory)
+
+
+def _app(bag_path, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bag_app")
     a = ViewerApp(AppConfig(port=free_port(), variant="ef2", checkpoints=tiny_checkpoints(tmp_path_factory.getbasetemp()),
                             max_points=15_000, bookmarks=tmp / "bookmarks.json", sessions_dir=tmp / "sessions"))

@@ -152,6 +152,12 @@ class BagSequence(Sequence):
         return None if self._poses is None else self._poses.copy()
 
     @property
+    def recorded_poses_world_velo(self) -> np.ndarray | None:
+        """tf's poses, which Map_t and training take instead of kiss-icp's where the bag has them
+        (:func:`fusionmapping.odometry.kiss.odometry_poses`)."""
+        return self.poses_world_velo
+
+    @property
     def has_lidar(self) -> bool:
         """Whether the bag has a 3D LiDAR (PointCloud2) topic: Map_t, LiDAR metrics and kiss-icp need one."""
         return self.index.lidar is not None

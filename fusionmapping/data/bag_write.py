@@ -177,7 +177,7 @@ def write_bag(path: Path, content: BagContent, fmt: str) -> Path:
     ts = _store(fmt)
     m = _Msgs(ts, fmt == "ros1")
     msgs = _messages(content, m)
-    folder = path.with_suffix("") if fmt == "mcap" else path
+    folder = path.parent / f".{path.name}.rosbag2" if fmt == "mcap" else path   # a lone MCAP: written as a folder first
     if fmt == "ros1":
         writer = Writer1(path)
     else:

@@ -370,3 +370,23 @@ def load_or_run_odometry(sequence: Sequence, config: OdometryConfig | None = Non
             logger.warning("odometry: could not write the cache %s (%s)", path, e)
     return OdometryResult(poses, poses @ T_velo_cam2[None], times, cached=False, key=key or "",
                           config=config, cache_path=path, skipped=list(skips.skipped), runs=runs)
+
+
+def recorded_poses(sequence: Sequence) -> tuple[np.ndarray, str] | None:
+    """``(poses_world_velo (N, 4, 4), source)`` of the platform's own recorded odometry (a bag's tf
+    ``map``/``odom`` -> base, :attr:`~fusionmapping.data.bag.BagSequence.recorded_poses_world_velo`),
+    or None. The one rule of :func:`odometry_poses`: these come before kiss-icp."""
+    own = getattr(sequence, "recorded_poses_world_velo", None)
+    if own is None:
+        return None
+    return np.asarray(own, dtype=np.float64), str(getattr(sequence, "poses_source", None) or "recorded")
+
+
+def odometry_poses(sequence: Sequence, config: OdometryConfig | None = None) -> tuple[np.ndarray, str]:
+    """The LiDAR-frame poses O_t that Map_t and training use: ``(poses_world_velo (N, 4, 4), source)``:
+    the platform's recorded odometry where the sequence has one (:func:`recorded_poses`), else
+    kiss-icp on its LiDAR (:func:`load_or_run_odometry`; a one-line DataError without one)."""
+    own = recorded_poses(sequence)
+    if own is not None:
+        return own
+    return load_or_run_odometry(sequence, config).poses_world_velo, "kiss-icp"

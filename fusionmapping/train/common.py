@@ -148,9 +148,10 @@ def camera_poses(sequence, source: Literal["odometry", "gt"]) -> np.ndarray:
 
         poses_velo = ground_truth_poses(sequence, "use --poses odometry")   # one line naming why
         return np.asarray(poses_velo, dtype=np.float64) @ sequence.calib.T_velo_cam2
-    from ..odometry.kiss import OdometryConfig, load_or_run_odometry
+    from ..odometry.kiss import OdometryConfig, odometry_poses
 
-    return np.asarray(load_or_run_odometry(sequence, OdometryConfig()).poses_world_cam2, dtype=np.float64)
+    poses_velo, _ = odometry_poses(sequence, OdometryConfig())   # kiss-icp, or a bag's own tf odometry
+    return poses_velo @ sequence.calib.T_velo_cam2
 
 
 @functools.lru_cache(maxsize=8)

@@ -239,6 +239,10 @@ def prepare_frames(config: TrainRefineConfig, depth_net, sequence, poses_world_v
     """hat PL_t (frozen F_est), features and Map_t of each training frame."""
     from ..pipeline import Pipeline, PipelineConfig, backproject_depth
 
+    if not getattr(sequence, "has_lidar", True):   # a bag with a camera and a planar laser only
+        raise DataError(getattr(sequence, "root", None), f"sequence {sequence.name!r} has no 3D LiDAR (PointCloud2) "
+                                                         "topic: F_refine trains against Map_t, which needs one")
+
     pipe = Pipeline(depth_net, None, config=PipelineConfig(laser_source=config.data.laser,
                                                            max_depth_m=config.max_depth_m,
                                                            stride=config.stride))
