@@ -238,6 +238,29 @@ def test_truncated_bag(fmt, synth_sequence, tmp_path, capsys):
     assert str(path) in line and ("truncated" in line or "not a readable bag" in line)
 
 
+def test_viewer_refuses_a_bad_bag_in_one_line(synth_sequence, tmp_path, capsys):
+    from fm_viewer.cli import main as viewer_main
+
+    seq = _synth(synth_sequence, "urban", 2)
+    c = sequence_content(seq, range(2), ground_z_m=_ground(seq))
+    c.extra = [("/camera2/image_raw", "image")]
+    path = write_bag(tmp_path / "two_cameras.bag", c, "ros1")
+    rc = viewer_main(["--bag", str(path), "--port", "0"])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("error")]
+    assert rc == 2 and len(lines) == 1 and str(path) in lines[0] and "/camera2/image_raw" in lines[0], err
+
+
+def test_a_bag_sequence_pickles_for_dataloader_workers(synth_sequence, tmp_path):
+    import pickle
+
+    seq = _synth(synth_sequence, "urban", 2)
+    path = write_bag(tmp_path / "p.mcap", sequence_content(seq, range(2), ground_z_m=_ground(seq)), "mcap")
+    bag = open_sequence(path)
+    again = pickle.loads(pickle.dumps(bag))
+    np.testing.assert_array_equal(again[1].points_velo, bag[1].points_velo)
+
+
 def test_not_a_bag(tmp_path, capsys):
     p = tmp_path / "notes.txt"
     p.write_text("hello")
