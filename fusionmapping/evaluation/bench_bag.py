@@ -5,7 +5,9 @@ The bench's frame and its two neighbours are written into a ROS 1 bag and an MCA
 (:mod:`fusionmapping.data.bag_write`: raw rgb8 images, float32 PointCloud2, tf_static) in a
 temporary folder; ``frame_read_folder`` reads the frame from the sequence's own files (PNG decode +
 scan), ``frame_read_bag_ros1`` / ``frame_read_bag_mcap`` from the bags (seek by log time,
-deserialise, decode), each a whole :class:`~fusionmapping.data.types.Frame`. ``bag_open_1000``
+deserialise, decode), ``frame_read_bag_mcap_png`` from an MCAP whose images are PNG
+(``CompressedImage``, decoded as the folder's PNGs are), each a whole
+:class:`~fusionmapping.data.types.Frame`. ``bag_open_1000``
 opens a bag of 1,000 camera frames (the frame's image at a quarter of its size, 2,000-point clouds,
 tf at every frame) with its index in the cache: what opening a long recording costs after the
 first time.
@@ -31,18 +33,19 @@ def _workdir(ctx: BenchContext) -> Path:
     return Path(tmp.name)
 
 
-def _bag(ctx: BenchContext, fmt: str) -> tuple[object, int]:
-    """(opened bag of frames i-1..i+1, the bench frame's index in it)."""
+def _bag(ctx: BenchContext, fmt: str, compressed: bool = False) -> tuple[object, int]:
+    """(opened bag of frames i-1..i+1, the bench frame's index in it); ``compressed``: PNG CompressedImage."""
     def make():
         seq, i = ctx.sequence, ctx.frame_index
         frames = [j for j in (i - 1, i, i + 1) if 0 <= j < len(seq)]
         g = laser_config_for(seq)
         scan = ctx.frame().gt_laser is not None
-        content = sequence_content(seq, frames, lidar=len(ctx.frame().points_velo) > 0, scan=scan,
+        content = sequence_content(seq, frames, lidar=len(ctx.frame().points_velo) > 0, scan=scan, compressed=compressed,
                                    ground_z_m=float(g.ground_z_velo_m or 0.0), ground_slope=g.ground_slope_velo)
-        path = write_bag(_workdir(ctx) / ("frames.bag" if fmt == "ros1" else "frames.mcap"), content, fmt)
+        name = ("frames_png" if compressed else "frames") + (".bag" if fmt == "ros1" else ".mcap")
+        path = write_bag(_workdir(ctx) / name, content, fmt)
         return open_bag(path), frames.index(i)
-    return ctx.memo(f"bag_{fmt}", make)
+    return ctx.memo(f"bag_{fmt}_{compressed}", make)
 
 
 def _read_folder(ctx: BenchContext):
@@ -50,9 +53,9 @@ def _read_folder(ctx: BenchContext):
     return lambda: seq.load_frame(i)
 
 
-def _read_bag(fmt: str):
+def _read_bag(fmt: str, compressed: bool = False):
     def setup(ctx: BenchContext):
-        bag, k = _bag(ctx, fmt)
+        bag, k = _bag(ctx, fmt, compressed)
         return lambda: bag.load_frame(k)
     return setup
 
@@ -88,6 +91,8 @@ def bench_stages() -> list[dict]:
              description="the same frame from a ROS 1 bag (raw rgb8 image, PointCloud2): seek, deserialise, decode"),
         dict(name="frame_read_bag_mcap", setup=_read_bag("mcap"), unit="frame",
              description="the same from an MCAP file"),
+        dict(name="frame_read_bag_mcap_png", setup=_read_bag("mcap", compressed=True), unit="frame",
+             description="the same from an MCAP file whose images are PNG CompressedImage (decoded as the folder's are)"),
         dict(name="bag_open_1000", setup=_open_long, unit="open", max_repeats=5,
              description=f"open a {OPEN_FRAMES}-frame MCAP bag whose index is cached (topics, tf, sync, poses)"),
     ]
