@@ -179,6 +179,9 @@ def main(argv: list[str] | None = None, prog: str = "fusionmapping figures") -> 
         parse_variant(v)
     sensor = load_sensor_config(cfg.sensor_config) if cfg.sensor_config is not None else None
     seq = open_selected(cfg)
+    if not getattr(seq, "has_lidar", True):   # a bag with a camera and a planar laser only
+        print(f"note: {seq.name} has no 3D LiDAR (PointCloud2) topic: the figures' LiDAR and Map_t layers are empty",
+              file=sys.stderr)
     frames = parse_frames(cfg.frames, len(seq))
     check_output_dir(cfg.out, need_bytes=_estimated_bytes(len(frames), len(cfg.variants), cfg.formats),
                      what="figures folder")
