@@ -48,3 +48,20 @@ def test_the_dataset_cache_stays_within_its_bytes(synth_small):
         sample = ds[i]
         assert 0 < ds.cache.nbytes <= budget
         assert torch.equal(sample.image, full[i].image)
+
+
+def test_the_sources_of_a_run_share_one_cache_budget(synth_small):
+    """Two sources (a MixedDepthDataset) hold at most one budget between them, not one each."""
+    from fusionmapping.data import open_sequence
+    from fusionmapping.train.datasets import DepthDataset, MixedDepthDataset
+
+    root, seq_id = synth_small
+    seq = open_sequence(root, seq_id)
+    poses = np.tile(np.eye(4), (len(seq), 1, 1))
+    poses[:, 0, 3] = np.arange(len(seq))
+    parts = [DepthDataset(seq, poses, height=64, width=192, cache_bytes=200_000) for _ in range(2)]
+    mixed = MixedDepthDataset(parts)
+    for i in range(len(mixed)):
+        mixed[i]
+        assert parts[0].cache.nbytes == parts[1].cache.nbytes <= 200_000
+    assert parts[0].cache.get(int(parts[0].targets[-1])) is not parts[1].cache.get(int(parts[1].targets[-1]))

@@ -5,7 +5,8 @@ neighbours' samples). An entry count is no bound on memory: a frame's tensors ta
 96 x 320 and 1.8 MB at 192 x 640 (image, 3D-Mask, LiDAR depth, prior), and a DataLoader holds one
 cache per worker process. :class:`ByteLRU` evicts the least recently used entries until the
 values it holds total at most ``max_bytes``, so a run's memory stops growing once the cache is
-full, whatever the resolution or the number of frames.
+full, whatever the resolution or the number of frames. Several datasets (the sources of one run)
+share one budget through :meth:`ByteLRU.view`.
 """
 
 from __future__ import annotations
@@ -66,3 +67,33 @@ class ByteLRU(Generic[V]):
     def clear(self) -> None:
         self._items.clear()
         self.nbytes = 0
+
+    def view(self, prefix: Hashable) -> "ByteLRUView[V]":
+        """The same cache and budget seen through keys ``(prefix, key)``: one per dataset of a
+        run's several sources, so that together they hold at most ``max_bytes``."""
+        return ByteLRUView(self, prefix)
+
+
+class ByteLRUView(Generic[V]):
+    """A :class:`ByteLRU` whose keys are prefixed (:meth:`ByteLRU.view`); budget and bytes are
+    those of the whole shared cache."""
+
+    def __init__(self, cache: ByteLRU[V], prefix: Hashable):
+        self.shared, self.prefix = cache, prefix
+
+    @property
+    def max_bytes(self) -> int:
+        return self.shared.max_bytes
+
+    @property
+    def nbytes(self) -> int:
+        return self.shared.nbytes
+
+    def get(self, key: Hashable) -> V | None:
+        return self.shared.get((self.prefix, key))
+
+    def put(self, key: Hashable, value: V) -> None:
+        self.shared.put((self.prefix, key), value)
+
+    def resize(self, max_bytes: int) -> None:
+        self.shared.resize(max_bytes)

@@ -43,7 +43,7 @@ from ..data.types import Calibration, Frame, Sequence, describe_gaps, sequence_n
 from ..errors import DataError
 from ..geometry import invert_T, project, transform_points
 from ..models.inputs import resize_image, to_unit_float
-from .byte_cache import ByteLRU
+from .byte_cache import ByteLRU, ByteLRUView
 from .pack import PackSequence, mask_settings
 
 logger = logging.getLogger(__name__)
@@ -171,7 +171,8 @@ class DepthDataset(torch.utils.data.Dataset):
         cache_bytes: keep the tensors of recently used frames in memory up to this many bytes
             (each frame serves as target and as source; 0 disables the cache): a bound on memory
             whatever the resolution or the number of frames (:mod:`fusionmapping.train.byte_cache`;
-            one cache per process, so per DataLoader worker). A 192 x 640 target frame costs
+            one cache per process, so per DataLoader worker; the sources of a
+            :class:`MixedDepthDataset` share one). A 192 x 640 target frame costs
             1.8 MB, a source frame 0.37 MB.
     """
 
@@ -248,7 +249,7 @@ class DepthDataset(torch.utils.data.Dataset):
         self.targets = targets
         self.sources = sources   # (n, S) int64 index of each frame's sources (-1: not in the folder)
         self.moving = moving
-        self.cache: ByteLRU[_FrameTensors] = ByteLRU(cache_bytes, _FrameTensors.nbytes)
+        self.cache: ByteLRU[_FrameTensors] | ByteLRUView[_FrameTensors] = ByteLRU(cache_bytes, _FrameTensors.nbytes)
         self.skips = FrameSkips("train", sequence.name)
         """Frames found unreadable when a sample read them (this process), one warning line each."""
 
@@ -332,6 +333,10 @@ class MixedDepthDataset(torch.utils.data.ConcatDataset):
         super().__init__(datasets)
         self.parts = datasets
         self.probabilities = probabilities
+        # one frame cache for all parts: the run's memory bound is one budget, not one per source
+        shared = ByteLRU(max(d.cache.max_bytes for d in datasets), _FrameTensors.nbytes)
+        for k, d in enumerate(datasets):
+            d.cache = shared.view(k)
 
 
 class _Unreadable(Exception):
