@@ -22,6 +22,7 @@ HEIGHT=${HEIGHT:-192}
 WIDTH=${WIDTH:-640}
 PACKS=${PACKS:-$CACHE/packs-${HEIGHT}x${WIDTH}}
 QUALITY=${JPEG_QUALITY:-92}
+SYNTH=${SYNTH:-$WORK/urban_s1:00}      # the synthetic source (a range, e.g. $WORK/urban_s1:00:0:100, packs fewer frames)
 export FM_KITTI_REAL=${FM_KITTI_REAL:-$(cd .. && pwd)/shared/kitti-real}
 export FM_KITTI_MORE=${FM_KITTI_MORE:-$CACHE/kitti-more}
 DRIVES=fusionmapping/configs/kitti_development.txt
@@ -39,7 +40,7 @@ while read -r line; do
   pack "$src" "$name"
   list+=$'\n'"pack:\$FM_PACKS/$name"
 done < "$DRIVES"
-pack "$WORK/urban_s1:00" synth-urban_s1
+pack "$SYNTH" synth-urban_s1
 list+=$'\n'"pack:\$FM_PACKS/synth-urban_s1@0.5"      # the weight train_weights.sh gives it
 printf '%s\n' "$list" > "$PACKS/sources.txt"
 "$PY" -c "from fusionmapping.models.pretrained import mobilenetv2_imagenet_weights as w; import shutil, sys; shutil.copyfile(w(), sys.argv[1])" \
