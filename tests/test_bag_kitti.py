@@ -120,9 +120,10 @@ def test_eval_table_matches_the_kitti_reader(kitti_bags):
 
     raw, bags, calib_file = kitti_bags
     frames = "5:7"
-    ref = _numbers(evaluate(EvalConfig(data_root=raw, sequence=DRIVE, frames=frames, progress=False)))
+    emd = dict(emd_points=256, emd_draws=1)   # the exact EMD on 1024 points is most of the run's time
+    ref = _numbers(evaluate(EvalConfig(data_root=raw, sequence=DRIVE, frames=frames, progress=False, **emd)))
     exact = _numbers(evaluate(EvalConfig(source=f"bag:{bags['ros1']}:{frames}", bag_calib=calib_file,
-                                         kitti_lidar=True, progress=False)))
+                                         kitti_lidar=True, progress=False, **emd)))
     assert not _differ(ref, exact, 1e-6)
     assert sum(1 for k, v in ref.items() if isinstance(v, float) and "metrics_2d" in k and not math.isnan(v)) > 50
     tf_only = _numbers(evaluate(EvalConfig(source=f"bag:{bags['mcap']}:{frames}", kitti_lidar=True, no_emd=True,
