@@ -189,7 +189,7 @@ def _error_line(args, capsys) -> str:
 def test_several_candidate_topics(synth_sequence, tmp_path, capsys):
     seq = _synth(synth_sequence, "urban", 2)
     c = sequence_content(seq, range(2), ground_z_m=_ground(seq))
-    c.extra = [("/camera2/image_raw", "image"), ("/ouster/points", "cloud")]
+    c.extra = [("/camera2/image_raw", "image"), ("/ouster/points", "cloud"), ("/camera2/camera_info", "camera_info")]
     path = write_bag(tmp_path / "many.mcap", c, "mcap")
     line = _error_line(["info", "--bag", str(path)], capsys)
     assert str(path) in line and "/camera/image_raw" in line and "/camera2/image_raw" in line and "--image-topic" in line
@@ -197,7 +197,8 @@ def test_several_candidate_topics(synth_sequence, tmp_path, capsys):
     assert "/ouster/points" in line and "/velodyne_points" in line and "--lidar-topic" in line
     rc, out, _ = _run(["info", "--bag", str(path), "--image-topic", "/camera/image_raw",
                        "--lidar-topic", "/velodyne_points", "--json"], capsys)
-    assert rc == 0 and json.loads(out)["bag_topics"]["lidar"] == "/velodyne_points"
+    topics = json.loads(out)["bag_topics"]
+    assert rc == 0 and topics["lidar"] == "/velodyne_points" and topics["camera_info"] == "/camera/camera_info"
     line = _error_line(["info", "--bag", str(path), "--image-topic", "/nope"], capsys)
     assert "/nope" in line and "no such topic" in line
 

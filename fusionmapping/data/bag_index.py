@@ -152,7 +152,7 @@ def topics_by_type(reader) -> dict[str, str]:
 
 
 def _pick(path: Path, topics: dict[str, str], types: tuple[str, ...], flag: str, what: str, wanted: str | None,
-          *, required: bool, prefer: str | None = None) -> str | None:
+          *, required: bool, prefer: tuple[str, ...] = ()) -> str | None:
     """The topic ``wanted`` names (checked to exist and be of ``types``), else the one topic of
     those types, else None (not required) or a one-line DataError listing the candidates."""
     short = " or ".join(t.replace("/msg/", "/") for t in types)
@@ -165,8 +165,9 @@ def _pick(path: Path, topics: dict[str, str], types: tuple[str, ...], flag: str,
             raise DataError(path, f"{flag} {wanted}: topic {wanted} is {topics[wanted]}, not {short}")
         return wanted
     found = [t for t, ty in topics.items() if ty in types]
-    if prefer is not None and prefer in found:
-        return prefer
+    for p in prefer:
+        if p in found:
+            return p
     if len(found) == 1:
         return found[0]
     if len(found) > 1:
@@ -180,9 +181,11 @@ def _pick(path: Path, topics: dict[str, str], types: tuple[str, ...], flag: str,
 def choose_topics(path: Path, topics: dict[str, str], options: BagOptions) -> dict[str, str | None]:
     """``{"image", "camera_info", "laser", "lidar"} -> topic`` (None: absent) for ``options``."""
     image = _pick(path, topics, IMAGE_TYPES, "--image-topic", "camera image", options.image_topic, required=True)
-    ns = image.rsplit("/", 1)[0] if "/" in image.strip("/") else ""
+    # the CameraInfo beside the image (/cam/image_raw -> /cam/camera_info; .../image_raw/compressed -> the same)
+    parts = image.strip("/").split("/")
+    beside = tuple("/" + "/".join(parts[:k] + ["camera_info"]) for k in range(len(parts) - 1, -1, -1))
     info = _pick(path, topics, (CAMERA_INFO_TYPE,), "--camera-info-topic", "CameraInfo", options.camera_info_topic,
-                 required=False, prefer=f"{ns}/camera_info")
+                 required=False, prefer=beside)
     laser = _pick(path, topics, (SCAN_TYPE,), "--laser-topic", "LaserScan", options.laser_topic, required=False)
     lidar = _pick(path, topics, (CLOUD_TYPE,), "--lidar-topic", "PointCloud2", options.lidar_topic, required=False)
     return {"image": image, "camera_info": info, "laser": laser, "lidar": lidar}
