@@ -161,6 +161,13 @@ def test_resume_takes_every_option_left_out_from_the_saved_config(tmp_path):
     assert parse("--run-dir", str(run), "--resume", "--source", "/e:00").data.source == ("/e:00",)
     assert parse("--run-dir", str(run), "--resume", "--lr", "1e-3").lr == 1e-3   # refused later by open_run
     assert parse("--run-dir", str(tmp_path / "none"), "--resume").lr == TrainDepthConfig().lr
+    # an option valid only beside a saved one: --confidence-weight needs the run's --prior confidence
+    with_prior = dataclasses.replace(started, model=dataclasses.replace(started.model, prior="confidence"),
+                                     loss=DepthLossConfig(lidar_weight=1.0))
+    (run / RUN_CONFIG).write_text(json.dumps(jsonable(dataclasses.asdict(with_prior))))
+    assert parse(f"--run-dir={run}", "--resume", "--confidence-weight", "1").loss.confidence_weight == 1.0
+    with pytest.raises(ConfigError, match="--confidence-weight"):
+        parse("--run-dir", str(run), "--confidence-weight", "1")        # without --resume: the defaults
     (run / RUN_CONFIG).write_text(json.dumps({"batch_size": 2, "model": "ef1"}))
     with pytest.raises(ConfigError, match=r"config\.json: field 'model'"):
         parse("--run-dir", str(run), "--resume")

@@ -238,13 +238,14 @@ def parse_train_cli(cls: type, argv: list[str], prog: str, default_run_dir: Call
     options (tyro's append action, ``--source``) would add to a default rather than replace it:
     they start empty and take the saved value only when none is given."""
     flags = (tyro.conf.OmitArgPrefixes,)
-    config = tyro.cli(cls, args=argv, prog=prog, config=flags)
-    if not config.resume:
-        return config
-    run_dir = Path(config.run_dir) if config.run_dir is not None else default_run_dir(config)
+    resume, run_dir = _resume_flags(argv)
+    if not resume or "-h" in argv or "--help" in argv:
+        return tyro.cli(cls, args=argv, prog=prog, config=flags)
+    if run_dir is None:          # the default run folder is named after options (the variant)
+        run_dir = default_run_dir(tyro.cli(cls, args=argv, prog=prog, config=flags))
     saved_path = run_dir / RUN_CONFIG
-    if not saved_path.is_file():
-        return config            # open_run says there is nothing to resume, or resumes from the checkpoint alone
+    if not saved_path.is_file():  # open_run says there is nothing to resume, or resumes from the checkpoint alone
+        return tyro.cli(cls, args=argv, prog=prog, config=flags)
     try:
         saved = json.loads(saved_path.read_text())
     except (OSError, ValueError) as e:
@@ -253,6 +254,21 @@ def parse_train_cli(cls: type, argv: list[str], prog: str, default_run_dir: Call
     base = config_from_json(cls, saved, where=saved_path, empty_appended=True)
     resumed = tyro.cli(cls, args=argv, prog=prog, config=flags, default=base)
     return _restore_appended(resumed, config_from_json(cls, saved, where=saved_path))
+
+
+def _resume_flags(argv: list[str]) -> tuple[bool, Path | None]:
+    """``(--resume given, --run-dir's value or None)`` read from ``argv`` before it is parsed: with
+    ``--resume`` the options are parsed once, over the saved ones, so an option that is only valid
+    beside saved ones (``--confidence-weight`` of a run with ``--prior confidence``) is accepted."""
+    resume, run_dir = False, None
+    for k, arg in enumerate(argv):
+        if arg in ("--resume", "--no-resume"):
+            resume = arg == "--resume"
+        elif arg in ("--run-dir", "--run_dir") and k + 1 < len(argv):
+            run_dir = Path(argv[k + 1])
+        elif arg.startswith(("--run-dir=", "--run_dir=")):
+            run_dir = Path(arg.split("=", 1)[1])
+    return resume, run_dir
 
 
 def config_from_json(cls: type, data: dict[str, Any], *, where: Path, empty_appended: bool = False) -> Any:
