@@ -345,3 +345,29 @@ def test_thousand_frame_bag_opens_fast(tmp_path):
     assert int(n) == 1000 and int(first.stdout.split()[0]) == 1000
     assert float(seconds) <= 5.0, f"opening a 1000-frame bag (indexed) took {seconds} s"
     assert float(gb) <= 0.5, f"{gb} GB peak memory"
+
+
+def test_tf_interpolation_and_lookup_both_ways():
+    from scipy.spatial.transform import Rotation
+
+    from fusionmapping.data.bag_tf import TransformTree
+
+    tree = TransformTree()
+    for t, deg, x in ((0, 0.0, 0.0), (100, 90.0, 2.0)):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+        T[0, 3] = x
+        tree.add("odom", "base_link", t, T, static=False)
+    cam = np.eye(4)
+    cam[2, 3] = 1.5
+    tree.add("base_link", "camera", 0, cam, static=True)
+    tree.finish()
+    mid = tree.lookup("odom", "camera", 50)
+    np.testing.assert_allclose(Rotation.from_matrix(mid[:3, :3]).as_euler("xyz", degrees=True)[2], 45.0, atol=1e-9)
+    np.testing.assert_allclose(mid[:3, 3], [1.0, 0.0, 1.5], atol=1e-12)
+    np.testing.assert_allclose(tree.lookup("camera", "odom", 50), np.linalg.inv(mid), atol=1e-12)
+    assert tree.lookup("odom", "camera", 200) is None and tree.lookup("odom", "camera", 200, max_extrapolation_ns=100) is not None
+    T, ok = tree.lookup_many("odom", "camera", np.array([0, 50, 100, 300]))
+    assert ok.tolist() == [True, True, True, False]
+    np.testing.assert_allclose(T[1], mid, atol=1e-12)
+    assert tree.lookup("odom", "nowhere") is None

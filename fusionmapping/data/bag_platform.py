@@ -113,13 +113,12 @@ def _poses(index: BagIndex, base: str | None, T_base_velo: np.ndarray,
     for world in WORLD_FRAMES:
         if world not in index.tf.frames or index.tf.is_static_path(world, base):
             continue
-        out = np.zeros((len(stamps), 4, 4))
-        for i, t in enumerate(stamps):
-            T = index.tf.lookup(world, base, int(t), max_extrapolation_ns=tolerance_ns)
-            if T is None:
-                return None, None, (f"tf {world} -> {base} has no transform within {tolerance_ns * 1e-9:g} s of "
-                                    f"camera frame {i}")
-            out[i] = T @ T_base_velo
+        T, ok = index.tf.lookup_many(world, base, stamps, max_extrapolation_ns=tolerance_ns)
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            return None, None, (f"tf {world} -> {base} has no transform within {tolerance_ns * 1e-9:g} s of "
+                                f"camera frame {i} ({int((~ok).sum())} frames without one)")
+        out = T @ T_base_velo
         return np.linalg.inv(out[0])[None] @ out, f"tf {world} -> {base}", None
     return None, None, f"tf has no {' or '.join(WORLD_FRAMES)} frame above {base}"
 

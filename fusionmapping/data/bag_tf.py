@@ -32,21 +32,29 @@ class DynamicEdge:
     def at(self, t_ns: int, max_extrapolation_ns: int) -> np.ndarray | None:
         """``T_parent_child`` at ``t_ns`` (interpolated), or None outside the samples by more than
         ``max_extrapolation_ns`` (then the nearest sample is used within that margin)."""
-        s = self.stamps_ns
-        if len(s) == 0 or t_ns < s[0] - max_extrapolation_ns or t_ns > s[-1] + max_extrapolation_ns:
-            return None
-        j = int(np.searchsorted(s, t_ns))
-        if j == 0 or j >= len(s) or s[j] == t_ns:
-            return self.T[min(j, len(s) - 1)].copy()
-        a, b = self.T[j - 1], self.T[j]
-        w = float(t_ns - s[j - 1]) / float(s[j] - s[j - 1])
-        from scipy.spatial.transform import Rotation, Slerp
+        T, ok = self.at_many(np.array([t_ns], np.int64), max_extrapolation_ns)
+        return T[0] if ok[0] else None
 
-        rot = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))([w]).as_matrix()[0]
-        out = np.eye(4)
-        out[:3, :3] = rot
-        out[:3, 3] = (1.0 - w) * a[:3, 3] + w * b[:3, 3]
-        return out
+    def at_many(self, t_ns: np.ndarray, max_extrapolation_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(T (n, 4, 4), ok (n,) bool)`` at each of ``t_ns``: interpolated between the samples
+        around it (translation linearly, rotation by slerp: ``R_a exp(w log(R_a^T R_b))``), the
+        nearest sample within ``max_extrapolation_ns`` outside them; ``ok`` False (identity) beyond."""
+        from scipy.spatial.transform import Rotation
+
+        s, t = self.stamps_ns, np.asarray(t_ns, np.int64)
+        out = np.tile(np.eye(4), (len(t), 1, 1))
+        if len(s) == 0:
+            return out, np.zeros(len(t), bool)
+        ok = (t >= s[0] - max_extrapolation_ns) & (t <= s[-1] + max_extrapolation_ns)
+        j = np.clip(np.searchsorted(s, t), 1, max(len(s) - 1, 1))
+        a, b = np.maximum(j - 1, 0), np.minimum(j, len(s) - 1)
+        span = (s[b] - s[a]).astype(np.float64)
+        w = np.clip(np.divide((t - s[a]).astype(np.float64), span, out=np.zeros(len(t)), where=span > 0), 0.0, 1.0)
+        Ra, Rb = Rotation.from_matrix(self.T[a, :3, :3]), Rotation.from_matrix(self.T[b, :3, :3])
+        rot = Ra * Rotation.from_rotvec((Ra.inv() * Rb).as_rotvec() * w[:, None])
+        out[:, :3, :3] = rot.as_matrix()
+        out[:, :3, 3] = (1.0 - w)[:, None] * self.T[a, :3, 3] + w[:, None] * self.T[b, :3, 3]
+        return out, ok
 
 
 @dataclass
@@ -92,6 +100,25 @@ class TransformTree:
     def is_static_path(self, target: str, source: str) -> bool:
         return self.path(target, source, static_only=True) is not None
 
+    def lookup_many(self, target: str, source: str, t_ns: np.ndarray, *,
+                    max_extrapolation_ns: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(T_target_source (n, 4, 4), ok (n,) bool)`` at each stamp (one path, vectorised), or
+        None when tf does not connect the frames; ``ok`` False where a dynamic edge has no sample near."""
+        way = self.path(target, source)
+        if way is None:
+            return None
+        t = np.asarray(t_ns, np.int64)
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        ok = np.ones(len(t), bool)
+        for parent, child, fwd in way:
+            if (parent, child) in self.static:
+                E = np.broadcast_to(self.static[(parent, child)], T.shape)
+            else:
+                E, good = self.dynamic[(parent, child)].at_many(t, max_extrapolation_ns)
+                ok &= good
+            T = T @ (E if fwd else np.linalg.inv(E))
+        return T, ok
+
     def lookup(self, target: str, source: str, t_ns: int | None = None, *,
                max_extrapolation_ns: int = 0) -> np.ndarray | None:
         """``T_target_source`` (4, 4) float64, or None when tf does not connect the two frames (or a
@@ -110,23 +137,25 @@ class TransformTree:
             T = T @ (E if fwd else np.linalg.inv(E))
         return T
 
+    _pending: dict[tuple[str, str], tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
+
     def add(self, parent: str, child: str, stamp_ns: int, T: np.ndarray, *, static: bool) -> None:
-        """Record one transform (a later static one for the same edge replaces the earlier)."""
+        """Record one transform (a later static one for the same edge replaces the earlier); dynamic
+        samples are collected and become edges in :meth:`finish`."""
         if static:
             self.static[(parent, child)] = np.asarray(T, dtype=np.float64)
         else:
-            edge = self.dynamic.get((parent, child))
-            if edge is None:
-                self.dynamic[(parent, child)] = DynamicEdge(np.array([stamp_ns], np.int64), np.asarray(T)[None].copy())
-            else:   # appended in bag order; sorted once by :meth:`finish`
-                edge.stamps_ns = np.append(edge.stamps_ns, np.int64(stamp_ns))
-                edge.T = np.concatenate([edge.T, np.asarray(T)[None]])
+            stamps, mats = self._pending.setdefault((parent, child), ([], []))
+            stamps.append(int(stamp_ns))
+            mats.append(np.asarray(T, dtype=np.float64))
 
     def finish(self) -> None:
-        """Sort each dynamic edge's samples by stamp (bags store them in arrival order)."""
-        for edge in self.dynamic.values():
-            order = np.argsort(edge.stamps_ns, kind="stable")
-            edge.stamps_ns, edge.T = edge.stamps_ns[order], edge.T[order]
+        """Turn the collected ``/tf`` samples into edges, sorted by stamp (bags store them in arrival order)."""
+        for key, (stamps, mats) in self._pending.items():
+            s = np.asarray(stamps, np.int64)
+            order = np.argsort(s, kind="stable")
+            self.dynamic[key] = DynamicEdge(s[order], np.stack(mats)[order])
+        self._pending.clear()
 
     # ---- storage in the index cache ---------------------------------------------------------
 
