@@ -146,6 +146,22 @@ def test_the_pack_keeps_the_neighbour_gap_and_unreadable_rules_of_the_raw_files(
         open_source(parse_source(f"pack:{partial}:2:6"), "gt")
 
 
+def test_a_frame_that_does_not_decode_is_left_out_of_the_pack_with_one_warning(synth_root, tmp_path, caplog):
+    """Sources open from a stat per file, so an image damaged inside is found when packing reads it:
+    that frame is left out (and counted as unreadable), the rest is packed."""
+    source = tmp_path / "src"
+    shutil.copytree(synth_root, source)
+    image = source / "sequences" / "00" / "image_2" / "000002.png"
+    image.write_bytes(image.read_bytes()[: image.stat().st_size // 2])
+    pack_dir = _pack(f"{source}:00", tmp_path / "p", shard_frames=4)
+    manifest = json.loads((pack_dir / MANIFEST).read_text())
+    assert manifest["frames"] == [0, 1, 3, 4, 5] and [u[0] for u in manifest["unreadable"]] == [2]
+    assert str(image) in manifest["unreadable"][0][1]
+    assert sum("skipping frame 2" in r.getMessage() for r in caplog.records) == 1
+    src = open_source(parse_source(f"pack:{pack_dir}"), "gt")
+    assert src.frames.tolist() == [0, 1, 3, 4, 5] and src.left_out == {"unreadable": 1}
+
+
 def test_evaluation_only_frames_are_left_out_of_a_pack_by_the_training_rule(tmp_path):
     root = tmp_path / "raw"
     oxts = np.zeros((53, 6))
@@ -175,7 +191,7 @@ def test_packing_resumes_per_shard_and_ends_with_the_bytes_of_an_uninterrupted_p
         _pack(f"{synth_root}:00", tmp_path / "p", shard_frames=2)
     monkeypatch.setattr(pw, "_encode", real_encode)
     out = tmp_path / "p"
-    assert sorted(p.name for p in out.iterdir()) == ["index.npz", "pack.json", "shard-00000.zip"]  # no partial shard
+    assert sorted(p.name for p in out.iterdir()) == ["pack.json", "shard-00000.zip"]  # no partial shard
     with pytest.raises(DataError, match="did not finish"):
         open_pack(out)
     first = (out / "shard-00000.zip").stat().st_mtime_ns

@@ -119,7 +119,7 @@ def read_manifest(folder: Path) -> dict[str, Any]:
 
 
 _MANIFEST_FIELDS = ("source", "source_root", "sequence", "layout", "is_continuous", "height", "width", "image_format",
-                    "mask", "frames", "shards", "complete")
+                    "mask", "shards", "complete")
 
 
 class PackSequence(Sequence):

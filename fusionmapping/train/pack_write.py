@@ -7,7 +7,8 @@
 
 The frames packed are those training would use (:func:`~fusionmapping.train.sources.development_frames`:
 the source's range, evaluation-only frames left out, unreadable ones left out with one warning
-line each); each is built by the code training uses on raw files (the area resize of
+line each, as is a frame found unreadable only when packing reads it); each is built by the code
+training uses on raw files (the area resize of
 :func:`~fusionmapping.models.inputs.resize_image`, :class:`~fusionmapping.train.datasets.LaserMask`,
 :func:`~fusionmapping.train.datasets.sparse_lidar_depth`), then stored as the format of
 :mod:`fusionmapping.train.pack` describes. The camera poses of every frame (kiss-icp odometry,
@@ -53,7 +54,7 @@ from .pack import (
 logger = logging.getLogger(__name__)
 
 _PLAN_KEYS = ("format_version", "source", "source_root", "sequence", "layout", "height", "width", "image_format",
-              "jpeg_quality", "mask", "shard_frames", "fingerprint", "frames", "poses")
+              "jpeg_quality", "mask", "shard_frames", "fingerprint", "candidates", "poses")
 """Manifest fields that make a pack what it is: a rerun with all of them equal resumes it."""
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)   # fixed member times: the same frames give the same shard bytes
 
@@ -189,16 +190,14 @@ def _member(name: str, deflate: bool) -> zipfile.ZipInfo:
 
 def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) -> PackSummary:
     """Pack ``config.source`` into ``config.out`` (or finish a partial pack of the same settings)."""
-    import cv2
     from tqdm import tqdm
 
     from ..data.laser import laser_config_for
     from ..data.readable import frame_problem
     from ..data.selection import parse_frames
     from ..data.splits import evaluation_only
-    from ..models.inputs import resize_image
     from .common import camera_poses
-    from .datasets import LaserMask, sparse_lidar_depth
+    from .datasets import LaserMask
     from .sources import development_frames, parse_source
 
     t0 = time.perf_counter()
@@ -233,8 +232,6 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
     if source_root.is_file():
         source_root = source_root.parent
     table, fingerprint = _fingerprint(files, source_root)
-    calib_of = getattr(sequence, "calib_for", lambda i: sequence.calib)
-    calibs = [calib_of(int(i)) for i in frames]
     shard_lists = [frames[k:k + config.shard_frames] for k in range(0, len(frames), config.shard_frames)]
     manifest: dict[str, Any] = {
         "kind": "fusionmapping-pack", "format_version": PACK_FORMAT, "source": str(spec),
@@ -245,17 +242,39 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
         "jpeg_quality": config.jpeg_quality if config.image_format == "jpeg" else None,
         "mask": mask_settings(config.laser, laser_config, mask_fn.mask_config),
         "depth_png_scale": ANNOTATED_DEPTH_SCALE, "shard_frames": config.shard_frames, "fingerprint": fingerprint,
-        "frames": [int(i) for i in frames], "num_frames": n, "poses": sorted(poses),
-        "left_out": left_out, "unreadable": unreadable, "complete": False,
-        "shards": [{"file": shard_name(k), "frames": [int(i) for i in fs], "bytes": None, "sha256": None}
-                   for k, fs in enumerate(shard_lists)],
+        "candidates": [int(i) for i in frames], "num_frames": n, "poses": sorted(poses), "complete": False,
+        "shards": [{"file": shard_name(k), "candidates": [int(i) for i in fs], "frames": None, "unreadable": None,
+                    "bytes": None, "sha256": None} for k, fs in enumerate(shard_lists)],
     }
     manifest = json.loads(json.dumps(manifest))
     previous = _previous_manifest(out, manifest)
+    writer = _ShardWriter(sequence, mask_fn, config)
+    kept = written = 0
+    bar = tqdm(total=len(frames), unit="frame", desc=f"pack {sequence.name}", disable=not config.progress)
+    for k, shard in enumerate(manifest["shards"]):
+        old = previous["shards"][k] if previous is not None else None
+        if old is not None and _shard_intact(out, old):
+            manifest["shards"][k] = old
+            kept += 1
+        else:
+            manifest["shards"][k] = writer.write(out, shard)
+            written += 1
+            atomic_write_json(out / MANIFEST, manifest)          # this shard is done: a rerun keeps it
+        bar.update(len(shard["candidates"]))
+    bar.close()
 
+    # the frames a shard could not read are left out as those the source's check found unreadable
+    packed = np.array([i for s in manifest["shards"] for i in s["frames"]], dtype=np.int64)
+    unreadable += [tuple(u) for s in manifest["shards"] for u in s["unreadable"]]
+    if unreadable:
+        left_out = left_out | {"unreadable": len(unreadable)}
+    if len(packed) == 0:
+        raise DataError(getattr(sequence, "data_dir", sequence.root), f"source {spec}: no readable frame to pack")
+    calib_of = getattr(sequence, "calib_for", lambda i: sequence.calib)
+    calibs = [calib_of(int(i)) for i in packed]
     index = {"frame_ids": np.asarray(sequence.frame_ids, dtype=np.int64),
              "timestamps_s": np.asarray(sequence.timestamps_s, dtype=np.float64),
-             "packed": frames, "range_frames": range_frames,
+             "packed": packed, "range_frames": range_frames,
              "K": np.stack([c.K for c in calibs]).astype(np.float64),
              "T_cam2_velo": np.stack([c.T_cam2_velo for c in calibs]).astype(np.float64),
              "image_size": np.array([c.image_size for c in calibs], dtype=np.int64),
@@ -264,37 +283,64 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
     index |= {f"poses_{k}_world_cam2": poses[k] for k in POSE_KINDS if k in poses}
     with atomic_write(out / INDEX) as f:
         np.savez_compressed(f, **index)
-    manifest["index_sha256"] = file_sha256(out / INDEX)
+    errors = [s["image_error"] for s in manifest["shards"] if s["frames"]]
+    manifest |= {
+        "frames": packed.tolist(), "unreadable": [list(u) for u in unreadable], "left_out": left_out,
+        "index_sha256": file_sha256(out / INDEX),
+        "image_error": {"mean_abs": max(e["mean_abs"] for e in errors), "max_abs": max(e["max_abs"] for e in errors),
+                        "unit": "0-255 per channel; mean_abs: the worst frame's mean, max_abs: the worst pixel"},
+        "complete": True,
+    }
+    total = sum(s["bytes"] for s in manifest["shards"]) + (out / INDEX).stat().st_size
+    manifest["bytes"] = total
+    atomic_write_json(out / MANIFEST, manifest)
+    total += (out / MANIFEST).stat().st_size
+    return PackSummary(folder=out, frames=len(packed), shards_written=written, shards_kept=kept, bytes=total,
+                       seconds=time.perf_counter() - t0, image_error=manifest["image_error"], left_out=left_out)
 
-    kept = written = 0
-    errors: list[dict[str, float]] = []
-    H, W = config.height, config.width
-    bar = tqdm(total=len(frames), unit="frame", desc=f"pack {sequence.name}", disable=not config.progress)
-    for k, shard in enumerate(manifest["shards"]):
-        old = previous["shards"][k] if previous is not None else None
-        if old is not None and _shard_intact(out, old):
-            manifest["shards"][k] = old
-            errors.append(old["image_error"])
-            kept += 1
-            bar.update(len(shard["frames"]))
-            continue
-        shard_error = {"mean_abs": 0.0, "max_abs": 0.0}
+
+class _ShardWriter:
+    """Builds the samples of a shard's frames with the code training uses on raw files and writes
+    them as one zip (atomically). A frame that cannot be read (an image damaged inside; the source
+    was opened from a ``stat`` per file) is left out with one warning line, as training skips it."""
+
+    def __init__(self, sequence, mask_fn, config: PackConfig):
+        from ..data.readable import FrameSkips
+
+        self.sequence, self.mask_fn, self.config = sequence, mask_fn, config
+        self.skips = FrameSkips("pack", sequence.name)
+        self.calib_of = getattr(sequence, "calib_for", lambda i: sequence.calib)
+
+    def write(self, out: Path, shard: dict[str, Any]) -> dict[str, Any]:
+        """The shard's record, complete (packed frames, unreadable ones, size, sha256, image error)."""
+        import cv2
+
+        from ..models.inputs import resize_image
+        from .datasets import sparse_lidar_depth
+
+        config, H, W = self.config, self.config.height, self.config.width
+        error = {"mean_abs": 0.0, "max_abs": 0.0}
+        packed, unreadable = [], []
         with atomic_write(out / shard["file"]) as f, zipfile.ZipFile(f, "w") as z:
-            for i in shard["frames"]:
-                frame = sequence[i]
-                expected = calibs[int(np.searchsorted(frames, i))]
+            for i in shard["candidates"]:
+                try:
+                    frame = self.sequence[i]
+                except DataError as e:
+                    self.skips.add(i, e)
+                    unreadable.append([int(i), self.skips.skipped[-1][1]])
+                    continue
+                expected = self.calib_of(int(i))
                 if not (np.array_equal(frame.calib.K, expected.K) and frame.calib.image_size == expected.image_size):
-                    raise DataError(getattr(sequence, "data_dir", sequence.root),
+                    raise DataError(getattr(self.sequence, "data_dir", self.sequence.root),
                                     f"frame {i}: its calibration differs from the sequence's per-frame calibration")
                 calib = frame.calib.scaled(W, H)
                 image = resize_image(frame.image, H, W).permute(1, 2, 0).numpy()        # (H, W, 3) uint8 RGB
                 encoded, decoded = _encode(image, config.image_format, config.jpeg_quality)
                 diff = np.abs(decoded.astype(np.int16) - image.astype(np.int16))
-                shard_error = {"mean_abs": max(shard_error["mean_abs"], float(diff.mean())),
-                               "max_abs": max(shard_error["max_abs"], float(diff.max()))}
-                mask = np.ascontiguousarray(mask_fn(frame, calib), dtype=np.float32)
+                error = {"mean_abs": max(error["mean_abs"], float(diff.mean())),
+                         "max_abs": max(error["max_abs"], float(diff.max()))}
                 buf = io.BytesIO()
-                np.save(buf, mask, allow_pickle=False)
+                np.save(buf, np.ascontiguousarray(self.mask_fn(frame, calib), dtype=np.float32), allow_pickle=False)
                 ok, depth_png = cv2.imencode(".png", depth_to_png_values(sparse_lidar_depth(frame.points_velo, calib)),
                                              _SPARSE_PNG)
                 if not ok:
@@ -303,23 +349,10 @@ def write_pack(config: PackConfig, report: Callable[[str], None] = logger.info) 
                 z.writestr(_member(names[0], False), encoded)
                 z.writestr(_member(names[1], True), buf.getvalue())
                 z.writestr(_member(names[2], False), depth_png.tobytes())
-                bar.update(1)
-        shard["bytes"] = (out / shard["file"]).stat().st_size
-        shard["sha256"] = file_sha256(out / shard["file"])
-        shard["image_error"] = shard_error
-        errors.append(shard_error)
-        written += 1
-        atomic_write_json(out / MANIFEST, manifest)          # this shard is done: a rerun keeps it
-    bar.close()
-    manifest["image_error"] = {"mean_abs": max(e["mean_abs"] for e in errors), "max_abs": max(e["max_abs"] for e in errors),
-                               "unit": "0-255 per channel; mean_abs: the worst frame's mean, max_abs: the worst pixel"}
-    manifest["complete"] = True
-    total = sum(s["bytes"] for s in manifest["shards"]) + (out / INDEX).stat().st_size
-    manifest["bytes"] = total
-    atomic_write_json(out / MANIFEST, manifest)
-    total += (out / MANIFEST).stat().st_size
-    return PackSummary(folder=out, frames=len(frames), shards_written=written, shards_kept=kept, bytes=total,
-                       seconds=time.perf_counter() - t0, image_error=manifest["image_error"], left_out=left_out)
+                packed.append(int(i))
+        path = out / shard["file"]
+        return shard | {"frames": packed, "unreadable": unreadable, "bytes": path.stat().st_size,
+                        "sha256": file_sha256(path), "image_error": error}
 
 
 def _previous_manifest(out: Path, manifest: dict[str, Any]) -> dict[str, Any] | None:
@@ -338,7 +371,7 @@ def _previous_manifest(out: Path, manifest: dict[str, Any]) -> dict[str, Any] | 
     differ = [k for k in _PLAN_KEYS if old.get(k) != manifest.get(k)]
     if differ:
         shown = "; ".join(f"{k}: {str(old.get(k))[:60]} there, {str(manifest.get(k))[:60]} now" for k in differ
-                          if k != "frames") + ("; the frames differ" if "frames" in differ else "")
+                          if k != "candidates") + ("; the frames differ" if "candidates" in differ else "")
         raise ConfigError(f"{path}: the folder holds a pack of another source or settings ({shown}); remove it or "
                           "choose another --out")
     return old
