@@ -371,3 +371,14 @@ def test_tf_interpolation_and_lookup_both_ways():
     assert ok.tolist() == [True, True, True, False]
     np.testing.assert_allclose(T[1], mid, atol=1e-12)
     assert tree.lookup("odom", "nowhere") is None
+
+
+def test_record_takes_a_bag(indoor_bag, tmp_path, capsys):
+    from fm_viewer.record import main as record_main
+
+    _, path = indoor_bag
+    rc = record_main(["--source", f"bag:{path}:1:3", "--sessions-dir", str(tmp_path / "sessions")])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "(2 frames" in out + err and (tmp_path / "sessions" / "latest" / "session.rrd").is_file()
+    assert "no 3D LiDAR" in err          # Map_t: one note line, the rest recorded

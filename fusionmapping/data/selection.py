@@ -19,6 +19,7 @@ commas (``12,40``, ``0:10,50:60``). Errors use :mod:`fusionmapping.errors`' fram
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,11 +79,15 @@ class SequenceArgs:
                 raise ConfigError(f"--source {self.source} and --bag {self.bag} name different bags")
             self.bag = Path(os.path.expandvars(parts[1])).expanduser()
             if len(parts) == 4:
-                if not hasattr(self, "frames"):
+                frames = {f.name: f for f in dataclasses.fields(self)}.get("frames")
+                if frames is None:
                     raise ConfigError(f"--source {self.source}: this command runs on a whole sequence; "
                                       f"drop :{parts[2]}:{parts[3]}")
-                if getattr(self, "frames") is None:
-                    self.frames = f"{parts[2]}:{parts[3]}"
+                wanted = f"{parts[2]}:{parts[3]}"
+                if self.frames == frames.default:        # --frames not given (its default: None or ":")
+                    self.frames = wanted
+                elif self.frames != wanted:
+                    raise ConfigError(f"--source {self.source} and --frames {self.frames}: give the frames once")
         if self.bag is not None:
             if self.data_root is not None and Path(self.data_root) != Path(self.bag):
                 raise ConfigError(f"--bag {self.bag} and --data-root {self.data_root}: give one of them")
