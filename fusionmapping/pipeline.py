@@ -80,6 +80,10 @@ _WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fm-pipeline")
 its jobs are short and never wait on each other)."""
 
 
+NO_LIDAR_NOTE = "no 3D LiDAR (PointCloud2) in this sequence: no Map_t, so no per-point errors, labels or 3D metrics"
+"""What a sequence without a 3D LiDAR (a bag with a camera and a planar laser) gets instead of Map_t."""
+
+
 def default_depth_checkpoint(variant: str) -> Path:
     """Path of the shipped depth checkpoint of a fusion variant."""
     return checkpoint_path("depth", variant)
@@ -391,13 +395,14 @@ class Pipeline:
             except (DataError, OSError) as e:   # unreadable or unsuitable data: no Map_t, a note
                 note = f"LiDAR odometry failed ({type(e).__name__}: {e}): no Map_t"
                 logger.warning(note)
+        if poses is not None and not getattr(sequence, "has_lidar", True):   # tf poses, but nothing to map with
+            note = NO_LIDAR_NOTE
         self._poses[key] = (poses, source, note)
         return self._poses[key]
 
     def local_map(self, sequence: Sequence, index: int, notes: list[str]) -> LocalMap | None:
         if not getattr(sequence, "has_lidar", True):   # a bag with a camera and a planar laser only
-            notes.append("no 3D LiDAR (PointCloud2) in this sequence: no Map_t, so no per-point errors, "
-                         "labels or 3D metrics")
+            notes.append(NO_LIDAR_NOTE)
             return None
         poses, source, note = self.poses_world_velo(sequence)
         if poses is None:
