@@ -382,3 +382,21 @@ def test_record_takes_a_bag(indoor_bag, tmp_path, capsys):
     assert rc == 0, err
     assert "(2 frames" in out + err and (tmp_path / "sessions" / "latest" / "session.rrd").is_file()
     assert "no 3D LiDAR" in err          # Map_t: one note line, the rest recorded
+
+
+def test_calibration_file_without_tf_or_lidar(synth_sequence, tmp_path):
+    seq = _synth(synth_sequence, "indoor", 2)
+    c = sequence_content(seq, range(2), lidar=False, scan=True, ground_z_m=_ground(seq), T_base_velo=np.eye(4))
+    c.tf_static = []
+    path = write_bag(tmp_path / "notf.bag", c, "ros1")
+    with pytest.raises(DataError, match="record /tf_static or give --bag-calib"):
+        open_sequence(path)
+    T_base_laser = np.eye(4)
+    T_base_laser[2, 3] = seq[0].gt_laser.plane_z_velo_m
+    calib = tmp_path / "calib.yaml"
+    calib.write_text(f"T_base_camera: {np.linalg.inv(seq.calib.T_cam2_velo).reshape(-1).tolist()}\n"
+                     f"T_base_laser: {T_base_laser.reshape(-1).tolist()}\nground_z_base_m: {_ground(seq)}\n")
+    bag = open_sequence(path, bag=BagOptions(calib_file=calib))
+    np.testing.assert_allclose(bag.calib.T_cam2_velo, seq.calib.T_cam2_velo, atol=1e-12)
+    np.testing.assert_allclose(bag[1].gt_laser.points_velo, seq[1].gt_laser.points_velo, atol=2e-3)
+    assert laser_config_for(bag).ground_z_velo_m == pytest.approx(_ground(seq))

@@ -57,7 +57,10 @@ def _base_frame(index: BagIndex, calib: BagCalibration, wanted: str | None) -> s
         if frames and want not in frames and calib.T_base_camera is None:
             raise DataError(index.path, f"--base-frame {want}: tf has no such frame (its frames: {', '.join(sorted(frames))})")
         return want
-    return next((f for f in BASE_FRAMES if f in frames), None)
+    found = next((f for f in BASE_FRAMES if f in frames), None)
+    if found is None and calib.T_base_camera is not None:   # the calibration file's base frame, not in tf
+        return BASE_FRAMES[0]
+    return found
 
 
 def _extrinsic(index: BagIndex, base: str | None, frame: str, what: str, topic: str,
