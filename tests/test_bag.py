@@ -400,3 +400,18 @@ def test_calibration_file_without_tf_or_lidar(synth_sequence, tmp_path):
     np.testing.assert_allclose(bag.calib.T_cam2_velo, seq.calib.T_cam2_velo, atol=1e-12)
     np.testing.assert_allclose(bag[1].gt_laser.points_velo, seq[1].gt_laser.points_velo, atol=2e-3)
     assert laser_config_for(bag).ground_z_velo_m == pytest.approx(_ground(seq))
+
+
+def test_bench_rows_read_frames_from_bags(synth_sequence):
+    from fusionmapping.evaluation import bench
+    from fusionmapping.evaluation.bench_bag import bench_stages
+
+    seq = _synth(synth_sequence, "urban", 3)
+    for kw in bench_stages():
+        bench.register_stage(**kw)
+    ctx = bench.BenchContext(seq, 1, repeats=1)
+    names = ["frame_read_folder", "frame_read_bag_ros1", "frame_read_bag_mcap", "frame_read_bag_mcap_png", "bag_open_1000"]
+    rows = {r.name: r for r in bench.run_benchmarks(ctx, names, warmup=0)}
+    assert set(rows) == set(names) and all(r.median_ms > 0 for r in rows.values())
+    bag, k = ctx.memo("bag_mcap_False", lambda: None)
+    np.testing.assert_array_equal(bag.load_frame(k).image, seq[1].image)   # the row reads the bench's frame
