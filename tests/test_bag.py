@@ -229,12 +229,13 @@ def test_calibration_file_replaces_camera_info_and_tf(synth_sequence, tmp_path):
     assert laser_config_for(bag).ground_z_velo_m == pytest.approx(_ground(seq))
 
 
-@pytest.mark.parametrize("fmt", ["ros1", "mcap"])
+@pytest.mark.parametrize("fmt", ["ros1", "mcap", "ros2-sqlite3"])
 def test_truncated_bag(fmt, synth_sequence, tmp_path, capsys):
     seq = _synth(synth_sequence, "urban", 3)
     path = write_bag(tmp_path / f"cut{SUFFIX[fmt]}", sequence_content(seq, range(3), ground_z_m=_ground(seq)), fmt)
-    data = path.read_bytes()
-    path.write_bytes(data[: len(data) // 2])
+    storage = next(path.glob("*.db3")) if path.is_dir() else path
+    data = storage.read_bytes()
+    storage.write_bytes(data[: len(data) // 2])
     line = _error_line(["info", "--bag", str(path)], capsys)
     assert str(path) in line and ("truncated" in line or "not a readable bag" in line)
 

@@ -141,9 +141,17 @@ def open_reader(path: Path):
     except FileNotFoundError:
         raise DataError(path, "bag not found") from None
     except Exception as e:  # noqa: BLE001 - rosbags raises many types for a damaged file; one line names it
-        raise DataError(path, f"not a readable bag ({type(e).__name__}: {e}); a ROS 1 bag cut short needs "
-                              "`rosbag reindex`, an MCAP file `mcap recover`") from None
+        raise DataError(path, f"not a readable bag ({type(e).__name__}: {e}); {repair_hint(path)}") from None
     return reader
+
+
+def repair_hint(path: Path) -> str:
+    """How a bag cut short (a recorder killed mid-write) is usually repaired, by its storage."""
+    if path.suffix == ".bag":
+        return "a ROS 1 bag cut short can be repaired with `rosbag reindex`"
+    if path.suffix == ".mcap" or any(f.suffix == ".mcap" for f in bag_files(path)):
+        return "an MCAP file cut short can be repaired with `mcap recover`"
+    return "a ROS 2 bag cut short can be repaired with `ros2 bag reindex` (sqlite3: `.recover`)"
 
 
 def topics_by_type(reader) -> dict[str, str]:
@@ -242,7 +250,7 @@ def build_index(reader, path: Path, chosen: dict[str, str | None], key: str) -> 
     except Exception as e:  # noqa: BLE001 - a damaged bag fails inside rosbags in many ways
         where = f" (topic {topic})" if topic else ""
         raise DataError(path, f"cannot be read to the end{where}: {type(e).__name__}: {e}; the bag may be "
-                              "truncated (a ROS 1 bag needs `rosbag reindex`, an MCAP file `mcap recover`)") from None
+                              f"truncated ({repair_hint(path)})") from None
     tree.finish()
 
     def stamped(role: str) -> TopicStamps | None:
