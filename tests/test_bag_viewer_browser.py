@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from viewer_helpers import CHROMIUM, CHROMIUM_ARGS, free_port, tiny_checkpoints
+from viewer_helpers import CHROMIUM, CHROMIUM_ARGS, free_port, tiny_checkpoints, wait_until
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
 if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
@@ -28,14 +27,6 @@ from fm_viewer.app import AppConfig, ViewerApp  # noqa: E402
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 
-
-def _wait(pred, timeout_s: float = 60.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +60,7 @@ def _app(bag_path, tmp_path_factory):
     assert fm.is_bag_path(root)
     assert a.open(root, seq_id, sequence=fm.open_sequence(root, seq_id, bag=cfg.bag_options())), a.errors
     op = a.opened
-    assert _wait(lambda: op.source.poses_ready, 60)
+    assert wait_until(lambda: op.source.poses_ready, 60)
     assert a.wait_drawn(op.state.key(), 120), a.errors
     yield a
     a.stop()
@@ -83,7 +74,7 @@ def page(app):
         pg = ctx.new_page()
         before = set(app.server.get_clients())
         pg.goto(app.url)
-        assert _wait(lambda: len(set(app.server.get_clients()) - before) == 1, 60), "the page did not connect"
+        assert wait_until(lambda: len(set(app.server.get_clients()) - before) == 1, 60), "the page did not connect"
         pg.get_by_text("Connected").first.wait_for(timeout=30_000)
         yield pg
         b.close()

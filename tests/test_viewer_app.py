@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import shutil
 import socket
-import time
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 from _session_data import NUM_FRAMES, SEQ_ID
-from viewer_helpers import REFINE_DZ_M, all_computed, free_port, synthetic_root, tiny_checkpoints
+from viewer_helpers import REFINE_DZ_M, all_computed, free_port, synthetic_root, tiny_checkpoints, wait_until
 
 from fm_viewer.app import AppConfig, ViewerApp
 from fm_viewer.state import NO_MODEL, FrameKey, Thresholds, assign
@@ -36,14 +35,6 @@ def _app(tmp_path: Path, **kw) -> ViewerApp:
     return ViewerApp(AppConfig(**kw))
 
 
-def _wait(pred, timeout_s: float = 60.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
 
 def _drawn(app: ViewerApp, timeout_s: float = 90.0) -> FrameKey:
     key = app.opened.state.key()
@@ -58,7 +49,7 @@ def model_app(synth, ckpts, tmp_path_factory):
     app = _app(tmp, variant="ef2", checkpoints=ckpts, max_points=200_000, store_points=200_000)
     assert app.open(synth, SEQ_ID)
     _drawn(app)
-    assert _wait(lambda: all_computed(app), 180)
+    assert wait_until(lambda: all_computed(app), 180)
     yield app
     app.stop()
 
@@ -142,10 +133,10 @@ def test_ab_mode_draws_the_second_variant(model_app):
     app.update_state(lambda s: assign(s, ab_mode=True, variant_b="none"))
     op = app.opened
     key_b = op.state.key(variant="none")
-    assert _wait(lambda: op.worker.ready(key_b), 120)
+    assert wait_until(lambda: op.worker.ready(key_b), 120)
     _drawn(app)
     assert app.wait_drawn(op.state.key(), 30)
-    assert _wait(lambda: app.scene.clouds["pl_b"].visible and "B: none" in app.metrics_gui.table.content, 20)
+    assert wait_until(lambda: app.scene.clouds["pl_b"].visible and "B: none" in app.metrics_gui.table.content, 20)
     b = op.worker.get(key_b)
     assert b.model.variant == "none"
     np.testing.assert_array_equal(app.scene.clouds["pl_b"].points, b.model.tilde.points_velo
@@ -283,8 +274,8 @@ def test_failures_are_shown_and_the_server_keeps_serving(synth, ckpts, tmp_path)
         app.set_variant("none")
         app.update_state(lambda s: assign(s.playback, loop=False))
         app.toggle_play(True)
-        assert _wait(lambda: app.opened.state.playback.frame == NUM_FRAMES - 1, 120), app.errors
-        assert _wait(lambda: not app.opened.state.playback.playing, 10)
+        assert wait_until(lambda: app.opened.state.playback.frame == NUM_FRAMES - 1, 120), app.errors
+        assert wait_until(lambda: not app.opened.state.playback.playing, 10)
         seen = app.errors.get("frame", "")
         op = app.opened
         failure = op.worker.get(op.state.key(2))

@@ -5,28 +5,18 @@ is found again on open. Real synthetic data and real (tiny, untrained) checkpoin
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from _session_data import SEQ_ID
-from viewer_helpers import free_port, synthetic_root, tiny_checkpoints
+from viewer_helpers import free_port, synthetic_root, tiny_checkpoints, wait_until
 
 import fusionmapping as fm
 from fm_viewer.app import AppConfig, ViewerApp, default_sensor_config_path
 from fm_viewer.frames import FrameBundle
 from fm_viewer.gui.whatif import COMMIT_AFTER_S, delta_markdown, sensor_from_values
 from fm_viewer.state import FrameKey, Playback, ViewerState
-
-
-def _wait(pred, timeout_s: float = 60.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_the_cache_key_and_the_wish_list_carry_the_setting():
@@ -52,7 +42,7 @@ def app(tmp_path_factory):
     a = ViewerApp(AppConfig(port=free_port(), variant="ef2", checkpoints=tiny_checkpoints(base), lookahead=1,
                             prefetch_all_max=0, bookmarks=tmp / "bookmarks.json", sessions_dir=tmp / "sessions"))
     assert a.open(synthetic_root(), SEQ_ID)
-    assert _wait(lambda: a.opened.source.poses_ready, 120)
+    assert wait_until(lambda: a.opened.source.poses_ready, 120)
     assert a.wait_drawn(a.opened.state.key(), 120), a.errors
     yield a
     a.stop()
@@ -91,7 +81,7 @@ def test_a_changed_setting_never_serves_a_stale_frame(app):
     assert new.model.hat.total < old.model.hat.total / 3            # stride 8 against 4: a quarter
     # the A/B: the previous setting's frame kept and drawn beside the new
     assert st.sensor_prev == own and op.worker.cache.peek(old_key) is old
-    assert _wait(lambda: app.scene.clouds["pl_prev"].visible, 30)
+    assert wait_until(lambda: app.scene.clouds["pl_prev"].visible, 30)
     prev_cloud = old.model.tilde if old.model.tilde is not None else old.model.hat
     np.testing.assert_array_equal(app.scene.clouds["pl_prev"].points, prev_cloud.points_velo[: st.max_points])
     table = app.whatif_gui.table.content
@@ -119,7 +109,7 @@ def test_a_changed_setting_never_serves_a_stale_frame(app):
     assert st.sensor == final and st.sensor_prev == lower
     # the metrics plot holds the current setting's frames only
     final_bundle = _drawn_bundle(app, st.key())
-    assert _wait(lambda: op.history.get(st.key()) is not None, 10)
+    assert wait_until(lambda: op.history.get(st.key()) is not None, 10)
     assert op.history.get(st.key()) == final_bundle.model.metrics != low.model.metrics
 
 
@@ -130,7 +120,7 @@ def test_sliders_commit_once_still_and_the_setting_saves_and_reopens(app):
     gui.sliders["mask_below_m"].value = 0.5
     gui.sliders["mask_below_m"].value = 0.45          # a drag: only where it stops is committed
     assert op.state.sensor == before                  # nothing yet: waiting for the sliders to be still
-    assert _wait(lambda: op.state.sensor != before, COMMIT_AFTER_S * 20)
+    assert wait_until(lambda: op.state.sensor != before, COMMIT_AFTER_S * 20)
     assert op.state.sensor == replace(before, mask_below_m=0.45) and op.state.sensor_prev == before
     path = app.save_sensor_config()
     assert path == default_sensor_config_path(app.config.sessions_dir, SEQ_ID) and path.is_file()

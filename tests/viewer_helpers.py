@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import socket
+import time
 from pathlib import Path
 
 from _session_data import small_sequence
@@ -45,6 +46,16 @@ def tiny_checkpoints(base: Path) -> Path:
         ref.mlp_z[-1].bias.fill_(math.atanh(REFINE_DZ_M / cfg.max_offset_z_m))
     save_refine_checkpoint(out / "refine_ef2.pt", ref, extra={"depth_variant": "ef2", "depth_resolution": [64, 192]})
     return out
+
+
+def wait_until(pred, timeout_s: float = 60.0) -> bool:
+    """Poll ``pred`` every 20 ms until it holds (True) or ``timeout_s`` passes (False)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
 
 
 def free_port() -> int:
