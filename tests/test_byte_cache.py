@@ -65,3 +65,31 @@ def test_the_sources_of_a_run_share_one_cache_budget(synth_small):
         mixed[i]
         assert parts[0].cache.nbytes == parts[1].cache.nbytes <= 200_000
     assert parts[0].cache.get(int(parts[0].targets[-1])) is not parts[1].cache.get(int(parts[1].targets[-1]))
+
+
+def test_steady_malloc_sets_glibc_unless_the_environment_does(monkeypatch):
+    import sys
+
+    from fusionmapping.train import memory
+
+    if not sys.platform.startswith("linux"):
+        assert memory.steady_malloc() is False
+        return
+    calls: list[tuple[int, int]] = []
+
+    class FakeLibc:
+        class mallopt:                       # records what steady_malloc asks glibc for
+            argtypes = restype = None
+
+            def __new__(cls, param, value):
+                calls.append((param, value))
+                return 1
+
+    monkeypatch.setattr(memory.ctypes, "CDLL", lambda _name: FakeLibc)
+    assert memory.steady_malloc() is True
+    assert calls == [(memory.M_MMAP_THRESHOLD, 128 * 1024), (memory.M_ARENA_MAX, 2)]
+    calls.clear()
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "8")
+    assert memory.steady_malloc() is True and calls == [(memory.M_MMAP_THRESHOLD, 128 * 1024)]
+    monkeypatch.undo()
+    assert memory.steady_malloc() is True    # the real glibc takes them

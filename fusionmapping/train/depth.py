@@ -72,6 +72,7 @@ from .common import (
 )
 from .datasets import DepthBatch, DepthDataset, LaserMask, MaskFn, MixedDepthDataset, collate_depth
 from .losses import DepthLossConfig, LossTerms, self_supervised_loss
+from .memory import steady_malloc
 
 logger = logging.getLogger(__name__)
 
@@ -246,6 +247,7 @@ def train(config: TrainDepthConfig, *, sequence=None, poses_world_cam2: np.ndarr
           mask_fn: MaskFn | None = None, report: Callable[[str], None] = logger.info) -> TrainResult:
     """Run (or resume) a training run. ``sequence``/``poses_world_cam2``/``mask_fn`` override the
     data config (tests, notebooks); ``report`` receives the human-readable status lines."""
+    steady_malloc()   # RSS flat over a long run (fusionmapping.train.memory)
     threads = torch.get_num_threads()
     dist = init_distributed(config.device)
     try:

@@ -85,6 +85,7 @@ from .common import (
     seed_everything,
     step_decay_lr,
 )
+from .memory import steady_malloc
 from .sources import sample_probabilities
 
 logger = logging.getLogger(__name__)
@@ -434,6 +435,7 @@ def _eval_loss(model: RefineNet | None, frames: list[RefineFrame], n_total: int,
 def train_refine(config: TrainRefineConfig, *, sequence=None, poses_world_velo: np.ndarray | None = None,
                  report: Callable[[str], None] = logger.info) -> TrainRefineResult:
     """Run (or resume) F_refine training; ``sequence``/``poses_world_velo`` override the data config."""
+    steady_malloc()   # RSS flat over a long run (fusionmapping.train.memory)
     dist = init_distributed("cpu")
     threads_before = torch.get_num_threads()
     try:
