@@ -43,9 +43,9 @@ class AppConfig:
     """Compute EMD per frame too (the slowest metric; see ``fusionmapping bench``); EFS is always computed."""
     laser_source: Literal["extracted", "native"] = "extracted"
     """2D laser scan: sliced from the Velodyne scan, or the synthetic planar scanner's own."""
-    keep_laser_depth: bool = True
-    """Fused variants: the 3D-Mask's pixels show the laser's depth (``fusionmapping.PipelineConfig.
-    keep_laser_depth``); ``--no-keep-laser-depth`` shows what F_est itself predicts there."""
+    keep_laser_depth: bool = False
+    """Fused variants: ``--keep-laser-depth`` shows the laser's depth over the 3D-Mask's pixels
+    (``fusionmapping.PipelineConfig.keep_laser_depth``); default: what F_est itself predicts there."""
     sensor_config: Path | None = None
     """The sequence's sensor config file (What-if tab: loaded on open when it exists, Save writes it;
     ``fusionmapping.SensorConfig``); default ``sessions/sensors/<sequence>.json`` under the working folder."""

@@ -16,8 +16,8 @@ One object for the viewer, the recorder, the figures and the evaluation::
 4. F_est at network resolution, disparity upsampled bilinearly to the image size; a network
    with the laser prior gets the laser-only depth at network resolution, and its correction,
    upsampled, is applied to the laser-only depth at the image's resolution
-   (``PipelineConfig.prior_resolution``); the pixels of the 3D-Mask then take the mask's depth
-   (``PipelineConfig.keep_laser_depth``);
+   (``PipelineConfig.prior_resolution``); with ``PipelineConfig.keep_laser_depth`` the pixels
+   of the 3D-Mask then take the mask's depth;
    the ``laser-only`` variant (no network) instead fills the image from the 3D-Mask plus a
    ground plane at the platform height (see :func:`laser_only_depth`);
 5. back-projection to hat PL_t in the Velodyne frame (every ``stride``-th pixel, default 4,
@@ -141,11 +141,12 @@ class PipelineConfig:
     """Build Map_t (and find hat PL_t's errors) on a worker thread while F_est (and F_refine) run:
     faster on a multi-core machine. False runs every stage in line, so that each stage's time in
     ``FusionResult.timings_ms`` is its own (overlapping stages share the cores)."""
-    keep_laser_depth: bool = True
-    """For a fused F_est (ef1/ef2/ef3): the pixels of the image-resolution 3D-Mask take the mask's
-    depth (the laser's, extruded over the band) instead of F_est's: what a network trained on one
-    or two drives learns to change inside the mask does not carry to another drive (weights
-    README, cross-drive rows). False: F_est's own depth everywhere (the paper)."""
+    keep_laser_depth: bool = False
+    """For a fused F_est (ef1/ef2/ef3): True pastes the mask's depth (the laser's, extruded over the
+    band) over F_est's inside the image-resolution 3D-Mask. False (default, the paper): F_est's own
+    depth everywhere; the confidence prior already weighs the laser-only depth per pixel, and on the
+    leave-one-drive-out table its own depth inside the mask has the lower RMSE on every held-out
+    drive (weights STUDIES.md, "Own depth inside the 3D-Mask")."""
 
     def __post_init__(self) -> None:
         if self.stride < 1:

@@ -161,12 +161,12 @@ def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str,
     else:  # --refine-steps 0: F_est only (a quicker comparison of F_est recipes)
         ev = Job(f"{fold.name} eval", [*common_eval, "--rows", *ROWS[:-1], "--output", str(out)],
                  fold / f"eval{tag}.log", out, after=[none, ef2])
-    # ef2 with F_est's own depth inside the 3D-Mask too (the pipeline's other keep_laser_depth setting)
-    other = fold / f"eval-ef2-own-mask{tag}.json"
-    ev_own = Job(f"{fold.name} eval ef2 (own depth in the mask)",
-                 [*common_eval, "--rows", "ef2", "--no-emd", "--no-keep-laser-depth", "--output", str(other)],
-                 fold / f"eval-own{tag}.log", other, after=[ef2])
-    return [*jobs, *([refine] if args.refine_steps > 0 else []), ev, ev_own], fold
+    # ef2 with the laser's depth pasted inside the 3D-Mask (the pipeline's other keep_laser_depth setting)
+    other = fold / f"eval-ef2-keep-laser{tag}.json"
+    ev_keep = Job(f"{fold.name} eval ef2 (laser's depth kept in the mask)",
+                  [*common_eval, "--rows", "ef2", "--no-emd", "--keep-laser-depth", "--output", str(other)],
+                  fold / f"eval-keep-laser{tag}.log", other, after=[ef2])
+    return [*jobs, *([refine] if args.refine_steps > 0 else []), ev, ev_keep], fold
 
 
 def offset_tag(offset: float | None) -> str:
@@ -184,7 +184,8 @@ def recipe_offset(recipe: Path) -> float | None:
 def fold_rows(fold: Path, tag: str = "") -> dict[str, dict]:
     """Row name -> {abs_rel, rmse, delta1, emd_m} of a finished fold."""
     rows = {}
-    for name, path in (("", fold / f"eval{tag}.json"), (" (own depth in mask)", fold / f"eval-ef2-own-mask{tag}.json")):
+    for name, path in (("", fold / f"eval{tag}.json"),
+                       (" (laser's depth kept in mask)", fold / f"eval-ef2-keep-laser{tag}.json")):
         for r in json.loads(path.read_text())["rows"]:
             m = r["metrics_2d"].get("lidar/all/metric") or {}
             rows[r["name"] + name] = {"abs_rel": m.get("abs_rel"), "rmse": m.get("rmse"), "delta1": m.get("delta1"),
@@ -254,7 +255,7 @@ def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
     if not args.table_only:
         run_jobs(jobs, args.jobs)
     results = {k: fold_rows(f, tag) for k, f in folds.items() if (f / f"eval{tag}.json").is_file()
-               and (f / f"eval-ef2-own-mask{tag}.json").is_file()}
+               and (f / f"eval-ef2-keep-laser{tag}.json").is_file()}
     if not results:
         raise ConfigError(f"no finished fold under {args.work}")
     text = table(results)

@@ -98,10 +98,9 @@ def test_eval_table_has_every_row_with_2d_and_3d_metrics(data, weights_with_refi
     # inside the 3D-Mask laser-only copies the mask depth (the laser's): its best region
     lo = rows["laser-only"]["metrics_2d"]
     assert lo["dense/inside_mask/metric"]["abs_rel"] < lo["dense/all/metric"]["abs_rel"], lo
-    # and the fused rows keep the laser's depth there (keep_laser_depth, the default); none does not
-    for name in ("ef1", "ef2", "ef3"):
-        assert rows[name]["metrics_2d"]["dense/inside_mask/metric"] == lo["dense/inside_mask/metric"], name
-    assert rows["none"]["metrics_2d"]["dense/inside_mask/metric"] != lo["dense/inside_mask/metric"]
+    # and every network row scores its own depth there (keep_laser_depth off, the default)
+    for name in ("none", "ef1", "ef2", "ef3"):
+        assert rows[name]["metrics_2d"]["dense/inside_mask/metric"] != lo["dense/inside_mask/metric"], name
     ref = rows["ef2+refine"]
     assert ref["metrics_2d"]["lidar/all/metric"] is None          # NA, as in the paper
     assert ref["emd_hat_m"] == pytest.approx(rows["ef2"]["emd_m"]) and ref["efs_m2"] is not None
@@ -110,13 +109,18 @@ def test_eval_table_has_every_row_with_2d_and_3d_metrics(data, weights_with_refi
     assert "inside the 3D-Mask" in md
 
 
-def test_eval_without_keep_laser_depth_scores_the_networks_own_depth_inside_the_mask(data, weights):
+def test_eval_keep_laser_depth_scores_the_lasers_depth_inside_the_mask(data, weights):
+    """By default a fused row scores F_est's own depth inside the 3D-Mask; ``--keep-laser-depth``
+    pastes the laser's there, so the row's inside-the-mask scores are laser-only's."""
     root, seq = data
-    cfg = EvalConfig(data_root=root, sequence=seq, frames="2:3", weights_dir=weights, rows=("laser-only", "ef2"),
-                     pose_source="ground-truth", no_emd=True, keep_laser_depth=False, threads=1, progress=False)
-    rows = {r["name"]: r["metrics_2d"] for r in evaluate(cfg)["rows"]}
     inside = "dense/inside_mask/metric"
-    assert rows["ef2"][inside]["abs_rel"] > rows["laser-only"][inside]["abs_rel"] + 0.05   # an untrained ef2
+    by_setting = {}
+    for keep in (False, True):
+        cfg = EvalConfig(data_root=root, sequence=seq, frames="2:3", weights_dir=weights, rows=("laser-only", "ef2"),
+                         pose_source="ground-truth", no_emd=True, keep_laser_depth=keep, threads=1, progress=False)
+        by_setting[keep] = {r["name"]: r["metrics_2d"][inside] for r in evaluate(cfg)["rows"]}
+    assert by_setting[True]["ef2"] == by_setting[True]["laser-only"]
+    assert by_setting[False]["ef2"]["abs_rel"] > by_setting[False]["laser-only"]["abs_rel"] + 0.05   # an untrained ef2
 
 
 def test_eval_cli_skips_a_row_without_default_weights_and_fails_on_a_missing_named_one(data, weights, tmp_path,

@@ -164,19 +164,20 @@ def test_an_untrained_network_with_the_laser_prior_predicts_the_laser_only_depth
     assert np.abs(upsampled - at_image).max() > 1.0           # the two differ at the band edges
 
 
-def test_a_fused_network_keeps_the_laser_depth_inside_the_3d_mask(seq, ef2_result):
-    """keep_laser_depth (default): the masked pixels of the image-resolution 3D-Mask take the mask's
-    depth, the others F_est's; off, F_est's depth everywhere."""
+def test_a_fused_network_keeps_the_laser_depth_inside_the_3d_mask_when_asked(seq, ef2_result):
+    """keep_laser_depth: the masked pixels of the image-resolution 3D-Mask take the mask's depth,
+    the others F_est's; off (the default), F_est's depth everywhere."""
     import dataclasses
 
     pipe, r = ef2_result
+    assert not pipe.config.keep_laser_depth
     masked = r.mask.depth_m > 0
     assert masked.sum() > 1000 and (~masked).sum() > 1000
-    np.testing.assert_array_equal(r.depth_m[masked], r.mask.depth_m[masked])
-    free = Pipeline(pipe.depth_net, None, config=dataclasses.replace(pipe.config, keep_laser_depth=False))
-    own, _ = free.predict_depths(r.frame, r.laser, seq)
-    np.testing.assert_array_equal(r.depth_m[~masked], own[~masked])
-    assert np.abs(own[masked] - r.mask.depth_m[masked]).max() > 0.1
+    kept = Pipeline(pipe.depth_net, None, config=dataclasses.replace(pipe.config, keep_laser_depth=True))
+    laser_inside, _ = kept.predict_depths(r.frame, r.laser, seq)
+    np.testing.assert_array_equal(laser_inside[masked], r.mask.depth_m[masked])
+    np.testing.assert_array_equal(laser_inside[~masked], r.depth_m[~masked])
+    assert np.abs(r.depth_m[masked] - r.mask.depth_m[masked]).max() > 0.1
 
 
 def test_laser_only_is_exact_on_the_flat_synthetic_road(seq):

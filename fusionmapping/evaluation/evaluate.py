@@ -103,9 +103,9 @@ class EvalConfig(SequenceFramesArgs):
     prior_resolution: Literal["image", "network"] = "image"
     """Where a laser-prior network's correction is applied: to the laser-only depth at the image's
     resolution (the pipeline's default) or at the network's (see PipelineConfig.prior_resolution)."""
-    keep_laser_depth: bool = True
-    """Fused rows: the 3D-Mask's pixels take the mask's depth (the pipeline's default; see
-    PipelineConfig.keep_laser_depth); ``--no-keep-laser-depth``: F_est's own depth everywhere."""
+    keep_laser_depth: bool = False
+    """Fused rows: ``--keep-laser-depth`` pastes the mask's depth over the 3D-Mask's pixels (see
+    PipelineConfig.keep_laser_depth); default: F_est's own depth everywhere, as the pipeline."""
     emd_points: int = 1024
     """EMD subsample size per cloud (see fusionmapping.evaluation.metrics)."""
     emd_draws: int = 3
