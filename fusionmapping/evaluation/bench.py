@@ -17,6 +17,10 @@ decorator) itself at import time::
         return lambda: net(image)
 
     register_stage("depth_net", _depth_setup, unit="frame", description="F_est forward, CPU")
+
+The training data path (samples/s from raw files and packs, the training step in float32 and bf16)
+is ``fusionmapping bench-data`` (:mod:`fusionmapping.train.bench_data`): it times training's own
+dataset and step, which nothing under ``evaluation/`` imports (``tests/test_architecture.py``).
 """
 
 from __future__ import annotations
