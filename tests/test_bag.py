@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +21,7 @@ from fusionmapping import cli
 from fusionmapping.data import open_sequence, readable_frames
 from fusionmapping.data.bag import match_nearest
 from fusionmapping.data.bag_index import BagOptions
-from fusionmapping.data.bag_write import FORMATS, BagContent, sequence_content, write_bag
+from fusionmapping.data.bag_write import FORMATS, sequence_content, write_bag
 from fusionmapping.data.laser import laser_config_for
 from fusionmapping.data.mask import build_mask
 from fusionmapping.errors import DataError
@@ -322,30 +322,21 @@ def test_image_encodings_and_padded_rows():
 
 
 @pytest.mark.slow
-def test_thousand_frame_bag_opens_fast(tmp_path):
-    rng = np.random.default_rng(0)
-    c = BagContent(scan_topic="/scan", K=np.array([[50.0, 0, 32], [0, 50, 12], [0, 0, 1]]), image_size=(64, 24))
-    c.P = np.c_[c.K, np.zeros(3)]
-    T = np.eye(4)
-    c.tf_static = [("base_link", "velodyne", T), ("base_link", "laser", T),
-                   ("base_link", "camera_optical", np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]]))]
-    for i in range(1000):
-        t = 1_000_000_000 + i * 100_000_000
-        c.images.append((t, rng.integers(0, 255, (24, 64, 3), dtype=np.uint8)))
-        c.clouds.append((t + 1_000_000, rng.normal(size=(200, 4)).astype(np.float32)))
-        c.scans.append((t - 2_000_000, np.linspace(-np.pi, np.pi, 360, endpoint=False), np.full(360, 3.0, np.float32)))
-        c.tf.append((t, "odom", "base_link", np.eye(4)))
-    path = write_bag(tmp_path / "long.mcap", c, "mcap")
-    code = ("import resource, sys, time; from pathlib import Path; t0 = time.perf_counter();"
-            "from fusionmapping.data import open_sequence; seq = open_sequence(Path(sys.argv[1])); f = seq[999];"
-            "print(len(seq), time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)")
-    env = {**os.environ, "FM_CACHE_DIR": str(tmp_path / "cache")}
-    first = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, check=True)
-    again = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, check=True)
-    n, seconds, gb = again.stdout.split()
-    assert int(n) == 1000 and int(first.stdout.split()[0]) == 1000
-    assert float(seconds) <= 5.0, f"opening a 1000-frame bag (indexed) took {seconds} s"
-    assert float(gb) <= 0.5, f"{gb} GB peak memory"
+def test_a_thousand_frame_bag_is_indexed_once_and_read_lazily(tmp_path, monkeypatch):
+    """The first open writes the index into the cache; a later open in another process reads it
+    (the cache file is not rewritten) and reads the last frame. Its time and memory are measured by
+    ``scripts/bag_open_check.py`` and the bench's ``bag_open_1000`` row, not here."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bag_open_check import long_bag_content, open_in_fresh_process
+
+    path = write_bag(tmp_path / "long.mcap", long_bag_content(1000), "mcap")
+    cache = tmp_path / "cache"
+    assert open_in_fresh_process(path, cache)[0] == 1000
+    index = [p for p in (cache / "bags").rglob("*") if p.is_file()]
+    assert len(index) == 1
+    stamp = index[0].stat().st_mtime_ns
+    assert open_in_fresh_process(path, cache)[0] == 1000
+    assert [p for p in (cache / "bags").rglob("*") if p.is_file()] == index and index[0].stat().st_mtime_ns == stamp
 
 
 def test_tf_interpolation_and_lookup_both_ways():
