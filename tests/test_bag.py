@@ -318,7 +318,7 @@ def test_image_encodings_and_padded_rows():
         decode_image(bad, "sensor_msgs/msg/Image")
 
 
-# ---- the target: a 1,000-frame bag opens in <= 5 s and <= 0.5 GB once indexed ----------------
+# ---- a long recording: indexed once, read lazily ----------------------------------------------
 
 
 @pytest.mark.slow
