@@ -70,7 +70,7 @@ def open_sequence(data_root: str | Path, sequence: str | None = None, *,
             raise DataError(path, f"is a bag: its one sequence is {bag_name(path)!r}, not {sequence!r}")
         return open_bag(path, bag)
     if path.is_file():
-        raise DataError(path, "data root is a file but not a bag (.bag, .mcap, .db3, or a ROS 2 bag folder)")
+        raise DataError(path, "data root is not a folder, nor a bag (.bag, .mcap, .db3, or a ROS 2 bag folder)")
     root = resolve_data_root(data_root)
     sequence = validate_sequence_id(str(sequence))
 

@@ -148,9 +148,11 @@ def resolve_sequence(args: SequenceArgs, *, hint: str = "") -> tuple[Path, str]:
 
     if is_bag_path(root):   # a bag is one sequence, named by its stem
         return root, args.sequence or bag_name(root)
-    if root.is_file() or (args.bag is not None and not root.exists()):
-        raise DataError(root, "not a bag: expected a ROS 1 .bag, an .mcap or .db3 file, or a ROS 2 bag folder "
-                              "(with metadata.yaml)" + ("" if root.exists() else " (not found)"))
+    bags = "a ROS 1 .bag, an .mcap or .db3 file, or a ROS 2 bag folder (with metadata.yaml)"
+    if args.bag is not None and (root.is_file() or not root.exists()):
+        raise DataError(root, f"not a bag: expected {bags}" + ("" if root.exists() else " (not found)"))
+    if root.is_file():
+        raise DataError(root, f"data root is not a folder, nor a bag: expected a KITTI or synthetic data folder, {bags}")
     check_data_root(root, args.sequence, hint)
     if args.sequence is not None:
         return root, args.sequence
