@@ -1,6 +1,6 @@
 """Leave-one-drive-out validation of a training recipe on the real development drives.
 
-    python scripts/lodo.py --work DIR [--recipe scripts/recipe] [--steps 300] [--folds 0005,0013]
+    python scripts/lodo.py --work DIR [--recipe fusionmapping/configs/recipe] [--steps 300] [--folds 0005,0013]
 
 Each fold holds out one drive of ``fusionmapping/configs/kitti_development.txt`` and trains, on the
 other drives plus the synthetic training sequence, ``none`` and ``ef2`` with the recipe's flags
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
 import subprocess
 import sys
 import time
@@ -33,6 +32,7 @@ from pathlib import Path
 
 from fusionmapping.cli import run_main
 from fusionmapping.errors import ConfigError
+from fusionmapping.train.common import RECIPE_DIR, read_recipe_args
 from fusionmapping.train.sources import SourceSpec, development_frames, read_sources_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,13 +49,6 @@ def default_roots() -> None:
     cache = Path(os.environ.get("FM_CACHE_DIR") or Path.home() / ".cache" / "fusionmapping")
     os.environ.setdefault("FM_KITTI_REAL", str(REPO.parent / "shared" / "kitti-real"))
     os.environ.setdefault("FM_KITTI_MORE", str(cache / "kitti-more"))
-
-
-def read_args(path: Path) -> list[str]:
-    """A recipe file's flags (``#`` comments, any layout)."""
-    if not path.is_file():
-        raise ConfigError(f"{path}: recipe file not found")
-    return shlex.split(path.read_text(), comments=True)
 
 
 @dataclass
@@ -116,13 +109,13 @@ def first_frames(spec: SourceSpec, n: int) -> str:
 def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str, args) -> tuple[list[Job], Path]:
     """The jobs of one fold and the path of its evaluation JSON."""
     fold = work / f"fold-{drive_label(held)}"
-    common = read_args(args.recipe / "common.args")
+    common = read_recipe_args(args.recipe / "common.args")
     sources = [a for s in train for a in ("--source", str(s))] + ["--source", synth + "@0.5"]
 
     def depth(variant: str, own: str) -> Job:
         run = fold / f"depth-{variant}"
         resume = ["--resume"] if (run / "checkpoints" / "last.pt").is_file() else []
-        argv = [FM, "train-depth", *common, *read_args(args.recipe / own), "--steps", str(args.steps),
+        argv = [FM, "train-depth", *common, *read_recipe_args(args.recipe / own), "--steps", str(args.steps),
                 "--fusion", variant, *sources, "--run-dir", str(run), *resume]
         # the recipe's weight average once there is one (checkpoints/average.pt), else the last step
         avg = common.index("--average-every") if "--average-every" in common else None
@@ -146,7 +139,7 @@ def fold_jobs(work: Path, held: SourceSpec, train: list[SourceSpec], synth: str,
     refine_sources += ["--source", synth + ":0:100"]
     resume = ["--resume"] if (refine_run / "checkpoints" / "last.pt").is_file() else []
     refine = Job(f"{fold.name} refine", [FM, "train-refine", "--depth-ckpt", str(ef2.ckpt), *refine_sources,
-                                         *read_args(args.recipe / "refine.args"), "--steps", str(args.refine_steps),
+                                         *read_recipe_args(args.recipe / "refine.args"), "--steps", str(args.refine_steps),
                                          "--run-dir", str(refine_run), *resume],
                  fold / f"refine-ef2{tag}.log", refine_run / "run.json", after=[ef2],
                  ckpt=refine_run / "checkpoints" / "last.pt")
@@ -177,7 +170,7 @@ def offset_tag(offset: float | None) -> str:
 def recipe_offset(recipe: Path) -> float | None:
     """The ``--confidence-offset`` of the recipe's ``export.args`` (None: the file or the flag absent)."""
     path = recipe / "export.args"
-    flags = read_args(path) if path.is_file() else []
+    flags = read_recipe_args(path) if path.is_file() else []
     return float(flags[flags.index("--confidence-offset") + 1]) if "--confidence-offset" in flags else None
 
 
@@ -215,7 +208,7 @@ def table(results: dict[str, dict[str, dict]]) -> str:
 def main(argv: list[str] | None = None, prog: str = "lodo.py") -> int:
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, required=True, help="folder for the fold runs, logs and tables")
-    ap.add_argument("--recipe", type=Path, default=REPO / "scripts" / "recipe",
+    ap.add_argument("--recipe", type=Path, default=RECIPE_DIR,
                     help="folder with common.args, fused.args, none.args, refine.args")
     ap.add_argument("--steps", type=int, default=300,
                     help="F_est steps per run, none and ef2 alike (scripts/train_weights.sh's STEPS)")

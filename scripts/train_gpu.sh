@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Trains the shipped F_est recipe (scripts/recipe/common.args + fused.args: ImageNet MobileNetV2,
+# Trains the shipped F_est recipe (fusionmapping/configs/recipe/common.args + fused.args: ImageNet MobileNetV2,
 # LiDAR term, supervised confidence prior, colour jitter and flips, the mean of the weights) at
 # 192x640 from the development pack (scripts/pack_development.sh: the four real development drives
 # plus the synthetic sequence at weight 0.5) in one run, on one GPU; NPROC=N GPUs run it under
@@ -38,7 +38,7 @@ BUDGET_S=${BUDGET_S:-390}
 PROBE_STEPS=${PROBE_STEPS:-40}
 MAX_STEPS=${MAX_STEPS:-20000}
 AVERAGE_EVERY=${AVERAGE_EVERY:-}      # empty: the recipe's --average-every (the mean from its first snapshot on)
-RECIPE=scripts/recipe
+RECIPE=fusionmapping/configs/recipe
 [ -f "$FM_PACKS/sources.txt" ] || { echo "no development pack at $FM_PACKS/sources.txt: run scripts/pack_development.sh (or set PACKS)" >&2; exit 2; }
 args() { sed 's/#.*//' "$RECIPE/$1" | xargs; }    # a recipe file's flags
 own=$(args fused.args); [ "$FUSION" = none ] && own=$(args none.args)

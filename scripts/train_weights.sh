@@ -2,7 +2,7 @@
 # Trains the shipped checkpoints in fusionmapping/weights/ with the project's own commands, on the
 # CPU: every F_est variant with an ImageNet-initialised MobileNetV2 image branch, on the four real
 # KITTI development drives (fusionmapping/configs/kitti_development.txt) plus the synthetic training
-# sequence, with the recipe of scripts/recipe/ (the one scripts/lodo.py validates, leaving one drive
+# sequence, with the recipe of fusionmapping/configs/recipe/ (the one scripts/lodo.py validates, leaving one drive
 # out at a time); then F_refine behind the new ef2. Runs that exist resume.
 #
 #   bash scripts/train_weights.sh          # data, 4 depth variants, export, F_refine behind the new ef2
@@ -22,7 +22,7 @@ export FM_KITTI_REAL=${FM_KITTI_REAL:-$(cd .. && pwd)/shared/kitti-real}
 export FM_KITTI_MORE=${FM_KITTI_MORE:-$CACHE/kitti-more}
 STEPS=${STEPS:-300}             # every F_est variant, none too: the LODO table's runs
 REFINE_STEPS=${REFINE_STEPS:-1000}
-RECIPE=scripts/recipe
+RECIPE=fusionmapping/configs/recipe
 DRIVES=fusionmapping/configs/kitti_development.txt
 for root in "$FM_KITTI_REAL/raw/2011_09_26/2011_09_26_drive_unknown_sync" "$FM_KITTI_REAL/odometry/sequences/04" \
             "$FM_KITTI_MORE/raw/2011_09_26/2011_09_26_drive_0005_sync" "$FM_KITTI_MORE/raw/2011_09_26/2011_09_26_drive_0013_sync"; do
@@ -66,7 +66,7 @@ train ef2 & a=$!; train none & b=$!; wait $a; wait $b
 train ef1 & a=$!; train ef3 & b=$!; wait $a; wait $b
 echo "depth variants trained in $WORK"
 # ship: weights only (no optimizer state), stored as float16; the fused variants with the confidence
-# offset of scripts/recipe/export.args (chosen on scripts/lodo.py's table); then F_refine behind them
+# offset of fusionmapping/configs/recipe/export.args (chosen on scripts/lodo.py's table); then F_refine behind them
 # shellcheck disable=SC2046
 .venv/bin/python scripts/export_weights.py "$WORK" fusionmapping/weights - $(args export.args)
 refine

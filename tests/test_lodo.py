@@ -29,7 +29,7 @@ def _sources(argv: list[str]) -> list[str]:
 
 def test_a_fold_never_trains_on_the_drive_it_holds_out(lodo, synth_sequence, tmp_path):
     drives = [SourceSpec(*synth_sequence("urban", 6, seed=s)) for s in (0, 1, 2)]
-    args = type("Args", (), dict(recipe=REPO / "scripts" / "recipe", steps=200, refine_steps=10, eval_stride=2,
+    args = type("Args", (), dict(recipe=REPO / "fusionmapping" / "configs" / "recipe", steps=200, refine_steps=10, eval_stride=2,
                                  confidence_offset=None))
     for held in drives:
         train = [d for d in drives if d is not held]

@@ -8,7 +8,7 @@ time training's own dataset and step. ::
     fusionmapping bench-data --sizes 96 320 --workers 0 2 --json
 
 Three tables, on the bench's sequence (default: the bundled synthetic one), the shipped F_est
-recipe (``scripts/recipe/``: ef2, MobileNetV2, the confidence prior, the LiDAR term, batch 4):
+recipe (``fusionmapping/configs/recipe/``: ef2, MobileNetV2, the confidence prior, the LiDAR term, batch 4):
 
 * **loader**: training samples per second through ``torch.utils.data.DataLoader`` with 0, 1 and 2
   worker processes, from the raw files and from a pack (``fusionmapping pack`` of the same frames
@@ -127,22 +127,22 @@ class DataBenchResult:
 
 
 def recipe_config(root: Path, sequence: str, frames: int, height: int, width: int, *, pack: Path | None = None):
-    """The shipped fused recipe's :class:`~fusionmapping.train.depth.TrainDepthConfig` at
+    """The shipped fused recipe's :class:`~fusionmapping.train.depth.TrainDepthConfig` (its flag
+    files, :data:`~fusionmapping.train.common.RECIPE_DIR`: ``common.args`` + ``fused.args``, ef2) at
     ``height`` x ``width`` over frames ``0:frames`` of ``root:sequence`` (or the pack of them),
     ground-truth poses (the bench's synthetic sequence has them; the poses cost nothing per
     sample), no ImageNet download, one thread."""
-    from ..models.depth import DepthNetConfig
-    from .common import DataConfig
+    import tyro
+
+    from .common import RECIPE_DIR, read_recipe_args
     from .depth import TrainDepthConfig
-    from .losses import DepthLossConfig
 
     source = f"pack:{pack}" if pack is not None else f"{root}:{sequence}:0:{frames}"
-    return TrainDepthConfig(
-        model=DepthNetConfig(fusion="ef2", encoder="mobilenetv2", decoder_channels=(8, 16, 32, 64, 128),
-                             prior="confidence", height=height, width=width),
-        data=DataConfig(source=(source,), poses="gt"),
-        loss=DepthLossConfig(lidar_weight=1.0, lidar_error="log", confidence_weight=1.0),
-        batch_size=4, lr=2e-4, progress=False, cost_probe=False)
+    flags = [*read_recipe_args(RECIPE_DIR / "common.args"), *read_recipe_args(RECIPE_DIR / "fused.args"),
+             "--fusion", "ef2", "--height", str(height), "--width", str(width), "--no-pretrained",
+             "--source", source, "--poses", "gt"]
+    config = tyro.cli(TrainDepthConfig, args=flags, config=(tyro.conf.OmitArgPrefixes,))
+    return replace(config, cost_probe=False)
 
 
 def _without_cache(dataset) -> None:

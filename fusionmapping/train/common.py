@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import random
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Callable, Literal
@@ -220,6 +221,19 @@ def open_run(run_dir: Path | None, default_name: str, *, resume: bool, kind: str
     ckpt = load_checkpoint(ckpt_path, kind=kind)
     check_resumable(ckpt.extra.get("train_config"), config, must_match, ckpt_path)
     return run_dir, ckpt_path, ckpt
+
+
+RECIPE_DIR = Path(__file__).resolve().parents[1] / "configs" / "recipe"
+"""The shipped recipe as flag files (``common.args``, ``fused.args``, ``none.args``, ``refine.args``,
+``export.args``): what ``scripts/train_weights.sh`` trains with and ``scripts/lodo.py`` validates."""
+
+
+def read_recipe_args(path: Path) -> list[str]:
+    """A recipe file's flags, as a command line would give them (``#`` comments, any layout)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: recipe file not found")
+    return shlex.split(path.read_text(), comments=True)
 
 
 RUN_CONFIG = "config.json"
