@@ -281,6 +281,14 @@ def test_train_refine_refuses_a_pack_in_one_line(packs, capsys):
     assert rc == 2 and len(err.splitlines()) == 1 and "train-depth" in err and str(packs["png"]) in err, err
 
 
+@pytest.mark.parametrize("command", [["info"], ["eval", "--rows", "laser-only"], ["odometry"]])
+def test_a_per_sequence_command_refuses_a_pack_in_one_line(packs, command, capsys):
+    """A pack holds training samples, not frames: info, eval and odometry say so and where to look."""
+    assert cli.main([*command, "--source", f"pack:{packs['png']}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "train-depth reads it" in err and "pack.json" in err, err
+
+
 @pytest.mark.slow
 def test_two_processes_training_from_packs_see_the_batches_of_one_process_with_twice_the_batch(packs, tmp_path):
     """torchrun, 2 CPU processes (gloo), batch 1 each, against 1 process with batch 2: at every step

@@ -72,6 +72,10 @@ class SequenceArgs:
         """``--source bag:FILE[:A:B]`` and ``--bag FILE`` become ``--data-root FILE`` (and ``--frames A:B``)."""
         if self.source is not None:
             parts = str(self.source).split(":")
+            if parts[0] == "pack":
+                raise ConfigError(f"--source {self.source!r}: a pack holds training samples (network-resolution images, "
+                                  "3D-Mask, sparse depth), not frames; train-depth reads it, this command reads the "
+                                  "source it was packed from (its pack.json names it)")
             if parts[0] != "bag" or len(parts) not in (2, 4) or not parts[1]:
                 raise ConfigError(f"--source {self.source!r}: expected bag:FILE[:A:B] (a ROS 1 .bag, a ROS 2 bag "
                                   "folder or an .mcap file, optionally frames A:B)")
