@@ -144,9 +144,8 @@ class PipelineConfig:
     keep_laser_depth: bool = False
     """For a fused F_est (ef1/ef2/ef3): True pastes the mask's depth (the laser's, extruded over the
     band) over F_est's inside the image-resolution 3D-Mask. False (default, the paper): F_est's own
-    depth everywhere; the confidence prior already weighs the laser-only depth per pixel, and on the
-    leave-one-drive-out table its own depth inside the mask has the lower RMSE on every held-out
-    drive (weights STUDIES.md, "Own depth inside the 3D-Mask")."""
+    depth everywhere, since the confidence prior already weighs the laser-only depth per pixel
+    (chosen on the leave-one-drive-out table: weights STUDIES.md, "Own depth inside the 3D-Mask")."""
 
     def __post_init__(self) -> None:
         if self.stride < 1:
